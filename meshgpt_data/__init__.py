@@ -1,0 +1,1 @@
+"""meshgpt data preparation."""

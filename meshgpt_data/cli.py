@@ -1,0 +1,208 @@
+"""The ``meshgpt-data`` command line: a thin Typer layer over the library functions."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(
+    name="meshgpt-data",
+    help="Prepare ShapeNet-style mesh collections for MeshGPT: sample data, planar decimation "
+    "with Hausdorff selection, sharded zarr datasets, export.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+err = Console(stderr=True)
+
+
+def _fail(message: str, code: int = 2) -> None:
+    err.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code)
+
+
+def parse_angles(text: str) -> tuple[float, ...]:
+    """``"1-60"`` (inclusive integer range), ``"1,5,10.5"`` or a mix like ``"1-10,15,30"``."""
+    angles: list[float] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if "-" in part[1:]:
+            lo, hi = part.split("-", 1)
+            angles.extend(float(a) for a in range(int(lo), int(hi) + 1))
+        else:
+            angles.append(float(part))
+    if not angles:
+        raise typer.BadParameter("no angles given")
+    return tuple(sorted(set(angles)))
+
+
+@app.command()
+def sample(
+    out: Annotated[Path, typer.Argument(help="Directory to write the ShapeNetCore v2-style tree to.")],
+    count: Annotated[int, typer.Option(min=1, help="Models per category (chair, table, bench, lamp).")] = 3,
+    seed: Annotated[int, typer.Option(help="Seed; the same seed writes byte-identical files.")] = 0,
+) -> None:
+    """Write procedurally generated, over-tessellated furniture in the ShapeNetCore v2 layout.
+
+    Y-up OBJ files with materials, UVs and seams split, like ShapeNet's, in the paper's four
+    fine-tuning categories. Some models stay above 800 faces after decimation, on purpose.
+    """
+    from .sample import write_sample_tree
+
+    ids = write_sample_tree(out, count=count, seed=seed)
+    err.print(f"wrote {len(ids)} models to {out}")
+
+
+class _RichProgress:
+    """Progress bar on stderr with kept/rejected counts and an ETA."""
+
+    def __init__(self, console: Console):
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.progress = Progress(
+            TextColumn("[bold]decimate"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("kept [green]{task.fields[kept]}[/] rejected [red]{task.fields[rejected]}[/]"),
+            TimeElapsedColumn(),
+            TextColumn("eta"),
+            TimeRemainingColumn(),
+            console=console,
+            transient=False,
+        )
+        self.task = None
+
+    def __enter__(self):
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.progress.stop()
+
+    def start(self, total, done, kept, rejected):
+        self.kept, self.rejected = kept, rejected
+        self.task = self.progress.add_task("decimate", total=total, completed=done, kept=kept, rejected=rejected)
+
+    def advance(self, result):
+        if result.kept:
+            self.kept += 1
+        else:
+            self.rejected += 1
+        self.progress.update(self.task, advance=1, kept=self.kept, rejected=self.rejected)
+
+
+@app.command()
+def decimate(
+    src: Annotated[
+        Path,
+        typer.Argument(
+            exists=True, file_okay=False, help="ShapeNetCore v2 root (synset folders) or a folder of OBJ/PLY/OFF/STL/GLB."
+        ),
+    ],
+    out: Annotated[Path, typer.Option(help="Dataset directory to write (or resume).")] = Path("data/decimated"),
+    category: Annotated[
+        Optional[list[str]], typer.Option(help="Only this category: name or synset id (repeatable).")
+    ] = None,
+    limit: Annotated[int, typer.Option(min=0, help="Process only the first N models by id (0: all).")] = 0,
+    delta: Annotated[float, typer.Option(help="Hausdorff threshold, canonical units (longest side 1).")] = 0.01,
+    max_faces: Annotated[int, typer.Option(min=1, help="Keep a model only if its selected variant has at most this many faces.")] = 800,
+    angles: Annotated[str, typer.Option(help="Dissolve angles in degrees: a range '1-60', a list '1,5,10', or both.")] = "1-60",
+    up_axis: Annotated[str, typer.Option(help="Vertical axis of the source files (ShapeNet: y); it becomes z.")] = "y",
+    hausdorff_samples: Annotated[int, typer.Option(min=0, help="Edge+face samples per direction, besides every vertex.")] = 4000,
+    shard_size: Annotated[int, typer.Option(min=1, help="Models per shard.")] = 256,
+    timeout: Annotated[float, typer.Option(min=1, help="Seconds per model before it is recorded as 'timeout'.")] = 300.0,
+    workers: Annotated[Optional[int], typer.Option(min=1, help="Worker processes (default: all cores).")] = None,
+    ray: Annotated[Optional[str], typer.Option("--ray", help="Run on an existing Ray cluster at this address (e.g. 'auto', 'host:6379').")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Delete an existing dataset in --out and start again.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON summary on stdout (progress stays on stderr).")] = False,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar on stderr.")] = True,
+) -> None:
+    """Planar-decimate every model, select by Hausdorff distance, write sharded zarr.
+
+    Each model is cleaned and moved to the canonical frame (z up, longest side 1), dissolved in
+    Blender at every angle, measured against the original (pymeshlab Hausdorff), and the variant
+    with the largest distance below --delta is selected; models whose selection has more than
+    --max-faces faces are rejected with a reason. Rerunning the same command resumes an
+    interrupted run, and the result equals an uninterrupted run for any worker count.
+    """
+    from .config import DecimateConfig
+    from .decimate import DecimateError, decimate_tree
+    from .discovery import DiscoveryError
+
+    try:
+        config = DecimateConfig(
+            angles=parse_angles(angles),
+            delta=delta,
+            max_faces=max_faces,
+            up_axis=up_axis,
+            hausdorff_samples=hausdorff_samples,
+            shard_size=shard_size,
+            timeout=timeout,
+            categories=tuple(category or ()),
+            limit=limit,
+        )
+    except ValueError as e:
+        _fail(str(e))
+    hook = _RichProgress(err) if progress else None
+    try:
+        if hook:
+            with hook:
+                summary = decimate_tree(src, out, config, workers=workers, ray_address=ray, overwrite=overwrite, progress=hook)
+        else:
+            summary = decimate_tree(src, out, config, workers=workers, ray_address=ray, overwrite=overwrite)
+    except (DecimateError, DiscoveryError) as e:
+        _fail(str(e))
+    except KeyboardInterrupt:
+        err.print("[yellow]interrupted[/]: finished models are saved; rerun the same command to resume")
+        raise typer.Exit(130)
+    report = summary.to_dict()
+    if as_json:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    table = Table(title=f"decimate → {out}", show_header=True)
+    table.add_column("")
+    table.add_column("models", justify="right")
+    for key in ("discovered", "kept", "rejected", "resumed", "processed"):
+        table.add_row(key, str(report[key]))
+    for reason, n in report["rejection_counts"].items():
+        table.add_row(f"  rejected: {reason}", str(n))
+    table.add_row("seconds", f"{report['seconds']:.1f}")
+    Console().print(table)
+
+
+@app.command()
+def export(
+    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A dataset written by 'decimate'.")],
+    out: Annotated[Path, typer.Option(help="Directory for <synset>/<model_id>.obj and manifest.jsonl.")],
+    variants: Annotated[str, typer.Option(help="'selected' (one mesh per model) or 'all' stored variants.")] = "selected",
+) -> None:
+    """Write the kept meshes as OBJ (canonical frame) plus a manifest.jsonl, for MeshLab/Blender."""
+    from .export import export_dataset
+    from .format import FormatError
+
+    if variants not in ("selected", "all"):
+        _fail("--variants must be 'selected' or 'all'")
+    try:
+        summary = export_dataset(dataset, out, variants=variants)
+    except FormatError as e:
+        _fail(str(e))
+    err.print(f"wrote {summary.files} OBJ files for {summary.models} models; manifest {summary.manifest}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

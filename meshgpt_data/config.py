@@ -1,0 +1,92 @@
+"""Configuration of the decimate stage, saved in every dataset's index for provenance."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+DEFAULT_ANGLES: tuple[float, ...] = tuple(float(a) for a in range(1, 61))
+
+
+@dataclass(frozen=True)
+class DecimateConfig:
+    """Everything that decides what the decimate stage writes.
+
+    Two runs with equal configs over the same source tree write the same dataset, whatever the
+    worker count; a resumed run must use the config it started with.
+    """
+
+    #: Dissolve angles (degrees) of the planar decimation sweep; paper: alpha in [1, 60].
+    angles: tuple[float, ...] = DEFAULT_ANGLES
+    #: Hausdorff threshold delta, canonical units (longest side 1). The paper gives no number;
+    #: 0.01 is what one public re-implementation used, a little above one 7-bit step (1/128).
+    delta: float = 0.01
+    #: A model is kept only if its selected variant has at most this many faces (paper: 800).
+    max_faces: int = 800
+    #: Vertical axis of the source files; it is rotated onto z (ShapeNet is Y-up).
+    up_axis: str = "y"
+    #: Vertices closer than this (canonical units) are welded before decimation.
+    weld_tolerance: float = 1e-7
+    #: Faces of this area or less (canonical units^2) are degenerate and dropped.
+    min_face_area: float = 1e-12
+    #: Blender limited dissolve (bmesh.ops.dissolve_limit); the Decimate modifier's defaults.
+    delimit: tuple[str, ...] = ("NORMAL",)
+    use_dissolve_boundaries: bool = False
+    #: Triangulation of the dissolved n-gons (bmesh.ops.triangulate), one method for everything.
+    quad_method: str = "BEAUTY"
+    ngon_method: str = "BEAUTY"
+    #: Hausdorff sampling, per direction: every vertex plus this many points, half on edges
+    #: (length-weighted), half on faces (area-weighted).
+    hausdorff_samples: int = 4000
+    #: Seed of the Hausdorff sampling (fixed so that distances are reproducible).
+    hausdorff_seed: int = 0
+    #: Models per shard.
+    shard_size: int = 256
+    #: Seconds a model may take before it is recorded as ``timeout``.
+    timeout: float = 300.0
+    #: Restrict to these categories (names or synset ids); empty = all.
+    categories: tuple[str, ...] = field(default=())
+    #: Process at most this many models (after sorting by id); 0 = all.
+    limit: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.angles:
+            raise ValueError("angles must not be empty")
+        if any(not (0.0 < a <= 90.0) for a in self.angles):
+            raise ValueError("dissolve angles must lie in (0, 90] degrees")
+        if self.delta <= 0:
+            raise ValueError("delta must be positive")
+        if self.max_faces < 1:
+            raise ValueError("max_faces must be at least 1")
+        if self.up_axis not in ("x", "y", "z"):
+            raise ValueError("up_axis must be x, y or z")
+        if self.hausdorff_samples < 0:
+            raise ValueError("hausdorff_samples must be >= 0")
+        if self.shard_size < 1:
+            raise ValueError("shard_size must be at least 1")
+        if self.timeout <= 0:
+            raise ValueError("timeout must be positive")
+        if self.quad_method not in ("BEAUTY", "FIXED", "ALTERNATE", "SHORT_EDGE", "LONG_EDGE"):
+            raise ValueError(f"unknown quad_method {self.quad_method!r}")
+        if self.ngon_method not in ("BEAUTY", "EAR_CLIP"):
+            raise ValueError(f"unknown ngon_method {self.ngon_method!r}")
+        unknown = set(self.delimit) - {"NORMAL", "MATERIAL", "SEAM", "SHARP", "UV"}
+        if unknown:
+            raise ValueError(f"unknown delimit {sorted(unknown)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "DecimateConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown config keys {sorted(unknown)}")
+        kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**kwargs)

@@ -1,0 +1,413 @@
+"""The decimate stage over a whole source tree: discovery, shard plan, workers, resume.
+
+Determinism: models are sorted by id and cut into shards of ``config.shard_size``; a shard holds
+its models in that order, whoever processed them and in whatever order they finished, so equal
+inputs and configs give equal datasets for any worker count.
+
+Resume: every finished model is staged as one file; a shard is written (atomically, by this
+process alone) once all its models are staged, then its staged files go. Rerunning the same
+command after Ctrl-C, ``kill -9`` or a lost machine skips written shards and staged models.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Protocol
+
+from . import format as fmt
+from .config import DecimateConfig
+from .discovery import ModelEntry, discover
+from .results import ModelResult
+from .storage import load_staged, stage_result, write_shard
+from .worker import WorkerFn, make_pool, outcome, probe, process_entry
+
+
+class DecimateError(RuntimeError):
+    """A run that cannot start (bad output directory, config mismatch on resume, ...)."""
+
+
+class ProgressHook(Protocol):
+    def start(self, total: int, done: int, kept: int, rejected: int) -> None: ...
+    def advance(self, result: ModelResult) -> None: ...
+
+
+@dataclass
+class DecimateSummary:
+    out: str
+    discovered: int
+    kept: int
+    rejected: int
+    #: models whose results an earlier, interrupted run had already finished
+    resumed: int
+    processed: int
+    seconds: float
+    rejections: list[dict[str, str]] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        reasons: dict[str, int] = {}
+        for r in self.rejections:
+            reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+        return {
+            "out": self.out,
+            "discovered": self.discovered,
+            "kept": self.kept,
+            "rejected": self.rejected,
+            "resumed": self.resumed,
+            "processed": self.processed,
+            "seconds": round(self.seconds, 3),
+            "rejection_counts": dict(sorted(reasons.items())),
+            "rejections": self.rejections,
+        }
+
+
+def _versions() -> dict[str, str]:
+    def v(name: str) -> str:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return "not installed"
+
+    return {name: v(name) for name in ("meshgpt", "bpy", "pymeshlab", "trimesh", "numpy", "zarr")}
+
+
+def plan_digest(entries: list[ModelEntry], config: DecimateConfig) -> str:
+    h = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode())
+    for e in entries:
+        h.update(f"{e.id}\t{e.path}\t{e.problem}\n".encode())
+    return h.hexdigest()
+
+
+class _Run:
+    """State of one decimate run over an output directory (holds its lock)."""
+
+    def __init__(self, source: Path, out: Path, config: DecimateConfig, overwrite: bool):
+        self.source, self.out, self.config = source, out, config
+        self.entries = discover(source, config.categories, config.limit)
+        size = config.shard_size
+        self.shards = [self.entries[i : i + size] for i in range(0, len(self.entries), size)]
+        self.digest = plan_digest(self.entries, config)
+        self._open(overwrite)
+
+    # -- output directory ---------------------------------------------------------------------
+    def _open(self, overwrite: bool) -> None:
+        out = self.out
+        if out.exists() and not out.is_dir():
+            raise DecimateError(f"--out {out} exists and is not a directory")
+        is_dataset = (out / fmt.INDEX_FILE).is_file()
+        if out.exists() and any(out.iterdir()) and not is_dataset:
+            raise DecimateError(
+                f"--out {out} exists, is not empty and is not a meshgpt dataset; "
+                "choose another directory"
+            )
+        out.mkdir(parents=True, exist_ok=True)
+        self._lock = open(out / ".lock", "w")
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DecimateError(f"another decimate run is writing {out}") from None
+        if is_dataset and overwrite:
+            for name in (fmt.SHARDS_DIR, fmt.STAGING_DIR, fmt.LOGS_DIR):
+                shutil.rmtree(out / name, ignore_errors=True)
+            (out / fmt.INDEX_FILE).unlink()
+            is_dataset = False
+        if is_dataset:
+            index = fmt.read_index(out)
+            old = index.get("config", {})
+            new = self.config.to_dict()
+            if old != new:
+                diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+                raise DecimateError(
+                    f"{out} was written with a different config ({', '.join(diff)} differ); "
+                    "rerun with the original options to resume, or pass --overwrite"
+                )
+            if index.get("plan_digest") != self.digest:
+                raise DecimateError(
+                    f"the models found under {self.source} differ from those of the run that "
+                    f"wrote {out}; use another --out, or pass --overwrite"
+                )
+            self.index = index
+        else:
+            self.index = {
+                "format": fmt.FORMAT_NAME,
+                "version": fmt.FORMAT_VERSION,
+                "stage": "decimate",
+                "complete": False,
+                "source_root": str(self.source.resolve()),
+                "config": self.config.to_dict(),
+                "provenance": {
+                    "versions": _versions(),
+                    "blender_dissolve": {
+                        "operator": "bmesh.ops.dissolve_limit",
+                        "delimit": list(self.config.delimit),
+                        "use_dissolve_boundaries": self.config.use_dissolve_boundaries,
+                        "triangulate": "bmesh.ops.triangulate",
+                        "quad_method": self.config.quad_method,
+                        "ngon_method": self.config.ngon_method,
+                    },
+                    "hausdorff": {
+                        "library": "pymeshlab get_hausdorff_distance, both directions",
+                        "sampling": "every vertex + hausdorff_samples points (half on edges, "
+                        "half on faces) per direction, seeded",
+                        "maxdist": "uncapped (100% of the bbox diagonal)",
+                    },
+                    "selection": "largest distance < delta (ties: fewer faces); original "
+                    "(angle 0) as fallback; kept if selected has <= max_faces faces",
+                },
+                "plan_digest": self.digest,
+                "discovered": len(self.entries),
+                "shards": [],
+            }
+        for name in (fmt.SHARDS_DIR, fmt.STAGING_DIR, fmt.LOGS_DIR):
+            (out / name).mkdir(exist_ok=True)
+        for stale in (out / fmt.SHARDS_DIR).glob(".shard-*.tmp"):
+            shutil.rmtree(stale, ignore_errors=True)
+        for stale in (out / fmt.STAGING_DIR).glob("*/.*.tmp"):
+            stale.unlink(missing_ok=True)
+        self._save_index()
+
+    def _save_index(self) -> None:
+        self.index["shards"].sort(key=lambda s: s["name"])
+        fmt.atomic_write_text(self.out / fmt.INDEX_FILE, json.dumps(self.index, indent=1) + "\n")
+
+    def record_worker_versions(self, versions: dict) -> None:
+        """What the workers actually loaded (bpy reports Blender's own version string)."""
+        self.index["provenance"]["worker_versions"] = versions
+        self._save_index()
+
+    def close(self) -> None:
+        fcntl.flock(self._lock, fcntl.LOCK_UN)
+        self._lock.close()
+
+    # -- shards and staging ---------------------------------------------------------------------
+    def written_shards(self) -> set[int]:
+        names = {s["name"] for s in self.index["shards"]}
+        return {
+            k
+            for k in range(len(self.shards))
+            if fmt.shard_name(k) in names
+            and (self.out / fmt.SHARDS_DIR / f"{fmt.shard_name(k)}.zarr").is_dir()
+        }
+
+    def staged_path(self, shard: int, position: int) -> Path:
+        return self.out / fmt.STAGING_DIR / fmt.shard_name(shard) / f"{position:05d}.npz"
+
+    def staged_ok(self, shard: int, position: int) -> ModelResult | None:
+        path = self.staged_path(shard, position)
+        if not path.is_file():
+            return None
+        try:
+            result = load_staged(path)
+        except Exception:
+            result = None
+        if result is None or result.id != self.shards[shard][position].id:
+            path.unlink(missing_ok=True)  # damaged or foreign: process the model again
+            return None
+        return result
+
+    def stage(self, shard: int, position: int, result: ModelResult) -> None:
+        path = self.staged_path(shard, position)
+        path.parent.mkdir(exist_ok=True)
+        stage_result(path, result)
+
+    def write(self, shard: int, results: list[ModelResult]) -> None:
+        entry = write_shard(self.out / fmt.SHARDS_DIR, fmt.shard_name(shard), results)
+        self.index["shards"] = [s for s in self.index["shards"] if s["name"] != entry["name"]]
+        self.index["shards"].append(entry)
+        self._save_index()
+        shutil.rmtree(self.out / fmt.STAGING_DIR / fmt.shard_name(shard), ignore_errors=True)
+
+    def finish(self) -> None:
+        shards = self.index["shards"]
+        self.index["complete"] = len(shards) == len(self.shards)
+        self.index["totals"] = {
+            key: sum(s[key] for s in shards)
+            for key in ("models", "kept", "rejected", "variants", "faces")
+        }
+        self._save_index()
+        if self.index["complete"]:
+            shutil.rmtree(self.out / fmt.STAGING_DIR, ignore_errors=True)
+
+
+def decimate_tree(
+    source: str | os.PathLike,
+    out: str | os.PathLike,
+    config: DecimateConfig = DecimateConfig(),
+    workers: int | None = None,
+    ray_address: str | None = None,
+    overwrite: bool = False,
+    progress: ProgressHook | None = None,
+    worker_fn: WorkerFn = process_entry,
+) -> DecimateSummary:
+    """Run the decimate stage over ``source`` into the dataset directory ``out``.
+
+    ``workers`` defaults to the usable cores. ``ray_address`` runs the models as Ray tasks on an
+    existing cluster instead. ``worker_fn`` replaces the per-model function (it must be
+    importable by the workers); tests use it to inject crashes and hangs.
+    """
+    t_start = time.perf_counter()
+    source, out = Path(source), Path(out)
+    run = _Run(source, out, config, overwrite)
+    try:
+        written = run.written_shards()
+        results: dict[int, dict[int, ModelResult]] = {}
+        pending: list[tuple[int, int, ModelEntry]] = []
+        resumed = 0
+        for k, block in enumerate(run.shards):
+            if k in written:
+                resumed += len(block)
+                continue
+            results[k] = {}
+            for pos, entry in enumerate(block):
+                staged = run.staged_ok(k, pos)
+                if staged is not None:
+                    results[k][pos] = staged
+                    resumed += 1
+                elif entry.problem:  # nothing to read: no need for a worker
+                    results[k][pos] = ModelResult(
+                        entry.id, entry.category, entry.path, "missing", entry.problem
+                    )
+                else:
+                    pending.append((k, pos, entry))
+
+        kept = sum(s["kept"] for s in run.index["shards"])
+        rejected = sum(s["rejected"] for s in run.index["shards"])
+        for block in results.values():
+            kept += sum(r.kept for r in block.values())
+            rejected += sum(not r.kept for r in block.values())
+        if progress:
+            progress.start(len(run.entries), len(run.entries) - len(pending), kept, rejected)
+
+        def complete_shards() -> None:
+            for k in [k for k, block in results.items() if len(block) == len(run.shards[k])]:
+                block = results.pop(k)
+                run.write(k, [block[pos] for pos in range(len(run.shards[k]))])
+
+        def on_result(k: int, pos: int, result: ModelResult) -> None:
+            run.stage(k, pos, result)
+            results[k][pos] = result
+            if progress:
+                progress.advance(result)
+            if len(results[k]) == len(run.shards[k]):
+                complete_shards()
+
+        complete_shards()  # blocks finished by an earlier run, or made only of missing models
+        if pending:
+            execute = _execute_ray if ray_address else _execute_local
+            execute(
+                pending,
+                str(source),
+                config,
+                worker_fn,
+                on_result,
+                run.record_worker_versions,
+                workers=workers,
+                address=ray_address,
+                log_path=str(out / fmt.LOGS_DIR / "workers.log"),
+            )
+        complete_shards()
+        run.finish()
+    finally:
+        run.close()
+
+    from .dataset import Shard
+
+    rejections: list[dict[str, str]] = []
+    for entry in run.index["shards"]:
+        rejections.extend(Shard(out / entry["path"]).attrs["rejections"])
+    totals = run.index.get("totals", {})
+    return DecimateSummary(
+        out=str(out),
+        discovered=len(run.entries),
+        kept=totals.get("kept", 0),
+        rejected=totals.get("rejected", 0),
+        resumed=resumed,
+        processed=len(pending),
+        seconds=time.perf_counter() - t_start,
+        rejections=rejections,
+    )
+
+
+def default_workers() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+def _execute_local(
+    pending: list[tuple[int, int, ModelEntry]],
+    source_root: str,
+    config: DecimateConfig,
+    worker_fn: WorkerFn,
+    on_result: Callable[[int, int, ModelResult], None],
+    on_probe: Callable[[dict], None],
+    workers: int | None,
+    log_path: str,
+    **_: object,
+) -> None:
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    workers = min(workers or default_workers(), len(pending))
+    pool = make_pool(workers, log_path)
+    try:
+        try:
+            probe_result = pool.schedule(probe).result(timeout=300)
+        except Exception as e:
+            raise DecimateError(
+                f"worker processes cannot start Blender/pymeshlab ({type(e).__name__}: {e}); "
+                f"see {log_path}"
+            ) from e
+        on_probe(probe_result)
+        # Submit in id order with a bounded window so shards complete (and are written) early.
+        window = 4 * workers
+        queue: Iterable = iter(pending)
+        running: dict = {}
+
+        def submit(n: int) -> None:
+            for k, pos, entry in queue:
+                fut = pool.schedule(worker_fn, args=(entry, source_root, config), timeout=config.timeout)
+                running[fut] = (k, pos, entry)
+                n -= 1
+                if n == 0:
+                    return
+
+        submit(window)
+        while running:
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in sorted(done, key=lambda f: running[f][:2]):
+                k, pos, entry = running.pop(fut)
+                on_result(k, pos, outcome(entry, fut, config.timeout))
+            submit(len(done))
+    except BaseException:
+        pool.stop()
+        pool.join()
+        raise
+    pool.close()
+    pool.join()
+
+
+def _execute_ray(
+    pending: list[tuple[int, int, ModelEntry]],
+    source_root: str,
+    config: DecimateConfig,
+    worker_fn: WorkerFn,
+    on_result: Callable[[int, int, ModelResult], None],
+    on_probe: Callable[[dict], None],
+    address: str | None,
+    workers: int | None,
+    **_: object,
+) -> None:
+    from .ray_backend import run_on_ray
+
+    run_on_ray(
+        address, pending, source_root, config, worker_fn, on_result, on_probe, max_in_flight=workers
+    )

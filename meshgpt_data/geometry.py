@@ -1,0 +1,178 @@
+"""Array functions for triangle meshes: validation, cleaning and the canonical frame.
+
+Every function takes and returns plain arrays, ``vertices : (V, 3) float`` and
+``faces : (F, 3) int``, and is vectorised (no Python loops over faces). These are the cleaning
+steps that run before Blender sees a mesh and after each decimated variant comes back, so the
+dataset has one definition of "a clean mesh".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Cyclic axis permutations that make the given source axis vertical (z). A cyclic permutation of
+#: the axes is a proper rotation (determinant +1), so face winding survives it; ShapeNet is Y-up
+#: and PolyGen / the official MeshGPT code use ``vertices[:, [2, 0, 1]]``.
+UP_AXIS_PERMUTATIONS: dict[str, tuple[int, int, int]] = {
+    "x": (1, 2, 0),
+    "y": (2, 0, 1),
+    "z": (0, 1, 2),
+}
+
+
+class GeometryError(ValueError):
+    """A mesh that cannot be used; ``reason`` is a rejection code, the message a human detail."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(detail)
+        self.reason = reason
+        self.detail = detail
+
+
+def validate(vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Raise :class:`GeometryError` unless the arrays describe a usable triangle mesh.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+    """
+    if faces.ndim != 2 or faces.shape[0] == 0:
+        raise GeometryError("empty", "the mesh has no faces")
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or vertices.shape[0] == 0:
+        raise GeometryError("empty", "the mesh has no vertices")
+    if faces.shape[1] != 3:
+        raise GeometryError("invalid_geometry", f"faces have {faces.shape[1]} corners, expected 3")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise GeometryError(
+            "invalid_geometry",
+            f"face index out of range: indices span {int(faces.min())}..{int(faces.max())} "
+            f"but there are {len(vertices)} vertices",
+        )
+    used = np.unique(faces)
+    bad = ~np.isfinite(vertices[used]).all(axis=1)
+    if bad.any():
+        raise GeometryError(
+            "invalid_geometry", f"{int(bad.sum())} referenced vertices have NaN or Inf coordinates"
+        )
+
+
+def remove_unreferenced_vertices(
+    vertices: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Drop vertices no face uses; keeps the relative order of the rest.
+
+    Returns ``vertices : (V', 3)`` and ``faces : (F, 3)`` re-indexed, same dtypes.
+    """
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.ravel()] = True
+    remap = np.cumsum(used) - 1
+    return vertices[used], remap[faces].astype(faces.dtype, copy=False)
+
+
+def weld_vertices(
+    vertices: np.ndarray, faces: np.ndarray, tolerance: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices whose coordinates agree to within ``tolerance`` (absolute units).
+
+    ShapeNet splits vertices along UV and normal seams; nothing dissolves on a triangle soup, so
+    this runs before decimation. Coordinates are snapped to a grid of pitch ``tolerance`` to find
+    groups (``tolerance == 0`` merges exactly equal coordinates only); each group keeps the
+    coordinates of its first vertex, so no vertex moves. Vertex order follows first occurrence.
+
+    Returns ``vertices : (V', 3)`` and ``faces : (F, 3)`` re-indexed.
+    """
+    keys = vertices if tolerance <= 0 else np.round(vertices / tolerance)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    # np.unique sorts its groups; renumber them by first occurrence to keep the input's order.
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return vertices[first[order]], rank[inverse][faces].astype(faces.dtype, copy=False)
+
+
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Triangle areas, ``(F,) float``."""
+    tri = vertices[faces]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def remove_degenerate_faces(
+    vertices: np.ndarray, faces: np.ndarray, min_area: float = 0.0
+) -> np.ndarray:
+    """Faces with three distinct vertex indices and area above ``min_area``, ``(F', 3) int``."""
+    distinct = (
+        (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    )
+    keep = distinct & (face_areas(vertices, faces) > min_area)
+    return faces[keep]
+
+
+def remove_duplicate_faces(faces: np.ndarray) -> np.ndarray:
+    """Keep the first face of every vertex set, whatever its winding, ``(F', 3) int``.
+
+    Two faces over the same three vertices (double-sided geometry, repeated triangles) are the
+    same triangle for MeshGPT's sequence, and Blender's limited dissolve can crash on them.
+    """
+    if len(faces) == 0:
+        return faces
+    _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
+    return faces[np.sort(first)]
+
+
+def clean_mesh(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    weld_tolerance: float = 0.0,
+    min_area: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weld, then drop degenerate faces, duplicate faces and unreferenced vertices.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+    weld_tolerance : absolute distance under which vertices merge (0: exact duplicates only).
+    min_area : faces of this area or less count as degenerate.
+
+    Returns the cleaned ``vertices : (V', 3)`` (same dtype) and ``faces : (F', 3) int64``; ``F'``
+    may be 0.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    vertices, faces = weld_vertices(vertices, faces, weld_tolerance)
+    faces = remove_degenerate_faces(vertices, faces, min_area)
+    faces = remove_duplicate_faces(faces)
+    return remove_unreferenced_vertices(vertices, faces)
+
+
+def to_canonical_frame(vertices: np.ndarray, up_axis: str = "y") -> np.ndarray:
+    """Rotate ``up_axis`` onto z, centre the bounding box at the origin, scale its longest side to 1.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    up_axis : "x", "y" or "z", the source's vertical axis (ShapeNet: "y").
+
+    Returns ``(V, 3) float64``. Raises :class:`GeometryError` for a mesh of zero extent.
+    """
+    try:
+        perm = UP_AXIS_PERMUTATIONS[up_axis]
+    except KeyError:
+        raise ValueError(f"up_axis must be one of x, y, z, not {up_axis!r}") from None
+    v = np.asarray(vertices, dtype=np.float64)[:, perm]
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    extent = float((hi - lo).max())
+    if not np.isfinite(extent) or extent <= 0.0:
+        raise GeometryError("invalid_geometry", "the mesh has zero extent (all vertices coincide)")
+    return (v - (lo + hi) / 2.0) / extent
+
+
+def mesh_digest(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    """A content key for ``(vertices, faces)``: equal arrays give equal keys."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.ascontiguousarray(vertices).tobytes())
+    h.update(np.ascontiguousarray(faces).tobytes())
+    return h.digest()

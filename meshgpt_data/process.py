@@ -1,0 +1,123 @@
+"""Processing one model: read, clean, planar-decimation sweep, Hausdorff selection, face filter.
+
+This is the paper's data selection (appendix, "Data / Selection") for a single shape. It imports
+bpy (before pymeshlab), so it runs in worker processes; see :mod:`meshgpt_data.worker`.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from . import blender  # noqa: I001  (bpy must be imported before pymeshlab)
+from . import hausdorff
+from .config import DecimateConfig
+from .discovery import ModelEntry
+from .geometry import GeometryError, clean_mesh, mesh_digest
+from .reading import load_clean_mesh
+from .results import ModelResult, Variant
+
+
+def decimation_variants(vertices, faces, config: DecimateConfig):
+    """The distinct cleaned meshes of the dissolve sweep, the original first.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float64, cleaned, canonical frame.
+    faces : (F, 3) int64
+
+    Returns a list of ``(angle, vertices : (V', 3) float32, faces : (F', 3) int32)``: the
+    original at angle 0, then each mesh the sweep produced that differs from every earlier one,
+    with the smallest angle that produced it. Variants with no face left are dropped.
+    """
+    v32 = vertices.astype("float32")
+    f32 = faces.astype("int32")
+    variants = [(0.0, v32, f32)]
+    seen = {mesh_digest(v32, f32)}
+    for angle, v, f in blender.dissolve_sweep(
+        v32,
+        f32,
+        config.angles,
+        delimit=config.delimit,
+        use_dissolve_boundaries=config.use_dissolve_boundaries,
+        quad_method=config.quad_method,
+        ngon_method=config.ngon_method,
+    ):
+        # Same cleaning as the source (triangulation can duplicate an existing face), but no
+        # welding: Blender keeps the surviving vertices exactly where they were.
+        v, f = clean_mesh(v, f, weld_tolerance=0.0, min_area=config.min_face_area)
+        if len(f) == 0:
+            continue
+        f = f.astype("int32")
+        key = mesh_digest(v, f)
+        if key not in seen:
+            seen.add(key)
+            variants.append((angle, v, f))
+    return variants
+
+
+def select_variants(measured, delta: float, max_faces: int):
+    """Apply the selection rule to ``(angle, distance, vertices, faces)`` tuples.
+
+    The selected variant is the one with the largest distance still below ``delta`` (ties: fewer
+    faces, then smaller angle); the original (angle 0, distance 0) always qualifies. Returns
+    ``(selected, augmentation)``: augmentation holds every other variant below ``delta`` with at
+    most ``max_faces`` faces, in angle order.
+    """
+    below = [m for m in measured if m[1] < delta]
+    selected = max(below, key=lambda m: (m[1], -len(m[3]), -m[0]))
+    augmentation = [m for m in below if m is not selected and len(m[3]) <= max_faces]
+    return selected, augmentation
+
+
+def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateConfig) -> ModelResult:
+    """Run the whole selection for one model; bad input becomes a rejection, never an exception."""
+    result = ModelResult(entry.id, entry.category, entry.path)
+    if entry.problem:
+        result.reason, result.detail = "missing", entry.problem
+        return result
+    t0 = time.perf_counter()
+    try:
+        vertices, faces, (result.source_faces, result.source_vertices) = load_clean_mesh(
+            Path(source_root) / entry.path,
+            up_axis=config.up_axis,
+            weld_tolerance=config.weld_tolerance,
+            min_face_area=config.min_face_area,
+        )
+    except GeometryError as e:
+        result.reason, result.detail = e.reason, e.detail
+        return result
+    t1 = time.perf_counter()
+    variants = decimation_variants(vertices, faces, config)
+    t2 = time.perf_counter()
+
+    fewest = min(len(f) for _, _, f in variants)
+    if fewest > config.max_faces:
+        # Whatever is selected has more faces than allowed: no need to measure anything.
+        result.reason = "too_many_faces"
+        result.detail = (
+            f"even the most decimated variant has {fewest} faces > {config.max_faces} "
+            f"(source {result.source_faces} faces)"
+        )
+        result.timings = {"load": t1 - t0, "blender": t2 - t1, "hausdorff": 0.0}
+        return result
+
+    meter = hausdorff.HausdorffMeter(
+        vertices, faces, config.hausdorff_samples, config.hausdorff_seed
+    )
+    measured = [(0.0, 0.0, *variants[0][1:])]
+    for angle, v, f in variants[1:]:
+        measured.append((angle, meter.distance(v, f, stop_at=config.delta), v, f))
+    t3 = time.perf_counter()
+
+    selected, augmentation = select_variants(measured, config.delta, config.max_faces)
+    if len(selected[3]) > config.max_faces:
+        result.reason = "too_many_faces"
+        result.detail = (
+            f"selected variant (angle {selected[0]:g}, Hausdorff {selected[1]:.4g}) has "
+            f"{len(selected[3])} faces > {config.max_faces}"
+        )
+    else:
+        result.variants = [Variant(a, d, v, f) for a, d, v, f in [selected, *augmentation]]
+    result.timings = {"load": t1 - t0, "blender": t2 - t1, "hausdorff": t3 - t2}
+    return result

@@ -1,0 +1,90 @@
+"""Running the decimate stage's models as Ray core tasks on an existing cluster.
+
+Each task processes one model through :func:`meshgpt_data.worker.run_isolated`: inside the Ray
+worker a private one-process pebble pool runs Blender, so a segfault or a hang costs that model
+(``crashed`` / ``timeout``) exactly as in a local run, and Ray itself retries a task whose Ray
+worker or node died (``max_retries``). Results come back to the driver, which alone writes the
+dataset: the output is the same as a local run's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from .config import DecimateConfig
+from .discovery import ModelEntry
+from .results import ModelResult
+from .worker import WorkerFn, run_isolated
+
+#: Ray retries a task this many times when its worker process or node dies.
+MAX_RETRIES = 3
+
+
+def _task(entry: ModelEntry, source_root: str, config: DecimateConfig, worker_fn: WorkerFn):
+    return run_isolated(entry, source_root, config, worker_fn)
+
+
+def _probe() -> dict:
+    from .worker import make_pool, probe
+
+    pool = make_pool(1, None)
+    try:
+        return pool.schedule(probe).result(timeout=300)
+    finally:
+        pool.stop()
+        pool.join()
+
+
+def run_on_ray(
+    address: str | None,
+    pending: list[tuple[int, int, ModelEntry]],
+    source_root: str,
+    config: DecimateConfig,
+    worker_fn: WorkerFn,
+    on_result: Callable[[int, int, ModelResult], None],
+    on_probe: Callable[[dict], None] = lambda versions: None,
+    max_in_flight: int | None = None,
+) -> None:
+    try:
+        import ray
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise RuntimeError("--ray needs Ray: pip install 'meshgpt[ray]'") from e
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address=address, log_to_driver=False, configure_logging=False)
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False)(_task)
+        try:
+            on_probe(ray.get(ray.remote(num_cpus=1)(_probe).remote(), timeout=600))
+        except Exception as e:
+            raise RuntimeError(
+                f"Ray workers cannot start Blender/pymeshlab ({type(e).__name__}: {e})"
+            ) from e
+        window = max_in_flight or max(1, 2 * int(ray.cluster_resources().get("CPU", 1)))
+        queue = iter(pending)
+        running: dict = {}
+
+        def submit(n: int) -> None:
+            for k, pos, entry in queue:
+                ref = remote.remote(entry, source_root, config, worker_fn)
+                running[ref] = (k, pos, entry)
+                n -= 1
+                if n == 0:
+                    return
+
+        submit(window)
+        while running:
+            done, _ = ray.wait(list(running), num_returns=1)
+            for ref in done:
+                k, pos, entry = running.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayError as e:
+                    detail = f"the Ray task failed after {MAX_RETRIES} retries: {type(e).__name__}"
+                    result = ModelResult(entry.id, entry.category, entry.path, "crashed", detail)
+                on_result(k, pos, result)
+            submit(len(done))
+    finally:
+        if started_here:
+            ray.shutdown()

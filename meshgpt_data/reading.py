@@ -1,0 +1,107 @@
+"""Reading mesh files into plain arrays, and the full read-clean-normalise step.
+
+Only geometry is read: OBJ groups, objects and materials are ignored and textures are never
+loaded. Polygons are fan-triangulated by the loader (trimesh).
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .geometry import GeometryError, clean_mesh, to_canonical_frame, validate
+
+MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb")
+
+logging.getLogger("trimesh").setLevel(logging.ERROR)
+
+
+def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read the triangles of a mesh file.
+
+    Returns ``vertices : (V, 3) float64`` and ``faces : (F, 3) int64`` exactly as the file has
+    them (no welding, no cleaning). Raises :class:`GeometryError` with reason ``missing``,
+    ``empty``, ``unreadable`` or ``invalid_geometry``.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise GeometryError("missing", f"{path} does not exist")
+    if path.is_dir():
+        raise GeometryError("missing", f"{path} is a directory, not a mesh file")
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise GeometryError("unreadable", f"unsupported file type {suffix!r}")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise GeometryError("unreadable", f"cannot read {path}: {e}") from e
+    if not data.strip():
+        raise GeometryError("empty", "the file is empty")
+    try:
+        with warnings.catch_warnings():
+            # trimesh warns about UV oddities we do not use; keep the worker log readable
+            warnings.simplefilter("ignore")
+            loaded = _load(data, suffix)
+    except GeometryError:
+        raise
+    except IndexError as e:
+        raise GeometryError("invalid_geometry", f"face index out of range ({e})") from e
+    except Exception as e:  # the loaders raise anything from ValueError to struct.error
+        raise GeometryError("unreadable", f"{type(e).__name__}: {e}") from e
+    faces = getattr(loaded, "faces", None)
+    vertices = getattr(loaded, "vertices", None)
+    if faces is None or vertices is None or len(faces) == 0:
+        raise GeometryError("empty", "the file holds no faces")
+    return np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+
+
+def _load(data: bytes, suffix: str):
+    """Parse file bytes with trimesh; OBJ groups and materials ignored, textures never loaded."""
+    import trimesh
+
+    if suffix != ".obj":
+        return trimesh.load(io.BytesIO(data), file_type=suffix[1:], force="mesh", process=False)
+    # OBJ is text; stray non-UTF-8 bytes (seen in comments) must not cost a valid mesh.
+    text = data.decode("utf-8", errors="replace")
+    if "\x00" in text:
+        raise GeometryError("unreadable", "binary data (NUL bytes) in an OBJ file")
+    return trimesh.load(
+        io.BytesIO(text.encode("utf-8")),
+        file_type="obj",
+        force="mesh",
+        process=False,
+        skip_materials=True,
+        maintain_order=True,
+    )
+
+
+def load_clean_mesh(
+    path: str | Path,
+    up_axis: str = "y",
+    weld_tolerance: float = 1e-7,
+    min_face_area: float = 1e-12,
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """Read, validate, clean and move a mesh to the canonical frame.
+
+    Welding and the degenerate-area test run in canonical units (longest side 1). Returns
+    ``vertices : (V, 3) float64``, ``faces : (F, 3) int64`` and the source ``(faces, vertices)``
+    counts. Raises :class:`GeometryError` (``invalid_geometry`` when no face survives cleaning).
+    """
+    vertices, faces = read_mesh(path)
+    source_counts = (len(faces), len(vertices))
+    validate(vertices, faces)
+    # First in source units (exact duplicates), which also settles the bounding box, then in
+    # canonical units with the configured tolerances.
+    vertices, faces = clean_mesh(vertices, faces)
+    if len(faces):
+        vertices = to_canonical_frame(vertices, up_axis)
+        vertices, faces = clean_mesh(vertices, faces, weld_tolerance, min_face_area)
+    if len(faces) == 0:
+        raise GeometryError("invalid_geometry", "every face is degenerate or a duplicate")
+    # Cleaning can drop vertices that set the bounding box: renormalise so the frame is exact.
+    vertices = to_canonical_frame(vertices, "z")
+    return vertices, faces, source_counts

@@ -1,0 +1,127 @@
+"""Worker processes: isolation of Blender work, per-model timeouts, crash accounting.
+
+Blender can segfault or hang on a bad mesh. Every model therefore runs in a worker process of a
+pebble pool (spawned, never forked: bpy keeps one scene per process); a worker that dies costs
+only its model (``crashed``), one that runs past the timeout is killed (``timeout``), and the pool
+starts a fresh worker. The local executor and the Ray tasks share this code.
+
+This module is light: the parent process never imports bpy or pymeshlab.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import sys
+import traceback
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
+from pathlib import Path
+from typing import Callable
+
+from .config import DecimateConfig
+from .discovery import ModelEntry
+from .results import ModelResult
+
+#: Recycle a worker after this many models: bounds any leak in Blender or pymeshlab.
+TASKS_PER_WORKER = 500
+
+WorkerFn = Callable[[ModelEntry, str, DecimateConfig], ModelResult]
+
+
+def process_entry(entry: ModelEntry, source_root: str, config: DecimateConfig) -> ModelResult:
+    """The default worker function: :func:`meshgpt_data.process.process_model`."""
+    from .process import process_model
+
+    return process_model(entry, source_root, config)
+
+
+def init_worker(log_path: str | None) -> None:
+    """Runs once in every new worker: quiet stdout, then bpy before pymeshlab."""
+    # bpy prints from C onto fd 1 (and warnings onto fd 2); the parent's stdout may promise JSON
+    # and its stderr carries the progress bar, so both go to the dataset's worker log.
+    target = os.open(log_path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(target, 1)
+    os.dup2(target, 2)
+    os.close(target)
+    # A Ctrl-C in the terminal reaches the whole process group; the parent decides what stops.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # A parent that imported bpy itself (tests, notebooks) has Blender's script folders on
+    # sys.path, which spawn copies; there "bpy" is Blender's inner package and the import fails.
+    sys.path[:] = [p for p in sys.path if not _is_blender_script_path(p)]
+    import bpy  # noqa: F401
+    import pymeshlab  # noqa: F401
+
+
+def _is_blender_script_path(entry: str) -> bool:
+    parts = Path(entry).parts
+    return "scripts" in parts and "bpy" in parts[: parts.index("scripts")]
+
+
+def probe() -> dict[str, str]:
+    """Runs in a fresh worker before any model: proves bpy and pymeshlab load, gives versions."""
+    import bpy
+    import pymeshlab
+
+    return {
+        "blender": bpy.app.version_string,
+        "pymeshlab": getattr(pymeshlab, "__version__", "unknown"),
+    }
+
+
+def make_pool(workers: int, log_path: str | None):
+    from pebble import ProcessPool
+
+    return ProcessPool(
+        max_workers=workers,
+        max_tasks=TASKS_PER_WORKER,
+        initializer=init_worker,
+        initargs=(log_path,),
+        context=multiprocessing.get_context("spawn"),
+    )
+
+
+def outcome(entry: ModelEntry, future: Future, timeout: float) -> ModelResult:
+    """The result of a finished pebble future, with deaths and timeouts turned into rejections."""
+    from pebble import ProcessExpired
+
+    try:
+        return future.result()
+    except FutureTimeout:
+        detail = f"no result after {timeout:g} s; the worker was killed"
+        return ModelResult(entry.id, entry.category, entry.path, "timeout", detail)
+    except ProcessExpired as e:
+        code = e.exitcode
+        how = f"signal {signal.Signals(-code).name}" if code and code < 0 else f"exit code {code}"
+        detail = f"the worker process died ({how}) while processing this model"
+        return ModelResult(entry.id, entry.category, entry.path, "crashed", detail)
+    except Exception as e:  # an unexpected error in our own code: record it, keep the run going
+        tb = traceback.extract_tb(e.__traceback__)
+        where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
+        detail = f"{type(e).__name__}: {e}{where}"
+        return ModelResult(entry.id, entry.category, entry.path, "crashed", detail)
+
+
+_ISOLATED_POOL = None
+
+
+def run_isolated(
+    entry: ModelEntry,
+    source_root: str,
+    config: DecimateConfig,
+    worker_fn: WorkerFn = process_entry,
+    log_path: str | None = None,
+) -> ModelResult:
+    """Process one model in this process's private one-worker pool (used by Ray tasks)."""
+    global _ISOLATED_POOL
+    if _ISOLATED_POOL is None or not _ISOLATED_POOL.active:
+        _ISOLATED_POOL = make_pool(1, log_path)
+    future = _ISOLATED_POOL.schedule(
+        worker_fn, args=(entry, source_root, config), timeout=config.timeout
+    )
+    try:
+        future.result()
+    except BaseException:
+        pass
+    return outcome(entry, future, config.timeout)

@@ -1,0 +1,1 @@
+"""meshgpt models."""

@@ -1,0 +1,62 @@
+"""Shared fixtures. bpy is imported first: pymeshlab loaded before it breaks bpy's import."""
+
+import bpy  # noqa: F401  (must precede any pymeshlab import in this process)
+import shutil
+from pathlib import Path
+
+import pymeshlab
+import pytest
+
+from meshgpt_data.config import DecimateConfig
+from meshgpt_data.decimate import decimate_tree
+from meshgpt_data.sample import write_sample_tree
+
+PYMESHLAB_MESHES = Path(pymeshlab.__file__).parent / "tests" / "sample_meshes"
+#: Real meshes shipped in pymeshlab's wheel, small enough for a test run (cube, bone, cow).
+REAL_MESHES = ["cube.obj", "bone.ply", "cow.obj"]
+
+
+@pytest.fixture(scope="session")
+def sample_tree(tmp_path_factory) -> Path:
+    """The bundled sample tree, two models per category (eight models)."""
+    root = tmp_path_factory.mktemp("sample") / "shapenet"
+    write_sample_tree(root, count=2, seed=0)
+    return root
+
+
+@pytest.fixture(scope="session")
+def small_config() -> DecimateConfig:
+    """Paper settings, with shards of three models so that a run writes several shards."""
+    return DecimateConfig(shard_size=3, timeout=120)
+
+
+@pytest.fixture(scope="session")
+def decimated(sample_tree, small_config, tmp_path_factory) -> Path:
+    """The sample tree decimated once by an uninterrupted two-worker run (the reference)."""
+    out = tmp_path_factory.mktemp("decimated") / "ds"
+    decimate_tree(sample_tree, out, small_config, workers=2)
+    return out
+
+
+@pytest.fixture(scope="session")
+def real_tree(tmp_path_factory) -> Path:
+    """A plain folder with real meshes from pymeshlab's wheel."""
+    root = tmp_path_factory.mktemp("real") / "meshes"
+    root.mkdir()
+    for name in REAL_MESHES:
+        shutil.copy(PYMESHLAB_MESHES / name, root / name)
+    return root
+
+
+def fingerprint(dataset: Path) -> dict:
+    """Everything a dataset stores, as comparable values (shard attributes carry checksums)."""
+    import json
+
+    import zarr
+
+    index = json.loads((dataset / "index.json").read_text())
+    shards = {}
+    for entry in index["shards"]:
+        attrs = dict(zarr.open_group(str(dataset / entry["path"]), mode="r").attrs)
+        shards[entry["name"]] = attrs
+    return {"index": index, "shards": shards}

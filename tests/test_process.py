@@ -1,0 +1,166 @@
+"""The per-model selection: Blender sweep, Hausdorff measurement, selection rule, invariants."""
+
+import numpy as np
+import pytest
+import trimesh
+from trimesh.proximity import closest_point
+
+from conftest import PYMESHLAB_MESHES, REAL_MESHES
+from meshgpt_data import blender
+from meshgpt_data.config import DecimateConfig
+from meshgpt_data.dataset import DecimatedDataset
+from meshgpt_data.discovery import discover
+from meshgpt_data.hausdorff import HausdorffMeter, surface_samples
+from meshgpt_data.process import decimation_variants, process_model, select_variants
+from meshgpt_data.reading import load_clean_mesh
+
+CONFIG = DecimateConfig()
+
+
+def grid_plane(n: int):
+    """A flat n x n grid of 2 n^2 coplanar triangles, counter-clockwise seen from +z."""
+    m = trimesh.creation.box((1, 1, 1e-3)).subdivide().subdivide()
+    xs = np.linspace(-0.5, 0.5, n + 1)
+    gx, gy = np.meshgrid(xs, xs, indexing="ij")
+    v = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    f = np.r_[np.c_[a, b, c], np.c_[a, c, d]]
+    del m
+    return v, f
+
+
+def independent_hausdorff(va, fa, vb, fb, n=3000, seed=7):
+    """Symmetric Hausdorff by trimesh's exact closest-point queries (no pymeshlab involved)."""
+    def one_way(v1, f1, v2, f2):
+        m1 = trimesh.Trimesh(v1, f1, process=False)
+        m2 = trimesh.Trimesh(v2, f2, process=False)
+        pts = np.r_[v1, trimesh.sample.sample_surface(m1, n, seed=seed)[0]]
+        return float(closest_point(m2, pts)[1].max())
+
+    return max(one_way(va, fa, vb, fb), one_way(vb, fb, va, fa))
+
+
+def test_sweep_dissolves_a_flat_grid_to_two_triangles():
+    v, f = grid_plane(8)
+    [(angle, dv, df)] = list(blender.dissolve_sweep(v, f, [1.0]))
+    assert angle == 1.0 and df.shape == (2, 3)
+    # every surviving vertex is an original one, not moved
+    assert all(np.isclose(v, p, atol=1e-6).all(1).any() for p in dv)
+    # winding kept: normals still point to +z
+    t = dv[df]
+    assert (np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])[:, 2] > 0).all()
+
+
+def test_sweep_yields_every_angle_in_order_and_keeps_curvature_at_small_angles():
+    cyl = trimesh.creation.cylinder(radius=0.3, height=1.0, sections=32)  # 11.25 deg between sides
+    out = list(blender.dissolve_sweep(cyl.vertices, cyl.faces, [1.0, 5.0, 20.0]))
+    assert [a for a, _, _ in out] == [1.0, 5.0, 20.0]
+    faces = [len(f) for _, _, f in out]
+    assert faces[0] == faces[1] == 2 * 32 + 2 * 30  # caps dissolve, the 11.25 deg sides cannot
+    assert faces[2] < faces[1]  # at 20 deg the sides merge too
+
+
+def test_decimation_variants_are_distinct_and_start_with_original():
+    v, f = grid_plane(4)
+    variants = decimation_variants(v, f, CONFIG)
+    assert variants[0][0] == 0.0 and len(variants[0][2]) == len(f)
+    assert len(variants) == 2  # every angle gives the same two triangles: one variant
+    assert variants[1][0] == 1.0 and len(variants[1][2]) == 2
+
+
+def test_select_rule():
+    tri = lambda n: np.zeros((n, 3), int)  # noqa: E731
+    measured = [
+        (0.0, 0.0, None, tri(900)),
+        (1.0, 0.002, None, tri(500)),
+        (5.0, 0.007, None, tri(300)),
+        (6.0, 0.007, None, tri(250)),  # tie on distance: fewer faces wins
+        (9.0, 0.0099, None, tri(1000)),  # largest below delta, but over the face limit
+        (20.0, 0.05, None, tri(10)),  # above delta
+    ]
+    selected, aug = select_variants(measured, delta=0.01, max_faces=800)
+    assert selected[0] == 9.0  # the rule picks by distance; the face filter comes after
+    assert [m[0] for m in aug] == [1.0, 5.0, 6.0]
+    selected, aug = select_variants(measured[:4], delta=0.01, max_faces=800)
+    assert selected[0] == 6.0 and [m[0] for m in aug] == [1.0, 5.0]
+    selected, _ = select_variants(measured[:1] + measured[-1:], delta=0.01, max_faces=800)
+    assert selected[0] == 0.0  # the original is the fallback
+
+
+def test_surface_samples_deterministic_and_on_surface():
+    m = trimesh.creation.icosphere(2)
+    a = surface_samples(m.vertices, m.faces, 500, seed=3)
+    b = surface_samples(m.vertices, m.faces, 500, seed=3)
+    assert a.shape == (500, 3) and np.array_equal(a, b)
+    assert not np.array_equal(a, surface_samples(m.vertices, m.faces, 500, seed=4))
+    assert closest_point(m, a)[1].max() < 1e-9
+
+
+def test_hausdorff_known_distances():
+    v, f = grid_plane(6)
+    meter = HausdorffMeter(v, f, samples=2000, seed=0)
+    assert meter.distance(v, f) == pytest.approx(0.0, abs=1e-9)
+    assert meter.distance(v + [0, 0, 0.03], f) == pytest.approx(0.03, rel=1e-6)
+    # a smaller square: the original's far corner is 0.2*sqrt(2) away
+    assert meter.distance(v * 0.6, f) == pytest.approx(0.2 * np.sqrt(2), rel=1e-3)
+    # early stop: the vertex lower bound is returned once it passes stop_at
+    assert meter.distance(v + [0, 0, 0.5], f, stop_at=0.01) == pytest.approx(0.5, rel=1e-6)
+
+
+def test_hausdorff_is_reproducible_across_meters():
+    m = trimesh.creation.icosphere(3)
+    c = trimesh.creation.icosphere(1)
+    d1 = HausdorffMeter(m.vertices, m.faces, 4000, 0).distance(c.vertices, c.faces)
+    _ = HausdorffMeter(m.vertices, m.faces, 4000, 0).distance(m.vertices * 0.9, m.faces)
+    d2 = HausdorffMeter(m.vertices, m.faces, 4000, 0).distance(c.vertices, c.faces)
+    assert d1 == d2 and d1 > 0.01
+
+
+def check_model_invariants(original_v, original_f, variants, config):
+    """The invariants every stored model must satisfy."""
+    selected = variants[0]
+    assert len(selected.faces) <= config.max_faces
+    for v in variants:
+        assert v.vertices.dtype == np.float32 and v.faces.dtype == np.int32
+        assert len(v.faces) <= config.max_faces
+        assert 0 <= v.hausdorff < config.delta
+        assert (np.abs(v.vertices) <= 0.5 + 1e-6).all()  # inside the canonical unit box
+    for v in variants:
+        # distance re-measured independently agrees and stays below delta
+        d = independent_hausdorff(original_v, original_f, v.vertices.astype(float), v.faces)
+        assert d < config.delta
+        assert d == pytest.approx(v.hausdorff, abs=1.5e-3)
+        # winding unchanged: each variant face faces the same way as the original surface there
+        m = trimesh.Trimesh(original_v, original_f, process=False)
+        t = v.vertices[v.faces].astype(float)
+        n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        big = np.linalg.norm(n, axis=1) > 1e-6
+        _, _, tri = closest_point(m, t.mean(1)[big])
+        assert ((n[big] * m.face_normals[tri]).sum(1) > 0).mean() > 0.98
+    # the selected variant spans the canonical box (within the Hausdorff error)
+    ext = selected.vertices.max(0) - selected.vertices.min(0)
+    assert ext.max() == pytest.approx(1.0, abs=2 * config.delta)
+
+
+@pytest.mark.parametrize("name", REAL_MESHES)
+def test_real_meshes_invariants(name):
+    """pymeshlab's shipped meshes (cube, bone, cow): the whole selection, then the invariants."""
+    root = PYMESHLAB_MESHES
+    [entry] = [e for e in discover(root) if e.path == name]
+    result = process_model(entry, root, CONFIG)
+    v, f, _ = load_clean_mesh(root / name, up_axis="y")
+    if not result.kept:
+        assert result.reason == "too_many_faces"
+        return
+    check_model_invariants(v, f, result.variants, CONFIG)
+    assert result.source_faces >= len(result.variants[0].faces)
+
+
+def test_sample_tree_invariants(decimated, sample_tree, small_config):
+    ds = DecimatedDataset(decimated)
+    assert len(ds) >= 4
+    for model in ds:
+        v, f, _ = load_clean_mesh(sample_tree / model.source, up_axis="y")
+        assert model.selected.faces.shape[0] < len(f)  # planar decimation did real work
+        check_model_invariants(v, f, model.variants, small_config)
