@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Iterator
 
-import bmesh  # noqa: F401  (bpy must come first; bmesh is part of it)
-import bpy
+import bpy  # noqa: I001  (bpy first: it sets up its bundled modules, bmesh among them)
+import bmesh
 import numpy as np
 
 BLENDER_VERSION = bpy.app.version_string

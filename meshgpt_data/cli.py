@@ -204,5 +204,45 @@ def export(
     err.print(f"wrote {summary.files} OBJ files for {summary.models} models; manifest {summary.manifest}")
 
 
+@app.command()
+def bench(
+    src: Annotated[
+        Optional[Path],
+        typer.Argument(exists=True, file_okay=False, help="Source tree (default: the sample tree plus pymeshlab's real meshes)."),
+    ] = None,
+    workers: Annotated[str, typer.Option(help="Worker counts for the end-to-end runs, e.g. '1,2'.")] = "1,2",
+    limit: Annotated[int, typer.Option(min=0, help="Only the first N models (0: all).")] = 0,
+    hausdorff_samples: Annotated[int, typer.Option(min=0, help="Edge+face samples per direction.")] = 4000,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
+) -> None:
+    """Time the decimate stage against the bare Blender 60-angle dissolve sweep.
+
+    Per model (one worker): bare sweep vs the whole stage, split into load, dissolve, variant
+    cleaning, Hausdorff and the rest. End to end: decimate wall time per worker count.
+    """
+    from .bench import run_benchmark
+    from .config import DecimateConfig
+
+    counts = tuple(int(w) for w in workers.split(",") if w.strip())
+    report = run_benchmark(src, counts, DecimateConfig(hausdorff_samples=hausdorff_samples), limit).to_dict()
+    if as_json:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    table = Table(title="per model, one worker (seconds)")
+    for col in ("model", "faces", "kept", "bare sweep", "stage", "stage/sweep"):
+        table.add_column(col, justify="right" if col != "model" else "left")
+    for m in report["per_model"]:
+        table.add_row(m["id"], str(m["faces"]), "yes" if m["kept"] else "no", f"{m['sweep_s']:.3f}",
+                      f"{m['stage_s']:.3f}", f"{m['stage_s'] / m['sweep_s']:.2f}" if m["sweep_s"] else "-")
+    console = Console()
+    console.print(table)
+    console.print(f"bare sweep total {report['bare_sweep_s']:.2f} s; stage total {report['stage_s']:.2f} s; "
+                  f"stage/sweep = [bold]{report['stage_over_sweep']}[/]")
+    console.print("stage split (s): " + ", ".join(f"{k} {v:.2f}" for k, v in report["stage_steps_s"].items()))
+    for n, secs in report["end_to_end_s"].items():
+        console.print(f"end to end, {n} worker(s): {secs:.2f} s (speed-up {report['speedup'].get(n)})")
+    console.print(f"end to end with 1 worker / bare sweep = [bold]{report['end_to_end_1_worker_over_sweep']}[/]")
+
+
 if __name__ == "__main__":  # pragma: no cover
     app()

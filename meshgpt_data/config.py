@@ -51,6 +51,14 @@ class DecimateConfig:
     limit: int = 0
 
     def __post_init__(self) -> None:
+        # Normalise types so that equal settings compare and hash equal (120 vs 120.0, lists).
+        for name, kind in (("delta", float), ("weld_tolerance", float), ("min_face_area", float),
+                           ("timeout", float), ("max_faces", int), ("hausdorff_samples", int),
+                           ("hausdorff_seed", int), ("shard_size", int), ("limit", int)):
+            object.__setattr__(self, name, kind(getattr(self, name)))
+        object.__setattr__(self, "angles", tuple(float(a) for a in self.angles))
+        object.__setattr__(self, "delimit", tuple(sorted(self.delimit)))
+        object.__setattr__(self, "categories", tuple(self.categories))
         if not self.angles:
             raise ValueError("angles must not be empty")
         if any(not (0.0 < a <= 90.0) for a in self.angles):

@@ -18,7 +18,7 @@ from .reading import load_clean_mesh
 from .results import ModelResult, Variant
 
 
-def decimation_variants(vertices, faces, config: DecimateConfig):
+def decimation_variants(vertices, faces, config: DecimateConfig, timings: dict | None = None):
     """The distinct cleaned meshes of the dissolve sweep, the original first.
 
     Parameters
@@ -29,11 +29,15 @@ def decimation_variants(vertices, faces, config: DecimateConfig):
     Returns a list of ``(angle, vertices : (V', 3) float32, faces : (F', 3) int32)``: the
     original at angle 0, then each mesh the sweep produced that differs from every earlier one,
     with the smallest angle that produced it. Variants with no face left are dropped.
+    ``timings``, if given, receives the seconds spent in Blender (``dissolve``) and in cleaning
+    and de-duplicating its output (``variants``).
     """
     v32 = vertices.astype("float32")
     f32 = faces.astype("int32")
     variants = [(0.0, v32, f32)]
     seen = {mesh_digest(v32, f32)}
+    cleaning = 0.0
+    t0 = time.perf_counter()
     for angle, v, f in blender.dissolve_sweep(
         v32,
         f32,
@@ -45,14 +49,17 @@ def decimation_variants(vertices, faces, config: DecimateConfig):
     ):
         # Same cleaning as the source (triangulation can duplicate an existing face), but no
         # welding: Blender keeps the surviving vertices exactly where they were.
+        t = time.perf_counter()
         v, f = clean_mesh(v, f, weld_tolerance=0.0, min_area=config.min_face_area)
-        if len(f) == 0:
-            continue
         f = f.astype("int32")
         key = mesh_digest(v, f)
-        if key not in seen:
+        if len(f) and key not in seen:
             seen.add(key)
             variants.append((angle, v, f))
+        cleaning += time.perf_counter() - t
+    if timings is not None:
+        timings["dissolve"] = time.perf_counter() - t0 - cleaning
+        timings["variants"] = cleaning
     return variants
 
 
@@ -88,7 +95,8 @@ def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateCo
         result.reason, result.detail = e.reason, e.detail
         return result
     t1 = time.perf_counter()
-    variants = decimation_variants(vertices, faces, config)
+    result.timings["load"] = t1 - t0
+    variants = decimation_variants(vertices, faces, config, result.timings)
     t2 = time.perf_counter()
 
     fewest = min(len(f) for _, _, f in variants)
@@ -99,15 +107,35 @@ def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateCo
             f"even the most decimated variant has {fewest} faces > {config.max_faces} "
             f"(source {result.source_faces} faces)"
         )
-        result.timings = {"load": t1 - t0, "blender": t2 - t1, "hausdorff": 0.0}
+        result.timings["hausdorff"] = 0.0
         return result
 
     meter = hausdorff.HausdorffMeter(
         vertices, faces, config.hausdorff_samples, config.hausdorff_seed
     )
-    measured = [(0.0, 0.0, *variants[0][1:])]
-    for angle, v, f in variants[1:]:
+    # Measure the variants that could be kept first. If none of them (the original included)
+    # is below delta, the selected variant is necessarily over the face limit, whatever the
+    # others measure: reject without measuring them. The outcome equals measuring everything.
+    original = (0.0, 0.0, *variants[0][1:])
+    small = [m for m in variants[1:] if len(m[2]) <= config.max_faces]
+    large = [m for m in variants[1:] if len(m[2]) > config.max_faces]
+    measured = [original]
+    for angle, v, f in small:
         measured.append((angle, meter.distance(v, f, stop_at=config.delta), v, f))
+    eligible = [m for m in measured if len(m[3]) <= config.max_faces]
+    if not any(m[1] < config.delta for m in eligible):
+        closest = min(eligible, key=lambda m: m[1])
+        result.reason = "too_many_faces"
+        result.detail = (
+            f"no variant within delta={config.delta:g} has <= {config.max_faces} faces "
+            f"(the closest that does: angle {closest[0]:g}, {len(closest[3])} faces, "
+            f"Hausdorff >= {closest[1]:.4g})"
+        )
+        result.timings["hausdorff"] = time.perf_counter() - t2
+        return result
+    for angle, v, f in large:
+        measured.append((angle, meter.distance(v, f, stop_at=config.delta), v, f))
+    measured.sort(key=lambda m: m[0])
     t3 = time.perf_counter()
 
     selected, augmentation = select_variants(measured, config.delta, config.max_faces)
@@ -119,5 +147,5 @@ def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateCo
         )
     else:
         result.variants = [Variant(a, d, v, f) for a, d, v, f in [selected, *augmentation]]
-    result.timings = {"load": t1 - t0, "blender": t2 - t1, "hausdorff": t3 - t2}
+    result.timings["hausdorff"] = t3 - t2
     return result

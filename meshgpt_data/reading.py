@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import logging
+import re
 import warnings
 from pathlib import Path
 
@@ -59,6 +60,35 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
 
 
+_RELATIVE_FACE = re.compile(r"^f\s.*?(?:^|[\s/])-\d", re.M)
+
+
+def absolute_obj_indices(text: str) -> str:
+    """Rewrite OBJ face indices given relative to the end (``f -3 -2 -1``) as absolute ones.
+
+    Valid OBJ (3ds Max and others write it), but trimesh resolves relative indices per group and
+    fails on files with groups; the index is relative to the ``v``/``vt``/``vn`` lines read so far.
+    """
+    counts = {"v": 0, "vt": 0, "vn": 0}
+    kinds = ("v", "vt", "vn")
+    out = []
+    for line in text.splitlines():
+        head = line.split(None, 1)[0] if line.strip() else ""
+        if head in counts:
+            counts[head] += 1
+        elif head == "f" and "-" in line:
+            corners = []
+            for corner in line.split()[1:]:
+                parts = corner.split("/")
+                for i, part in enumerate(parts[:3]):
+                    if part.startswith("-"):
+                        parts[i] = str(counts[kinds[i]] + 1 + int(part))
+                corners.append("/".join(parts))
+            line = "f " + " ".join(corners)
+        out.append(line)
+    return "\n".join(out) + "\n"
+
+
 def _load(data: bytes, suffix: str):
     """Parse file bytes with trimesh; OBJ groups and materials ignored, textures never loaded."""
     import trimesh
@@ -69,6 +99,8 @@ def _load(data: bytes, suffix: str):
     text = data.decode("utf-8", errors="replace")
     if "\x00" in text:
         raise GeometryError("unreadable", "binary data (NUL bytes) in an OBJ file")
+    if _RELATIVE_FACE.search(text):
+        text = absolute_obj_indices(text)
     return trimesh.load(
         io.BytesIO(text.encode("utf-8")),
         file_type="obj",

@@ -33,7 +33,7 @@ class ModelResult:
     source_faces: int = 0
     source_vertices: int = 0
     variants: list[Variant] = field(default_factory=list)
-    #: Seconds per step (load, blender, hausdorff, other); not stored in the dataset.
+    #: Seconds per step (load, dissolve, variants, hausdorff); not stored in the dataset.
     timings: dict[str, float] = field(default_factory=dict)
 
     @property

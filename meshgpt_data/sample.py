@@ -580,7 +580,8 @@ def _write(path: Path, text: str) -> None:
 
 
 def _digest(seed: int, synset: str, index: int, salt: str) -> str:
-    return hashlib.md5(f"meshgpt-sample/{salt}/{seed}/{synset}/{index}".encode()).hexdigest()
+    text = f"meshgpt-sample/{salt}/{seed}/{synset}/{index}"
+    return hashlib.md5(text.encode(), usedforsecurity=False).hexdigest()
 
 
 def _build_model(synset: str, index: int, seed: int) -> tuple[list[_Part], np.random.Generator]:

@@ -1,8 +1,10 @@
 """Worker functions that misbehave on purpose, importable by spawned workers and Ray workers."""
 
 import os
+import shutil
 import signal
 import time
+from pathlib import Path
 
 from meshgpt_data.worker import process_entry
 
@@ -17,3 +19,16 @@ def faulty(entry, source_root, config):
     if HANG_MARK in entry.id:
         time.sleep(3600)
     return process_entry(entry, source_root, config)
+
+
+def faulty_tree(sample_tree: Path, tmp_path: Path) -> Path:
+    """The sample chairs only, renamed so that :func:`faulty` crashes on one and hangs on the other."""
+    src = tmp_path / "src"
+    shutil.copytree(sample_tree, src)
+    synset = src / "03001627"
+    a, b, *_ = sorted(p for p in synset.iterdir())
+    a.rename(synset / "crash0000")
+    b.rename(synset / "hang00000")
+    for other in (src / "02828884", src / "03636649", src / "04379243"):
+        shutil.rmtree(other)
+    return src

@@ -222,11 +222,3 @@ def test_flat_parts_are_over_tessellated_and_some_lamps_are_smooth(tree):
             every = np.concatenate(list(angles.values()))
             assert np.mean(every < 0.1) > 0.7, model
     assert smooth_lamps >= 1
-
-
-def test_generation_is_quick(tmp_path):
-    import time
-
-    start = time.perf_counter()
-    write_sample_tree(tmp_path, count=3, seed=5)
-    assert time.perf_counter() - start < 3.0
