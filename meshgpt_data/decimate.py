@@ -103,7 +103,8 @@ class _Run:
         if out.exists() and not out.is_dir():
             raise DecimateError(f"--out {out} exists and is not a directory")
         is_dataset = (out / fmt.INDEX_FILE).is_file()
-        if out.exists() and any(out.iterdir()) and not is_dataset:
+        # (a .lock alone is what a run killed before writing its index leaves behind)
+        if out.exists() and any(p.name != ".lock" for p in out.iterdir()) and not is_dataset:
             raise DecimateError(
                 f"--out {out} exists, is not empty and is not a meshgpt dataset; "
                 "choose another directory"

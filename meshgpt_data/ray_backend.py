@@ -45,20 +45,25 @@ def run_on_ray(
     on_probe: Callable[[dict], None] = lambda versions: None,
     max_in_flight: int | None = None,
 ) -> None:
+    from .decimate import DecimateError
+
     try:
         import ray
     except ImportError as e:  # pragma: no cover - depends on the install
-        raise RuntimeError("--ray needs Ray: pip install 'meshgpt[ray]'") from e
+        raise DecimateError("--ray needs Ray: pip install 'meshgpt[ray]'") from e
 
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(address=address, log_to_driver=False, configure_logging=False)
+        try:
+            ray.init(address=address, log_to_driver=False, configure_logging=False)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            raise DecimateError(f"cannot connect to the Ray cluster at {address!r}: {e}") from e
     try:
         remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False)(_task)
         try:
             on_probe(ray.get(ray.remote(num_cpus=1)(_probe).remote(), timeout=600))
         except Exception as e:
-            raise RuntimeError(
+            raise DecimateError(
                 f"Ray workers cannot start Blender/pymeshlab ({type(e).__name__}: {e})"
             ) from e
         window = max_in_flight or max(1, 2 * int(ray.cluster_resources().get("CPU", 1)))

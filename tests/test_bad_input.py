@@ -151,3 +151,31 @@ def test_materials_are_never_loaded(tmp_path):
     (root / SYNSET / "m" / "models" / "model_normalized.mtl").write_text("newmtl wood\nmap_Kd missing.png\n")
     v, f = read_mesh(root / SYNSET / "m" / "models" / "model_normalized.obj")
     assert f.shape == (12, 3)
+
+
+def test_relative_indices_after_a_group(tmp_path):
+    """3ds Max writes faces relative to the end (f -3 -2 -1) after a 'g' line; that is valid OBJ."""
+    lines = CUBE_QUADS.splitlines()
+    verts = [line for line in lines if line.startswith("v ")]
+    faces = [line for line in lines if line.startswith("f ")]
+    relative = [
+        "f " + " ".join(str(int(i) - 9) for i in face.split()[1:]) for face in faces
+    ]  # vertex k of 8 is -(9 - k)
+    text = "\n".join(["mtllib x.mtl", "g", *verts, "g objdefault", "usemtl m", *relative]) + "\n"
+    r = run_one(shapenet_model(tmp_path, text.encode()))
+    assert r.kept and r.source_faces == 12
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".off", ".stl", ".glb"])
+def test_plain_folder_formats(tmp_path, suffix):
+    import trimesh
+
+    box = trimesh.creation.box((1.0, 2.0, 3.0))
+    box.export(tmp_path / f"box{suffix}")
+    v, f = read_mesh(tmp_path / f"box{suffix}")
+    assert f.shape == (12, 3)
+    assert np.allclose(np.ptp(v, axis=0), [1.0, 2.0, 3.0])
+    [entry] = discover(tmp_path)
+    assert entry.id == "box" and entry.category == ""
+    r = process_model(entry, tmp_path, DecimateConfig(up_axis="z"))
+    assert r.kept and len(r.variants[0].faces) == 12

@@ -111,6 +111,46 @@ def test_kill_9_then_rerun_equals_uninterrupted(decimated, sample_tree, small_co
     assert fingerprint(out) == fingerprint(decimated)
 
 
+def test_ctrl_c_then_rerun_equals_uninterrupted(decimated, sample_tree, small_config, tmp_path):
+    out = tmp_path / "interrupted"
+    cmd = [
+        sys.executable, "-m", "meshgpt_data.cli", "decimate", str(sample_tree), "--out", str(out),
+        "--shard-size", str(small_config.shard_size), "--timeout", str(int(small_config.timeout)),
+        "--workers", "2", "--no-progress",
+    ]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list((out / "staging").glob("*/*.npz")):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)  # what a terminal sends to the whole process group
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "rerun the same command to resume" in stderr
+    summary = decimate_tree(sample_tree, out, small_config, workers=2)
+    assert summary.resumed >= 1
+    assert fingerprint(out) == fingerprint(decimated)
+
+
+def test_overwrite_starts_again(decimated, sample_tree, small_config, tmp_path):
+    copy = tmp_path / "ds"
+    shutil.copytree(decimated, copy)
+    other = DecimateConfig(**{**small_config.__dict__, "delta": 0.02, "limit": 1})
+    summary = decimate_tree(sample_tree, copy, other, workers=1, overwrite=True)
+    assert summary.discovered == 1 and summary.processed == 1
+    assert DecimatedDataset(copy).index["config"]["delta"] == 0.02
+
+
+def test_second_writer_is_refused(sample_tree, small_config, tmp_path):
+    import fcntl
+
+    out = tmp_path / "ds"
+    out.mkdir()
+    with open(out / ".lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(DecimateError, match="another decimate run"):
+            decimate_tree(sample_tree, out, small_config, workers=1)
+
+
 def test_damaged_staged_file_is_redone(decimated, sample_tree, small_config, tmp_path):
     """A staged result torn by a crash (not possible with rename, but disks lie) is redone."""
     out = tmp_path / "ds"
@@ -182,6 +222,11 @@ def test_cli_errors_are_clear(tmp_path):
     assert r.exit_code == 2 and "unknown category 'sofa'" in flat(r.output)
     r = runner.invoke(app, ["decimate", str(tmp_path / "src"), "--up-axis", "w"])
     assert r.exit_code == 2 and "up_axis must be x, y or z" in flat(r.output)
+
+
+def test_cli_export_of_a_non_dataset(tmp_path):
+    r = runner.invoke(app, ["export", str(tmp_path), "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "not a meshgpt dataset" in flat(r.output)
 
 
 def test_cli_limit_and_plain_folder(real_tree, tmp_path):

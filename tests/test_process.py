@@ -164,3 +164,33 @@ def test_sample_tree_invariants(decimated, sample_tree, small_config):
         v, f, _ = load_clean_mesh(sample_tree / model.source, up_axis="y")
         assert model.selected.faces.shape[0] < len(f)  # planar decimation did real work
         check_model_invariants(v, f, model.variants, small_config)
+
+
+def measure_everything(root, entry, config):
+    """The selection without any shortcut: every distinct variant measured in full."""
+    v, f, _ = load_clean_mesh(root / entry.path, up_axis=config.up_axis)
+    variants = decimation_variants(v, f, config)
+    meter = HausdorffMeter(v, f, config.hausdorff_samples, config.hausdorff_seed)
+    measured = [(0.0, 0.0, *variants[0][1:])]
+    measured += [(a, meter.distance(dv, df), dv, df) for a, dv, df in variants[1:]]
+    return select_variants(measured, config.delta, config.max_faces)
+
+
+@pytest.mark.parametrize("which", ["cow.obj", "bone.ply", "lamps"])
+def test_shortcuts_do_not_change_the_outcome(which, sample_tree):
+    """The lower-bound stop and the early too_many_faces rejection give what full measurement gives."""
+    if which == "lamps":
+        root = sample_tree
+        entries = [e for e in discover(root) if e.category == "lamp"]
+    else:
+        root = PYMESHLAB_MESHES
+        entries = [e for e in discover(root) if e.path == which]
+    for entry in entries:
+        result = process_model(entry, root, CONFIG)
+        selected, augmentation = measure_everything(root, entry, CONFIG)
+        if len(selected[3]) > CONFIG.max_faces:
+            assert result.reason == "too_many_faces"
+        else:
+            assert result.kept
+            got = [(v.angle, v.hausdorff, len(v.faces)) for v in result.variants]
+            assert got == [(m[0], m[1], len(m[3])) for m in [selected, *augmentation]]
