@@ -169,7 +169,7 @@ def decimate(
         _fail(str(e))
     except KeyboardInterrupt:
         err.print("[yellow]interrupted[/]: finished models are saved; rerun the same command to resume")
-        raise typer.Exit(130)
+        raise typer.Exit(130) from None
     report = summary.to_dict()
     if as_json:
         sys.stdout.write(json.dumps(report) + "\n")

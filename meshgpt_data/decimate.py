@@ -17,7 +17,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -28,7 +28,7 @@ from .config import DecimateConfig
 from .discovery import ModelEntry, discover
 from .results import ModelResult
 from .storage import load_staged, stage_result, write_shard
-from .worker import WorkerFn, make_pool, outcome, probe, process_entry
+from .worker import WorkerFn, make_pool, outcome, probe, process_entry, windowed
 
 
 class DecimateError(RuntimeError):
@@ -301,18 +301,17 @@ def decimate_tree(
                 complete_shards()
 
         complete_shards()  # blocks finished by an earlier run, or made only of missing models
-        if pending:
-            execute = _execute_ray if ray_address else _execute_local
-            execute(
-                pending,
-                str(source),
-                config,
-                worker_fn,
-                on_result,
-                run.record_worker_versions,
-                workers=workers,
-                address=ray_address,
-                log_path=str(out / fmt.LOGS_DIR / "workers.log"),
+        if pending and ray_address:
+            from .ray_backend import run_on_ray
+
+            run_on_ray(
+                ray_address, pending, str(source), config, worker_fn, on_result,
+                run.record_worker_versions, max_in_flight=workers,
+            )
+        elif pending:
+            _execute_local(
+                pending, str(source), config, worker_fn, on_result, run.record_worker_versions,
+                workers, str(out / fmt.LOGS_DIR / "workers.log"),
             )
         complete_shards()
         run.finish()
@@ -353,7 +352,6 @@ def _execute_local(
     on_probe: Callable[[dict], None],
     workers: int | None,
     log_path: str,
-    **_: object,
 ) -> None:
     from concurrent.futures import FIRST_COMPLETED, wait
 
@@ -368,47 +366,18 @@ def _execute_local(
                 f"see {log_path}"
             ) from e
         on_probe(probe_result)
-        # Submit in id order with a bounded window so shards complete (and are written) early.
-        window = 4 * workers
-        queue: Iterable = iter(pending)
-        running: dict = {}
 
-        def submit(n: int) -> None:
-            for k, pos, entry in queue:
-                fut = pool.schedule(worker_fn, args=(entry, source_root, config), timeout=config.timeout)
-                running[fut] = (k, pos, entry)
-                n -= 1
-                if n == 0:
-                    return
+        def submit(item):
+            return pool.schedule(worker_fn, args=(item[2], source_root, config), timeout=config.timeout)
 
-        submit(window)
-        while running:
-            done, _ = wait(running, return_when=FIRST_COMPLETED)
-            for fut in sorted(done, key=lambda f: running[f][:2]):
-                k, pos, entry = running.pop(fut)
-                on_result(k, pos, outcome(entry, fut, config.timeout))
-            submit(len(done))
+        def wait_any(futures):
+            return wait(futures, return_when=FIRST_COMPLETED)[0]
+
+        for (k, pos, entry), future in windowed(pending, 4 * workers, submit, wait_any):
+            on_result(k, pos, outcome(entry, future, config.timeout))
     except BaseException:
         pool.stop()
         pool.join()
         raise
     pool.close()
     pool.join()
-
-
-def _execute_ray(
-    pending: list[tuple[int, int, ModelEntry]],
-    source_root: str,
-    config: DecimateConfig,
-    worker_fn: WorkerFn,
-    on_result: Callable[[int, int, ModelResult], None],
-    on_probe: Callable[[dict], None],
-    address: str | None,
-    workers: int | None,
-    **_: object,
-) -> None:
-    from .ray_backend import run_on_ray
-
-    run_on_ray(
-        address, pending, source_root, config, worker_fn, on_result, on_probe, max_in_flight=workers
-    )

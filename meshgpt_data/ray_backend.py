@@ -14,7 +14,7 @@ from collections.abc import Callable
 from .config import DecimateConfig
 from .discovery import ModelEntry
 from .results import ModelResult
-from .worker import WorkerFn, run_isolated
+from .worker import WorkerFn, run_isolated, windowed
 
 #: Ray retries a task this many times when its worker process or node dies.
 MAX_RETRIES = 3
@@ -67,29 +67,20 @@ def run_on_ray(
                 f"Ray workers cannot start Blender/pymeshlab ({type(e).__name__}: {e})"
             ) from e
         window = max_in_flight or max(1, 2 * int(ray.cluster_resources().get("CPU", 1)))
-        queue = iter(pending)
-        running: dict = {}
 
-        def submit(n: int) -> None:
-            for k, pos, entry in queue:
-                ref = remote.remote(entry, source_root, config, worker_fn)
-                running[ref] = (k, pos, entry)
-                n -= 1
-                if n == 0:
-                    return
+        def submit(item):
+            return remote.remote(item[2], source_root, config, worker_fn)
 
-        submit(window)
-        while running:
-            done, _ = ray.wait(list(running), num_returns=1)
-            for ref in done:
-                k, pos, entry = running.pop(ref)
-                try:
-                    result = ray.get(ref)
-                except ray.exceptions.RayError as e:
-                    detail = f"the Ray task failed after {MAX_RETRIES} retries: {type(e).__name__}"
-                    result = ModelResult(entry.id, entry.category, entry.path, "crashed", detail)
-                on_result(k, pos, result)
-            submit(len(done))
+        def wait_any(refs):
+            return ray.wait(refs, num_returns=1)[0]
+
+        for (k, pos, entry), ref in windowed(pending, window, submit, wait_any):
+            try:
+                result = ray.get(ref)
+            except ray.exceptions.RayError as e:
+                detail = f"the Ray task failed after {MAX_RETRIES} retries: {type(e).__name__}"
+                result = ModelResult(entry.id, entry.category, entry.path, "crashed", detail)
+            on_result(k, pos, result)
     finally:
         if started_here:
             ray.shutdown()

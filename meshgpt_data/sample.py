@@ -527,7 +527,6 @@ def _obj_text(parts: list[_Part], header: list[str], extent: float):
         uv = _clean(np.take_along_axis(vertices, uv_axes, axis=1) / extent)
         uv_unique, uv_index = np.unique(uv, axis=0, return_inverse=True)
         vn_unique, vn_index = np.unique(normals, axis=0, return_inverse=True)
-        v_index = np.arange(len(vertices)) + v_off
         uv_index = uv_index.reshape(-1) + vt_off
         vn_index = vn_index.reshape(-1) + vn_off
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from .format import FORMAT_NAME, FORMAT_VERSION, SHARD_ARRAYS, array_checksum
+from .format import FORMAT_NAME, FORMAT_VERSION, SHARD_ARRAYS, array_checksum, atomic_open
 from .results import ModelResult, Variant
 
 
@@ -126,16 +126,8 @@ def stage_result(path: Path, result: ModelResult) -> None:
     for i, v in enumerate(result.variants):
         arrays[f"v{i}"] = v.vertices
         arrays[f"f{i}"] = v.faces
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz.tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as f:
+        np.savez(f, **arrays)
 
 
 def load_staged(path: Path) -> ModelResult:

@@ -10,6 +10,7 @@ This module is light: the parent process never imports bpy or pymeshlab.
 
 from __future__ import annotations
 
+import itertools
 import multiprocessing
 import os
 import signal
@@ -17,8 +18,9 @@ import sys
 import traceback
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Callable
+from typing import TypeVar
 
 from .config import DecimateConfig
 from .discovery import ModelEntry
@@ -28,6 +30,8 @@ from .results import ModelResult
 TASKS_PER_WORKER = 500
 
 WorkerFn = Callable[[ModelEntry, str, DecimateConfig], ModelResult]
+T = TypeVar("T")
+H = TypeVar("H")
 
 
 def process_entry(entry: ModelEntry, source_root: str, config: DecimateConfig) -> ModelResult:
@@ -101,6 +105,29 @@ def outcome(entry: ModelEntry, future: Future, timeout: float) -> ModelResult:
         where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
         detail = f"{type(e).__name__}: {e}{where}"
         return ModelResult(entry.id, entry.category, entry.path, "crashed", detail)
+
+
+def windowed(items: Iterable[T], window: int, submit: Callable[[T], H], wait_any) -> Iterator[tuple[T, H]]:
+    """Submit ``items`` in order, at most ``window`` in flight; yield ``(item, handle)`` as done.
+
+    ``wait_any(handles)`` blocks until at least one handle is finished and returns those. Items
+    finishing together are yielded in submission order. Submitting in order with a bounded window
+    keeps memory flat and lets shards complete (and be written) from the first one on.
+    """
+    queue = iter(items)
+    running: dict = {}
+    order = itertools.count()
+
+    def fill(n: int) -> None:
+        for item in itertools.islice(queue, n):
+            running[submit(item)] = (next(order), item)
+
+    fill(window)
+    while running:
+        done = wait_any(list(running))
+        for handle in sorted(done, key=lambda h: running[h][0]):
+            yield running.pop(handle)[1], handle
+        fill(len(done))
 
 
 _ISOLATED_POOL = None

@@ -1,7 +1,6 @@
 """The --ray path against a Ray head that this test starts on loopback."""
 
 import os
-import shutil
 import socket
 import subprocess
 import sys
