@@ -11,7 +11,6 @@ command after Ctrl-C, ``kill -9`` or a lost machine skips written shards and sta
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
@@ -27,11 +26,11 @@ from . import format as fmt
 from .config import DecimateConfig
 from .discovery import ModelEntry, discover
 from .results import ModelResult
-from .storage import load_staged, stage_result, write_shard
+from .storage import DatasetDir, OutputError, load_staged, stage_result, write_shard
 from .worker import WorkerFn, make_pool, outcome, probe, process_entry, windowed
 
 
-class DecimateError(RuntimeError):
+class DecimateError(OutputError):
     """A run that cannot start (bad output directory, config mismatch on resume, ...)."""
 
 
@@ -94,109 +93,55 @@ class _Run:
         self.entries = discover(source, config.categories, config.limit)
         size = config.shard_size
         self.shards = [self.entries[i : i + size] for i in range(0, len(self.entries), size)]
-        self.digest = plan_digest(self.entries, config)
-        self._open(overwrite)
-
-    # -- output directory ---------------------------------------------------------------------
-    def _open(self, overwrite: bool) -> None:
-        out = self.out
-        if out.exists() and not out.is_dir():
-            raise DecimateError(f"--out {out} exists and is not a directory")
-        is_dataset = (out / fmt.INDEX_FILE).is_file()
-        # (a .lock alone is what a run killed before writing its index leaves behind)
-        if out.exists() and any(p.name != ".lock" for p in out.iterdir()) and not is_dataset:
-            raise DecimateError(
-                f"--out {out} exists, is not empty and is not a meshgpt dataset; "
-                "choose another directory"
-            )
-        out.mkdir(parents=True, exist_ok=True)
-        self._lock = open(out / ".lock", "w")
         try:
-            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise DecimateError(f"another decimate run is writing {out}") from None
-        if is_dataset and overwrite:
-            for name in (fmt.SHARDS_DIR, fmt.STAGING_DIR, fmt.LOGS_DIR):
-                shutil.rmtree(out / name, ignore_errors=True)
-            (out / fmt.INDEX_FILE).unlink()
-            is_dataset = False
-        if is_dataset:
-            index = fmt.read_index(out)
-            old = index.get("config", {})
-            new = self.config.to_dict()
-            if old != new:
-                diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-                raise DecimateError(
-                    f"{out} was written with a different config ({', '.join(diff)} differ); "
-                    "rerun with the original options to resume, or pass --overwrite"
-                )
-            if index.get("plan_digest") != self.digest:
-                raise DecimateError(
-                    f"the models found under {self.source} differ from those of the run that "
-                    f"wrote {out}; use another --out, or pass --overwrite"
-                )
-            self.index = index
-        else:
-            self.index = {
-                "format": fmt.FORMAT_NAME,
-                "version": fmt.FORMAT_VERSION,
-                "stage": "decimate",
-                "complete": False,
-                "source_root": str(self.source.resolve()),
-                "config": self.config.to_dict(),
-                "provenance": {
-                    "versions": _versions(),
-                    "blender_dissolve": {
-                        "operator": "bmesh.ops.dissolve_limit",
-                        "delimit": list(self.config.delimit),
-                        "use_dissolve_boundaries": self.config.use_dissolve_boundaries,
-                        "triangulate": "bmesh.ops.triangulate",
-                        "quad_method": self.config.quad_method,
-                        "ngon_method": self.config.ngon_method,
-                    },
-                    "hausdorff": {
-                        "library": "pymeshlab get_hausdorff_distance, both directions",
-                        "sampling": "every vertex + hausdorff_samples points (half on edges, "
-                        "half on faces) per direction, seeded",
-                        "maxdist": "uncapped (100% of the bbox diagonal)",
-                    },
-                    "selection": "largest distance < delta (ties: fewer faces); original "
-                    "(angle 0) as fallback; kept if selected has <= max_faces faces",
-                },
-                "plan_digest": self.digest,
-                "discovered": len(self.entries),
-                "shards": [],
-            }
-        for name in (fmt.SHARDS_DIR, fmt.STAGING_DIR, fmt.LOGS_DIR):
-            (out / name).mkdir(exist_ok=True)
-        for stale in (out / fmt.SHARDS_DIR).glob(".shard-*.tmp"):
-            shutil.rmtree(stale, ignore_errors=True)
-        for stale in (out / fmt.STAGING_DIR).glob("*/.*.tmp"):
-            stale.unlink(missing_ok=True)
-        self._save_index()
+            self.dir = DatasetDir(out, self._fresh_index(), overwrite)
+        except OutputError as e:
+            raise DecimateError(str(e)) from None
+        self.index = self.dir.index
 
-    def _save_index(self) -> None:
-        self.index["shards"].sort(key=lambda s: s["name"])
-        fmt.atomic_write_text(self.out / fmt.INDEX_FILE, json.dumps(self.index, indent=1) + "\n")
+    def _fresh_index(self) -> dict:
+        config = self.config
+        return {
+            "format": fmt.FORMAT_NAME,
+            "version": fmt.FORMAT_VERSION,
+            "stage": "decimate",
+            "source_root": str(self.source.resolve()),
+            "config": config.to_dict(),
+            "provenance": {
+                "versions": _versions(),
+                "blender_dissolve": {
+                    "operator": "bmesh.ops.dissolve_limit",
+                    "delimit": list(config.delimit),
+                    "use_dissolve_boundaries": config.use_dissolve_boundaries,
+                    "triangulate": "bmesh.ops.triangulate",
+                    "quad_method": config.quad_method,
+                    "ngon_method": config.ngon_method,
+                },
+                "hausdorff": {
+                    "library": "pymeshlab get_hausdorff_distance, both directions",
+                    "sampling": "every vertex + hausdorff_samples points (half on edges, "
+                    "half on faces) per direction, seeded",
+                    "maxdist": "uncapped (100% of the bbox diagonal)",
+                },
+                "selection": "largest distance < delta (ties: fewer faces); original "
+                "(angle 0) as fallback; kept if selected has <= max_faces faces",
+            },
+            "plan_digest": plan_digest(self.entries, config),
+            "discovered": len(self.entries),
+        }
 
     def record_worker_versions(self, versions: dict) -> None:
         """What the workers actually loaded (bpy reports Blender's own version string)."""
         self.index["provenance"]["worker_versions"] = versions
-        self._save_index()
+        self.dir.save()
 
     def close(self) -> None:
-        fcntl.flock(self._lock, fcntl.LOCK_UN)
-        self._lock.close()
+        self.dir.close()
 
     # -- shards and staging ---------------------------------------------------------------------
     def written_shards(self) -> set[int]:
-        names = {s["name"] for s in self.index["shards"]}
-        return {
-            k
-            for k in range(len(self.shards))
-            if fmt.shard_name(k) in names
-            and (self.out / fmt.SHARDS_DIR / f"{fmt.shard_name(k)}.zarr").is_dir()
-        }
+        names = self.dir.written()
+        return {k for k in range(len(self.shards)) if fmt.shard_name(k) in names}
 
     def staged_path(self, shard: int, position: int) -> Path:
         return self.out / fmt.STAGING_DIR / fmt.shard_name(shard) / f"{position:05d}.npz"
@@ -220,22 +165,11 @@ class _Run:
         stage_result(path, result)
 
     def write(self, shard: int, results: list[ModelResult]) -> None:
-        entry = write_shard(self.out / fmt.SHARDS_DIR, fmt.shard_name(shard), results)
-        self.index["shards"] = [s for s in self.index["shards"] if s["name"] != entry["name"]]
-        self.index["shards"].append(entry)
-        self._save_index()
+        self.dir.add_shard(write_shard(self.out / fmt.SHARDS_DIR, fmt.shard_name(shard), results))
         shutil.rmtree(self.out / fmt.STAGING_DIR / fmt.shard_name(shard), ignore_errors=True)
 
     def finish(self) -> None:
-        shards = self.index["shards"]
-        self.index["complete"] = len(shards) == len(self.shards)
-        self.index["totals"] = {
-            key: sum(s[key] for s in shards)
-            for key in ("models", "kept", "rejected", "variants", "faces")
-        }
-        self._save_index()
-        if self.index["complete"]:
-            shutil.rmtree(self.out / fmt.STAGING_DIR, ignore_errors=True)
+        self.dir.finish(len(self.shards), ("models", "kept", "rejected", "variants", "faces"))
 
 
 def decimate_tree(

@@ -29,6 +29,10 @@ import numpy as np
 
 FORMAT_NAME = "meshgpt-decimated"
 FORMAT_VERSION = 1
+TOKENIZED_FORMAT_NAME = "meshgpt-tokenized"
+TOKENIZED_FORMAT_VERSION = 1
+#: Every format this code reads, with the one version it reads.
+FORMATS: dict[str, int] = {FORMAT_NAME: FORMAT_VERSION, TOKENIZED_FORMAT_NAME: TOKENIZED_FORMAT_VERSION}
 INDEX_FILE = "index.json"
 SHARDS_DIR = "shards"
 STAGING_DIR = "staging"
@@ -150,8 +154,9 @@ def atomic_write_text(path: Path, text: str) -> None:
         f.write(text)
 
 
-def read_index(dataset: Path) -> dict[str, Any]:
-    """Read and check ``index.json``; raises :class:`FormatError` with a clear message."""
+def read_index(dataset: Path, expected: str | None = None) -> dict[str, Any]:
+    """Read and check ``index.json`` (of format ``expected``, or any format this code reads);
+    raises :class:`FormatError` with a clear message."""
     path = Path(dataset) / INDEX_FILE
     if not path.is_file():
         raise FormatError(f"{dataset} is not a meshgpt dataset: {INDEX_FILE} not found")
@@ -159,17 +164,21 @@ def read_index(dataset: Path) -> dict[str, Any]:
         index = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as e:
         raise FormatError(f"{path} is unreadable: {e}") from e
-    check_version(index, str(path))
+    check_version(index, str(path), expected)
     return index
 
 
-def check_version(meta: dict[str, Any], where: str) -> None:
-    if meta.get("format") != FORMAT_NAME:
-        raise FormatError(f"{where}: format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
+def check_version(meta: dict[str, Any], where: str, expected: str | None = FORMAT_NAME) -> None:
+    """Raise :class:`FormatError` unless ``meta`` names a format (``expected``, or any known one
+    when None) at the version this code reads. Not an assert: ``python -O`` must not skip it."""
+    name = meta.get("format")
+    if (expected is not None and name != expected) or name not in FORMATS:
+        wanted = expected or " or ".join(map(repr, FORMATS))
+        raise FormatError(f"{where}: format is {name!r}, expected {wanted}")
     version = meta.get("version")
-    if version != FORMAT_VERSION:
+    if version != FORMATS[name]:
         raise FormatError(
             f"{where}: format version {version!r} is not supported by this meshgpt "
-            f"(reads version {FORMAT_VERSION}); use the meshgpt release that wrote it, "
+            f"(reads {name} version {FORMATS[name]}); use the meshgpt release that wrote it, "
             "or re-run the stage"
         )

@@ -8,6 +8,7 @@ killed at any instant loses at most the models that were in flight.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -17,7 +18,19 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from .format import FORMAT_NAME, FORMAT_VERSION, SHARD_ARRAYS, array_checksum, atomic_open
+from .format import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    INDEX_FILE,
+    LOGS_DIR,
+    SHARD_ARRAYS,
+    SHARDS_DIR,
+    STAGING_DIR,
+    array_checksum,
+    atomic_open,
+    atomic_write_text,
+    read_index,
+)
 from .results import ModelResult, Variant
 
 
@@ -54,32 +67,19 @@ def shard_arrays(results: list[ModelResult]) -> dict[str, np.ndarray]:
     return arrays
 
 
-def write_shard(directory: Path, name: str, results: list[ModelResult]) -> dict:
-    """Write one shard atomically as ``directory/<name>.zarr``; return its index entry."""
-    directory = Path(directory)
-    final = directory / f"{name}.zarr"
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=directory))
+def write_group(final: Path, arrays: dict[str, np.ndarray], attrs: dict) -> None:
+    """Write a zarr v3 group of one-chunk arrays at ``final``, atomically (temp dir + rename).
+
+    ``attrs`` gets a ``checksums`` entry: the SHA-256 of every array's bytes.
+    """
+    final = Path(final)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.stem}.", suffix=".tmp", dir=final.parent))
     try:
-        arrays = shard_arrays(results)
-        kept = [r for r in results if r.kept]
-        rejected = [r for r in results if not r.kept]
         group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
-        for spec in SHARD_ARRAYS:
-            data = arrays[spec.name]
+        for name, data in arrays.items():
             chunks = (max(len(data), 1),) + data.shape[1:]
-            group.create_array(spec.name, data=data, chunks=chunks)
-        group.attrs.update(
-            {
-                "format": FORMAT_NAME,
-                "version": FORMAT_VERSION,
-                "shard": name,
-                "model_ids": [r.id for r in kept],
-                "model_categories": [r.category for r in kept],
-                "model_sources": [r.source for r in kept],
-                "rejections": [r.rejection() for r in rejected],
-                "checksums": {k: array_checksum(v) for k, v in arrays.items()},
-            }
-        )
+            group.create_array(name, data=data, chunks=chunks)
+        group.attrs.update({**attrs, "checksums": {k: array_checksum(v) for k, v in arrays.items()}})
         _fsync_tree(tmp)
         if final.exists():  # a leftover of an interrupted earlier write of the same shard
             shutil.rmtree(final)
@@ -87,6 +87,28 @@ def write_shard(directory: Path, name: str, results: list[ModelResult]) -> dict:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def write_shard(directory: Path, name: str, results: list[ModelResult]) -> dict:
+    """Write one decimated shard atomically as ``directory/<name>.zarr``; return its index entry."""
+    directory = Path(directory)
+    final = directory / f"{name}.zarr"
+    arrays = shard_arrays(results)
+    kept = [r for r in results if r.kept]
+    rejected = [r for r in results if not r.kept]
+    write_group(
+        final,
+        {spec.name: arrays[spec.name] for spec in SHARD_ARRAYS},
+        {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "shard": name,
+            "model_ids": [r.id for r in kept],
+            "model_categories": [r.category for r in kept],
+            "model_sources": [r.source for r in kept],
+            "rejections": [r.rejection() for r in rejected],
+        },
+    )
     return {
         "name": name,
         "path": f"{directory.name}/{final.name}",
@@ -139,3 +161,108 @@ def load_staged(path: Path) -> ModelResult:
             for i, (a, d) in enumerate(meta.pop("variants"))
         ]
     return ModelResult(**meta, variants=variants)
+
+
+# -- the output directory of a stage ----------------------------------------------------------
+
+
+class OutputError(RuntimeError):
+    """A run that cannot start on its output directory (foreign files, another writer, a
+    resumed run with a different config or different inputs)."""
+
+
+class DatasetDir:
+    """An output dataset directory, held by one writing process (``.lock``) until ``close``.
+
+    A new directory gets ``fresh_index``; an existing dataset of the same format is resumed if
+    its ``config`` and ``plan_digest`` equal the fresh ones, else refused (``overwrite`` deletes
+    it first). ``index.json`` is rewritten atomically whenever a shard is added.
+    """
+
+    SUBDIRS = (SHARDS_DIR, STAGING_DIR, LOGS_DIR)
+
+    def __init__(self, out: Path, fresh_index: dict, overwrite: bool = False):
+        self.out = out = Path(out)
+        if out.exists() and not out.is_dir():
+            raise OutputError(f"--out {out} exists and is not a directory")
+        is_dataset = (out / INDEX_FILE).is_file()
+        # (a .lock alone is what a run killed before writing its index leaves behind)
+        if out.exists() and any(p.name != ".lock" for p in out.iterdir()) and not is_dataset:
+            raise OutputError(
+                f"--out {out} exists, is not empty and is not a meshgpt dataset; "
+                "choose another directory"
+            )
+        out.mkdir(parents=True, exist_ok=True)
+        self._lock = open(out / ".lock", "w")
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock.close()
+            raise OutputError(f"another run is writing {out}") from None
+        try:
+            self.index = self._resume_or_create(fresh_index, is_dataset, overwrite)
+        except BaseException:
+            self.close()
+            raise
+        for name in self.SUBDIRS:
+            (out / name).mkdir(exist_ok=True)
+        for stale in (out / SHARDS_DIR).glob(".shard-*.tmp"):
+            shutil.rmtree(stale, ignore_errors=True)
+        for stale in (out / STAGING_DIR).glob("*/.*.tmp"):
+            stale.unlink(missing_ok=True)
+        self.save()
+
+    def _resume_or_create(self, fresh: dict, is_dataset: bool, overwrite: bool) -> dict:
+        out = self.out
+        if is_dataset and overwrite:
+            existing = read_index(out)  # refuse to delete what is not ours
+            if existing.get("format") != fresh["format"]:
+                raise OutputError(f"--overwrite: {out} holds a {existing.get('format')} dataset")
+            for name in self.SUBDIRS:
+                shutil.rmtree(out / name, ignore_errors=True)
+            (out / INDEX_FILE).unlink()
+            is_dataset = False
+        if not is_dataset:
+            return {**fresh, "complete": False, "shards": []}
+        index = read_index(out, fresh["format"])
+        old, new = index.get("config", {}), fresh["config"]
+        if old != new:
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            raise OutputError(
+                f"{out} was written with a different config ({', '.join(diff)} differ); "
+                "rerun with the original options to resume, or pass --overwrite"
+            )
+        if index.get("plan_digest") != fresh["plan_digest"]:
+            raise OutputError(
+                f"the inputs differ from those of the run that wrote {out}; "
+                "use another --out, or pass --overwrite"
+            )
+        return index
+
+    def save(self) -> None:
+        self.index["shards"].sort(key=lambda s: s["name"])
+        atomic_write_text(self.out / INDEX_FILE, json.dumps(self.index, indent=1) + "\n")
+
+    def written(self) -> set[str]:
+        """Names of the shards in the index whose directories exist."""
+        return {
+            s["name"] for s in self.index["shards"] if (self.out / s["path"]).is_dir()
+        }
+
+    def add_shard(self, entry: dict) -> None:
+        self.index["shards"] = [s for s in self.index["shards"] if s["name"] != entry["name"]]
+        self.index["shards"].append(entry)
+        self.save()
+
+    def finish(self, planned_shards: int, total_keys: tuple[str, ...]) -> None:
+        shards = self.index["shards"]
+        self.index["complete"] = len(shards) == planned_shards
+        self.index["totals"] = {key: sum(s[key] for s in shards) for key in total_keys}
+        self.save()
+        if self.index["complete"]:
+            shutil.rmtree(self.out / STAGING_DIR, ignore_errors=True)
+
+    def close(self) -> None:
+        if not self._lock.closed:
+            fcntl.flock(self._lock, fcntl.LOCK_UN)
+            self._lock.close()

@@ -145,7 +145,7 @@ def test_second_writer_is_refused(sample_tree, small_config, tmp_path):
     out.mkdir()
     with open(out / ".lock", "w") as held:
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        with pytest.raises(DecimateError, match="another decimate run"):
+        with pytest.raises(DecimateError, match="another run is writing"):
             decimate_tree(sample_tree, out, small_config, workers=1)
 
 
