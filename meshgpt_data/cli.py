@@ -186,22 +186,139 @@ def decimate(
 
 
 @app.command()
-def export(
-    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A dataset written by 'decimate'.")],
-    out: Annotated[Path, typer.Option(help="Directory for <synset>/<model_id>.obj and manifest.jsonl.")],
-    variants: Annotated[str, typer.Option(help="'selected' (one mesh per model) or 'all' stored variants.")] = "selected",
+def tokenize(
+    src: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A dataset written by 'decimate'.")] = Path("data/decimated"),
+    out: Annotated[Path, typer.Option(help="Tokenized dataset directory to write (or resume).")] = Path("data/tokenized"),
+    levels: Annotated[int, typer.Option(min=2, max=65536, help="Discretization levels per axis (128 = 7 bits).")] = 128,
+    max_faces: Annotated[int, typer.Option(min=1, help="Reject meshes with more faces after discretization.")] = 800,
+    test_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="Test share of the fine-tuning categories (paper: 0.1).")] = 0.1,
+    split_seed: Annotated[int, typer.Option(help="Seed of the id hash that assigns splits.")] = 0,
+    finetune_category: Annotated[
+        Optional[list[str]], typer.Option(help="Categories split train/test (synset or name, repeatable; default chair, table, bench, lamp).")
+    ] = None,
+    overwrite: Annotated[bool, typer.Option(help="Delete an existing tokenized dataset in --out first.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON summary on stdout.")] = False,
 ) -> None:
-    """Write the kept meshes as OBJ (canonical frame) plus a manifest.jsonl, for MeshLab/Blender."""
-    from .export import export_dataset
+    """Order and discretize every kept mesh (z-y-x vertices, PolyGen face order, 7 bits), with
+    face adjacency and the paper's 9:1 split, into sharded zarr."""
     from .format import FormatError
+    from .tokenize import FINETUNE_SYNSETS, TokenizeConfig, TokenizeError, tokenize_dataset
+
+    try:
+        config = TokenizeConfig(levels, max_faces, test_fraction, split_seed, tuple(finetune_category or FINETUNE_SYNSETS))
+        summary = tokenize_dataset(src, out, config, overwrite=overwrite)
+    except (TokenizeError, FormatError, ValueError) as e:
+        _fail(str(e))
+    report = summary.to_dict()
+    if as_json:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    table = Table(title=f"tokenize → {out}")
+    table.add_column("")
+    table.add_column("count", justify="right")
+    for key in ("models", "meshes", "rejected", "dropped_variants", "resumed_shards"):
+        table.add_row(key, str(report[key]))
+    for split, n in report["splits"].items():
+        table.add_row(f"  split: {split}", str(n))
+    Console().print(table)
+
+
+def _open_or_fail(dataset: Path):
+    from .format import FormatError, read_index
+
+    try:
+        return read_index(dataset)
+    except FormatError as e:
+        _fail(str(e))
+
+
+@app.command()
+def info(
+    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Any dataset this project writes.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Counts, splits, categories, face-count quantiles and provenance of a dataset."""
+    from .toolkit import info as dataset_info
+
+    _open_or_fail(dataset)
+    report = dataset_info(dataset)
+    if as_json:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    console = Console()
+    table = Table(title=f"{report['format']} v{report['version']}: {dataset}")
+    table.add_column("")
+    table.add_column("value", justify="right")
+    for key in ("complete", "shards", "models", "meshes", "rejected"):
+        table.add_row(key, str(report[key]))
+    for reason, n in report["rejection_counts"].items():
+        table.add_row(f"  rejected: {reason}", str(n))
+    for split, n in report.get("splits", {}).items():
+        table.add_row(f"  split: {split}", str(n))
+    for category, n in report["categories"].items():
+        table.add_row(f"  category: {category}", str(n))
+    for q, v in report["selected_faces_quantiles"].items():
+        table.add_row(f"  faces q{q}", f"{v:g}")
+    console.print(table)
+    prov = report["provenance"]
+    console.print(f"source: {prov['source_root']}")
+    console.print("versions: " + ", ".join(f"{k} {v}" for k, v in {**prov["versions"], **prov["worker_versions"]}.items()))
+    console.print("config: " + json.dumps({k: v for k, v in report["config"].items() if k != "angles"}))
+
+
+@app.command()
+def stats(
+    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Any dataset this project writes.")],
+    plot: Annotated[Path, typer.Option(help="PNG file to write the histograms to.")],
+) -> None:
+    """Histograms per category: faces and vertices per mesh, chosen angle, Hausdorff distance, and
+    faces before vs after decimation."""
+    from .toolkit import plot_stats
+
+    _open_or_fail(dataset)
+    err.print(f"wrote {plot_stats(dataset, plot)}")
+
+
+@app.command()
+def verify(
+    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Any dataset this project writes.")],
+    quick: Annotated[bool, typer.Option(help="Checksums and array-level checks only, no per-mesh checks.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Re-check every checksum and invariant; name any truncated or corrupted shard.
+
+    Exit code 0 if the dataset passes, 1 if it does not.
+    """
+    from .toolkit import verify as verify_dataset
+
+    report = verify_dataset(dataset, deep=not quick)
+    if as_json:
+        sys.stdout.write(json.dumps(report.to_dict()) + "\n")
+    else:
+        for problem in report.problems:
+            err.print(f"[red]FAIL[/] {problem}")
+        status = "[green]PASS[/]" if report.ok else f"[red]FAIL[/] ({len(report.problems)} problems)"
+        err.print(f"{status} {dataset}: {report.shards} shards, {report.models} models, {report.meshes} meshes")
+    raise typer.Exit(0 if report.ok else 1)
+
+
+@app.command()
+def export(
+    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A decimated or tokenized dataset.")],
+    out: Annotated[Path, typer.Option(help="Directory for <synset>/<model_id>.<ext> and manifest.jsonl.")],
+    variants: Annotated[str, typer.Option(help="'selected' (one mesh per model) or 'all' stored variants.")] = "selected",
+    format: Annotated[str, typer.Option("--format", help="obj or ply (canonical frame, dequantized), or npz (arrays as stored).")] = "obj",
+) -> None:
+    """Write the kept meshes as OBJ/PLY (for MeshLab/Blender) or NPZ, plus a manifest.jsonl."""
+    from .export import export_dataset
 
     if variants not in ("selected", "all"):
         _fail("--variants must be 'selected' or 'all'")
-    try:
-        summary = export_dataset(dataset, out, variants=variants)
-    except FormatError as e:
-        _fail(str(e))
-    err.print(f"wrote {summary.files} OBJ files for {summary.models} models; manifest {summary.manifest}")
+    if format not in ("obj", "ply", "npz"):
+        _fail("--format must be obj, ply or npz")
+    _open_or_fail(dataset)
+    summary = export_dataset(dataset, out, variants=variants, format=format)
+    err.print(f"wrote {summary.files} {format.upper()} files for {summary.models} models; manifest {summary.manifest}")
 
 
 @app.command()

@@ -15,7 +15,15 @@ from typing import Any
 import numpy as np
 import zarr
 
-from .format import SHARD_ARRAYS, FormatError, check_version, read_index
+from .format import (
+    FORMAT_NAME,
+    SHARD_ARRAYS,
+    TOKENIZED_ARRAYS,
+    TOKENIZED_FORMAT_NAME,
+    FormatError,
+    check_version,
+    read_index,
+)
 
 
 @dataclass
@@ -46,12 +54,13 @@ class StoredModel:
 class Shard:
     """One shard: attributes on opening, arrays whole on first use."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, expected_format: str = FORMAT_NAME):
         self.path = Path(path)
+        self.specs = TOKENIZED_ARRAYS if expected_format == TOKENIZED_FORMAT_NAME else SHARD_ARRAYS
         try:
             group = zarr.open_group(str(self.path), mode="r", zarr_format=3)
             self.attrs: dict[str, Any] = dict(group.attrs)
-            check_version(self.attrs, str(self.path))
+            check_version(self.attrs, str(self.path), expected_format)
         except FormatError:
             raise
         except Exception as e:
@@ -63,7 +72,7 @@ class Shard:
     def arrays(self) -> dict[str, np.ndarray]:
         """Every array of the shard, read whole on first use."""
         try:
-            return {s.name: self._group[s.name][...] for s in SHARD_ARRAYS}
+            return {s.name: self._group[s.name][...] for s in self.specs}
         except Exception as e:
             raise FormatError(f"shard {self.path} is unreadable: {type(e).__name__}: {e}") from e
 
@@ -100,7 +109,7 @@ class DecimatedDataset:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.index = read_index(self.path)
+        self.index = read_index(self.path, FORMAT_NAME)
         self.shard_entries: list[dict] = self.index.get("shards", [])
         self._locations: list[tuple[int, int]] = []
         self._by_id: dict[str, int] = {}

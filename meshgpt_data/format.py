@@ -117,6 +117,81 @@ SHARD_ATTRIBUTES: dict[str, str] = {
 }
 
 
+#: Splits of a tokenized dataset, by code (the value of ``model_split``). The paper: 9:1
+#: train/test for the fine-tuning categories, every other category used for pretraining only.
+SPLITS: tuple[str, ...] = ("train", "test", "pretrain")
+#: Kinds of tokenized meshes, by code (the value of ``mesh_variant``).
+VARIANT_KINDS: tuple[str, ...] = ("selected", "augmentation")
+
+#: Arrays of one tokenized shard. M: models, N: meshes (variants), V/F/E: total quantized
+#: vertices / faces / adjacency pairs, Vf/Ff: total float vertices / faces.
+TOKENIZED_ARRAYS: tuple[ArraySpec, ...] = (
+    ArraySpec("model_split", "uint8", "(M,)", "split code: 0 train, 1 test, 2 pretrain"),
+    ArraySpec("model_source_faces", "int32", "(M,)", "faces of the source file, from decimate"),
+    ArraySpec(
+        "model_mesh_offsets",
+        "int64",
+        "(M+1,)",
+        "model m owns meshes [o[m], o[m+1]); the first of them is its selected variant",
+    ),
+    ArraySpec("mesh_variant", "uint8", "(N,)", "variant kind: 0 selected, 1 augmentation"),
+    ArraySpec("mesh_angle", "float32", "(N,)", "dissolve angle of the variant (degrees), from decimate"),
+    ArraySpec("mesh_hausdorff", "float64", "(N,)", "Hausdorff distance of the variant, from decimate"),
+    ArraySpec("mesh_vertex_offsets", "int64", "(N+1,)", "mesh n owns vertices [o[n], o[n+1])"),
+    ArraySpec("mesh_face_offsets", "int64", "(N+1,)", "mesh n owns faces [o[n], o[n+1])"),
+    ArraySpec(
+        "mesh_adjacency_offsets", "int64", "(N+1,)", "mesh n owns adjacency pairs [o[n], o[n+1])"
+    ),
+    ArraySpec(
+        "mesh_float_vertex_offsets", "int64", "(N+1,)", "mesh n owns float vertices [o[n], o[n+1])"
+    ),
+    ArraySpec(
+        "mesh_float_face_offsets", "int64", "(N+1,)", "mesh n owns float faces [o[n], o[n+1])"
+    ),
+    ArraySpec(
+        "vertices",
+        "uint8",
+        "(V, 3)",
+        "discretized coordinates (x, y, z) in 0..levels-1, sorted by z, then y, then x; "
+        "uint16 when levels > 256",
+    ),
+    ArraySpec(
+        "faces",
+        "int32",
+        "(F, 3)",
+        "indices into the mesh's vertices; each face starts at its smallest index (rotation, "
+        "winding kept); faces sorted by their sorted index triple",
+    ),
+    ArraySpec(
+        "adjacency",
+        "int32",
+        "(E, 2)",
+        "pairs (i, j), i < j, of the mesh's faces that share an edge, sorted",
+    ),
+    ArraySpec(
+        "float_vertices",
+        "float32",
+        "(Vf, 3)",
+        "the decimated variant before discretization (canonical frame), for online augmentation",
+    ),
+    ArraySpec("float_faces", "int32", "(Ff, 3)", "faces of the float mesh, indices into float_vertices"),
+)
+
+TOKENIZED_ATTRIBUTES: dict[str, str] = {
+    "format": f'always "{TOKENIZED_FORMAT_NAME}"',
+    "version": "format version (integer)",
+    "shard": "the shard's name; shard k holds the models of decimated shard k",
+    "levels": "discretization levels per axis (128 = 7 bits)",
+    "model_ids": "list of M model ids, in the order of the model arrays",
+    "model_categories": "list of M category names",
+    "rejections": "list of {id, category, reason, detail}: models whose selected variant fails "
+    "after discretization (too_many_faces, empty)",
+    "dropped_variants": "list of {id, angle, reason}: augmentation variants left out for the same "
+    "reasons",
+    "checksums": "{array name: SHA-256 hex digest of the array's C-order bytes}",
+}
+
+
 class FormatError(RuntimeError):
     """The directory is not a dataset of a format/version this code can read."""
 
@@ -173,7 +248,7 @@ def check_version(meta: dict[str, Any], where: str, expected: str | None = FORMA
     when None) at the version this code reads. Not an assert: ``python -O`` must not skip it."""
     name = meta.get("format")
     if (expected is not None and name != expected) or name not in FORMATS:
-        wanted = expected or " or ".join(map(repr, FORMATS))
+        wanted = repr(expected) if expected else " or ".join(map(repr, FORMATS))
         raise FormatError(f"{where}: format is {name!r}, expected {wanted}")
     version = meta.get("version")
     if version != FORMATS[name]:

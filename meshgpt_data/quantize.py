@@ -47,6 +47,9 @@ WINDING_TIE_RULE = (
 
 _INT64_LIMIT = 1 << 62  # packed keys stay below this (headroom for the winding bit)
 _INT32_LIMIT = 1 << 31
+#: Rank vertices with a presence table instead of a sort when there are at most this many
+#: coordinate cells in their bounding box per vertex (measured break-even: about 14).
+_TABLE_RATIO = 8
 
 
 # --------------------------------------------------------------------------------------------
@@ -194,16 +197,29 @@ def _unique_zyx(qvertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     else:
         offset = qvertices.astype(np.int64) - lo.astype(np.int64)
     key = _pack_key([offset[:, 2], offset[:, 1], offset[:, 0]], spans)
-    first = np.empty(n, dtype=bool)
-    first[0] = True
-    if key is not None:
-        order = np.argsort(key)
-        key = key[order]
-        np.not_equal(key[1:], key[:-1], out=first[1:])
-    else:
+    if key is None:
         order = np.lexsort((qvertices[:, 0], qvertices[:, 1], qvertices[:, 2]))
         s = qvertices[order]
+        first = np.empty(n, dtype=bool)
+        first[0] = True
         np.any(s[1:] != s[:-1], axis=1, out=first[1:])
+    else:
+        key_range = spans[0] * spans[1] * spans[2]
+        if key_range <= _TABLE_RATIO * n:
+            # Dense vertices (unwelded soups: each coordinate cell holds several copies): a
+            # presence table over all cells ranks them in O(cells), cheaper than the sort.
+            present = np.zeros(key_range, dtype=bool)
+            present[key] = True
+            rank = np.cumsum(present, dtype=np.int64)
+            inverse = rank[key] - 1
+            representative = np.empty(int(rank[-1]), dtype=np.int64)
+            representative[inverse] = np.arange(n)
+            return qvertices[representative], inverse
+        order = np.argsort(key)
+        key = key[order]
+        first = np.empty(n, dtype=bool)
+        first[0] = True
+        np.not_equal(key[1:], key[:-1], out=first[1:])
     inverse = np.empty(n, dtype=np.int64)
     inverse[order] = np.cumsum(first) - 1
     return qvertices[order[first]], inverse
@@ -255,7 +271,11 @@ def order_mesh(qvertices, faces) -> tuple[np.ndarray, np.ndarray]:
             f"qvertices must be an integer array (discretize float coordinates first), "
             f"not dtype {qvertices.dtype}"
         )
-    faces = _check_faces(faces, len(qvertices))
+    return _order_checked(qvertices, _check_faces(faces, len(qvertices)))
+
+
+def _order_checked(qvertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`order_mesh` on arrays already validated."""
     if len(faces) == 0:
         return _empty_mesh(qvertices.dtype)
 
@@ -342,7 +362,7 @@ def quantize_mesh(vertices, faces, levels: int = DEFAULT_LEVELS) -> tuple[np.nda
     """
     vertices = _as_points(vertices, "vertices")
     faces = _check_faces(faces, len(vertices))
-    return order_mesh(discretize(vertices, levels), faces)
+    return _order_checked(discretize(vertices, levels), faces)
 
 
 # --------------------------------------------------------------------------------------------
@@ -369,6 +389,8 @@ def face_adjacency(faces) -> np.ndarray:
     """
     faces = _check_faces(faces)
     n_faces = len(faces)
+    if n_faces >= _INT32_LIMIT:
+        raise ValueError(f"{n_faces} faces do not fit the int32 face indices of the result")
     if n_faces < 2:
         return np.empty((0, 2), dtype=np.int32)
     f = faces.astype(np.int64, copy=False)
@@ -422,8 +444,10 @@ def face_adjacency(faces) -> np.ndarray:
 
     # Faces ascend inside a run, so src < dst already; sort and de-duplicate (two faces over
     # the same vertex set share three edges).
-    pair = _pack_key([src, dst], [n_faces, n_faces])
-    pair = np.unique(pair).astype(np.int64, copy=False)  # n_faces**2 < 2**62 for any real F
+    pair = src * n_faces + dst  # < 2**62 as n_faces < 2**31
+    if n_faces * n_faces < _INT32_LIMIT:
+        pair = pair.astype(np.int32)
+    pair = np.unique(pair).astype(np.int64, copy=False)
     out = np.empty((len(pair), 2), dtype=np.int32)
     out[:, 0] = pair // n_faces
     out[:, 1] = pair - out[:, 0].astype(np.int64) * n_faces

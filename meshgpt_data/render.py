@@ -50,7 +50,7 @@ import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-import bpy  # noqa: I001  (bpy first: see the module docstring)
+import bpy  # bpy first: see the module docstring
 import numpy as np
 from mathutils import Vector
 from PIL import Image, ImageDraw, ImageFont
@@ -71,7 +71,7 @@ FRAME_HALF = 0.5
 FRAME_MARGIN = 1.04
 
 #: Linear RGB colours.
-SURFACE_COLOR = (0.62, 0.70, 0.82)
+SURFACE_COLOR = (0.80, 0.87, 1.00)
 WIRE_COLOR = (0.015, 0.015, 0.02)
 #: sRGB 8-bit colours of the composed image.
 BACKGROUND_RGB = (255, 255, 255)
@@ -282,7 +282,10 @@ class _Scene:
             display.render_aa = "8"
             shading = display.shading
             shading.light = "STUDIO"
-            shading.studio_light = "Default"
+            # view-space studio lighting: every visible face is lit (also flipped ones, lighting
+            # is two-sided); outdoor.sl gives the three sides of a box clearly different shades
+            shading.studio_light = "outdoor.sl"
+            shading.use_world_space_lighting = False
             shading.color_type = "MATERIAL"
             shading.show_cavity = False
             shading.show_shadows = False
@@ -306,10 +309,10 @@ class _Scene:
             world.use_nodes = True
             background = world.node_tree.nodes["Background"]
             background.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-            background.inputs["Strength"].default_value = 0.45
+            background.inputs["Strength"].default_value = 0.35
             scene.world = world
             sun_data = self._keep(bpy.data.lights, bpy.data.lights.new("meshgpt_sun", "SUN"))
-            sun_data.energy = 2.6
+            sun_data.energy = 2.2
             sun_data.angle = math.radians(10.0)
             sun = self._keep(bpy.data.objects, bpy.data.objects.new("meshgpt_sun", sun_data))
             # from the front-left-above of the camera, so that the three visible sides differ
@@ -317,7 +320,7 @@ class _Scene:
             sun.rotation_quaternion = Vector((0.35, 1.0, -1.3)).to_track_quat("-Z", "Y")
             scene.collection.objects.link(sun)
 
-    def _material(self, name: str, rgb: tuple[float, float, float]) -> "bpy.types.Material":
+    def _material(self, name: str, rgb: tuple[float, float, float]) -> bpy.types.Material:
         mat = bpy.data.materials.new(name)
         mat.diffuse_color = (*rgb, 1.0)  # workbench, color_type MATERIAL
         mat.roughness = 1.0
@@ -350,7 +353,10 @@ class _Scene:
             mesh.polygons.foreach_set("loop_start", np.arange(0, faces.size, 3, dtype=np.int32))
             # flat shading (new faces are smooth since Blender 4.1): each triangle shows
             mesh.polygons.foreach_set("use_smooth", np.zeros(len(faces), dtype=bool))
-            mesh.update(calc_edges=True)
+            with _stdout_to_stderr():
+                mesh.update(calc_edges=True)
+                # degenerate triangles (a repeated corner) are invalid in Blender: drop them
+                mesh.validate(verbose=False)
             surface = self._material("meshgpt_surface", SURFACE_COLOR)
             wire = self._material("meshgpt_wire", WIRE_COLOR)
             mesh.materials.append(surface)  # index 0: the faces

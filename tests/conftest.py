@@ -60,3 +60,13 @@ def fingerprint(dataset: Path) -> dict:
         attrs = dict(zarr.open_group(str(dataset / entry["path"]), mode="r").attrs)
         shards[entry["name"]] = attrs
     return {"index": index, "shards": shards}
+
+
+@pytest.fixture(scope="session")
+def tokenized(decimated, tmp_path_factory) -> Path:
+    """The reference decimated dataset, tokenized with the default (paper) settings."""
+    from meshgpt_data.tokenize import tokenize_dataset
+
+    out = tmp_path_factory.mktemp("tokenized") / "tok"
+    tokenize_dataset(decimated, out)
+    return out

@@ -1,0 +1,259 @@
+"""The tokenize stage: decimated meshes -> ordered, discretized training shards with splits.
+
+Every kept model's selected variant and augmentation variants go through the one canonical
+:func:`meshgpt_data.quantize.quantize_mesh` (7-bit by default) and
+:func:`meshgpt_data.quantize.face_adjacency`. Tokenized shard k holds the models of decimated shard
+k, in the same order, so the output is deterministic and a rerun resumes shard by shard; each
+shard is written once, by this process, atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import format as fmt
+from .dataset import Shard
+from .quantize import DEFAULT_LEVELS, face_adjacency, quantize_mesh
+from .storage import DatasetDir, OutputError, write_group
+
+#: The paper's fine-tuning categories: chair, table, bench, lamp.
+FINETUNE_SYNSETS: tuple[str, ...] = ("03001627", "04379243", "02828884", "03636649")
+
+
+class TokenizeError(OutputError):
+    pass
+
+
+@dataclass(frozen=True)
+class TokenizeConfig:
+    """Everything that decides what the tokenize stage writes."""
+
+    #: Discretization levels per axis (128 = the paper's 7 bits).
+    levels: int = DEFAULT_LEVELS
+    #: A mesh with more faces after discretization is not stored (its model is rejected if it is
+    #: the selected variant).
+    max_faces: int = 800
+    #: Fraction of each fine-tuning category in the test split (paper: 9:1).
+    test_fraction: float = 0.1
+    #: Seed of the split hash.
+    split_seed: int = 0
+    #: Categories split train/test (synset ids or category names); all others are "pretrain".
+    finetune_categories: tuple[str, ...] = FINETUNE_SYNSETS
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "levels", int(self.levels))
+        object.__setattr__(self, "max_faces", int(self.max_faces))
+        object.__setattr__(self, "test_fraction", float(self.test_fraction))
+        object.__setattr__(self, "split_seed", int(self.split_seed))
+        object.__setattr__(self, "finetune_categories", tuple(self.finetune_categories))
+        if not 2 <= self.levels <= 1 << 16:
+            raise ValueError("levels must be between 2 and 65536")
+        if not 0.0 <= self.test_fraction <= 1.0:
+            raise ValueError("test_fraction must lie in [0, 1]")
+        if self.max_faces < 1:
+            raise ValueError("max_faces must be at least 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["finetune_categories"] = list(self.finetune_categories)
+        return d
+
+
+def split_of(model_id: str, category: str, config: TokenizeConfig) -> str:
+    """``"train"``, ``"test"`` or ``"pretrain"`` for a model, from a hash of its id.
+
+    A model of a fine-tuning category (its synset, the part of the id before ``/``, or its
+    category name is listed) is in ``test`` when ``sha256(f"{split_seed}:{model_id}")``, read as
+    a number in [0, 1), is below ``test_fraction``; adding models never moves existing ones.
+    """
+    wanted = {c.lower() for c in config.finetune_categories}
+    synset = model_id.split("/", 1)[0]
+    if synset.lower() not in wanted and category.lower() not in wanted:
+        return "pretrain"
+    digest = hashlib.sha256(f"{config.split_seed}:{model_id}".encode()).digest()
+    u = int.from_bytes(digest[:8], "big") / 2.0**64
+    return "test" if u < config.test_fraction else "train"
+
+
+@dataclass
+class TokenizeSummary:
+    out: str
+    models: int
+    meshes: int
+    rejected: int
+    dropped_variants: int
+    resumed_shards: int
+    splits: dict[str, int]
+    seconds: float
+    rejections: list[dict[str, str]] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self) | {"seconds": round(self.seconds, 3)}
+
+
+def tokenize_shard(shard: Shard, config: TokenizeConfig) -> tuple[dict[str, np.ndarray], dict]:
+    """Arrays and attributes of the tokenized version of one decimated shard."""
+    model_rows, mesh_rows = [], []
+    rejections, dropped = [], []
+    for m in range(len(shard.ids)):
+        model = shard.model(m)
+        meshes = []
+        for v in model.variants:
+            q, f = quantize_mesh(v.vertices, v.faces, config.levels)
+            reason = ""
+            if len(f) == 0:
+                reason = "empty"
+            elif len(f) > config.max_faces:
+                reason = "too_many_faces"
+            if reason and v.selected:
+                detail = (
+                    f"every face collapsed when discretized to {config.levels} levels"
+                    if reason == "empty"
+                    else f"{len(f)} faces after discretization > {config.max_faces}"
+                )
+                rejections.append(
+                    {"id": model.id, "category": model.category, "reason": reason, "detail": detail}
+                )
+                break
+            if reason:
+                dropped.append({"id": model.id, "angle": v.angle, "reason": reason})
+                continue
+            meshes.append((0 if v.selected else 1, v, q, f, face_adjacency(f)))
+        else:
+            model_rows.append((model, split_of(model.id, model.category, config)))
+            mesh_rows.append(meshes)
+    flat = [mesh for meshes in mesh_rows for mesh in meshes]
+
+    def offsets(counts) -> np.ndarray:
+        return np.concatenate([[0], np.cumsum(list(counts), dtype=np.int64)]).astype(np.int64)
+
+    def cat(parts, dtype, width) -> np.ndarray:
+        return np.concatenate(parts).astype(dtype) if parts else np.zeros((0, width), dtype)
+
+    coord = np.uint8 if config.levels <= 256 else np.uint16
+    arrays = {
+        "model_split": np.array([fmt.SPLITS.index(s) for _, s in model_rows], np.uint8),
+        "model_source_faces": np.array([m.source_faces for m, _ in model_rows], np.int32),
+        "model_mesh_offsets": offsets(len(meshes) for meshes in mesh_rows),
+        "mesh_variant": np.array([kind for kind, *_ in flat], np.uint8),
+        "mesh_angle": np.array([v.angle for _, v, *_ in flat], np.float32),
+        "mesh_hausdorff": np.array([v.hausdorff for _, v, *_ in flat], np.float64),
+        "mesh_vertex_offsets": offsets(len(q) for _, _, q, _, _ in flat),
+        "mesh_face_offsets": offsets(len(f) for _, _, _, f, _ in flat),
+        "mesh_adjacency_offsets": offsets(len(e) for *_, e in flat),
+        "mesh_float_vertex_offsets": offsets(len(v.vertices) for _, v, *_ in flat),
+        "mesh_float_face_offsets": offsets(len(v.faces) for _, v, *_ in flat),
+        "vertices": cat([q for _, _, q, _, _ in flat], coord, 3),
+        "faces": cat([f for _, _, _, f, _ in flat], np.int32, 3),
+        "adjacency": cat([e for *_, e in flat], np.int32, 2),
+        "float_vertices": cat([v.vertices for _, v, *_ in flat], np.float32, 3),
+        "float_faces": cat([v.faces for _, v, *_ in flat], np.int32, 3),
+    }
+    attrs = {
+        "format": fmt.TOKENIZED_FORMAT_NAME,
+        "version": fmt.TOKENIZED_FORMAT_VERSION,
+        "shard": shard.attrs["shard"],
+        "levels": config.levels,
+        "model_ids": [model.id for model, _ in model_rows],
+        "model_categories": [model.category for model, _ in model_rows],
+        "rejections": rejections,
+        "dropped_variants": dropped,
+    }
+    return arrays, attrs
+
+
+def _plan_digest(decimate_index: dict, config: TokenizeConfig) -> str:
+    h = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode())
+    h.update(json.dumps(decimate_index.get("shards", []), sort_keys=True).encode())
+    h.update(str(decimate_index.get("plan_digest")).encode())
+    return h.hexdigest()
+
+
+def tokenize_dataset(
+    source: str | os.PathLike,
+    out: str | os.PathLike,
+    config: TokenizeConfig = TokenizeConfig(),
+    overwrite: bool = False,
+    progress=None,
+) -> TokenizeSummary:
+    """Tokenize a decimated dataset (``source``) into ``out``; resumes a partial ``out``.
+
+    ``progress``, if given, has ``start(total, done)`` and ``advance(n)`` (models).
+    """
+    t0 = time.perf_counter()
+    source, out = Path(source), Path(out)
+    decimate_index = fmt.read_index(source, fmt.FORMAT_NAME)
+    if not decimate_index.get("complete"):
+        raise TokenizeError(
+            f"{source} is an incomplete decimate run; finish it (rerun decimate) first"
+        )
+    fresh = {
+        "format": fmt.TOKENIZED_FORMAT_NAME,
+        "version": fmt.TOKENIZED_FORMAT_VERSION,
+        "stage": "tokenize",
+        "source": str(source.resolve()),
+        "config": config.to_dict(),
+        "plan_digest": _plan_digest(decimate_index, config),
+        "splits_rule": "fine-tuning categories: test if sha256('<split_seed>:<id>') as a number "
+        "in [0,1) < test_fraction, else train; other categories: pretrain",
+        "decimate": decimate_index,
+    }
+    try:
+        directory = DatasetDir(out, fresh, overwrite)
+    except OutputError as e:
+        raise TokenizeError(str(e)) from None
+    try:
+        written = directory.written()
+        todo = [s for s in decimate_index["shards"] if s["name"] not in written]
+        if progress:
+            total = sum(s["kept"] for s in decimate_index["shards"])
+            progress.start(total, total - sum(s["kept"] for s in todo))
+        for entry in todo:
+            shard = Shard(source / entry["path"])
+            arrays, attrs = tokenize_shard(shard, config)
+            path = out / fmt.SHARDS_DIR / f"{entry['name']}.zarr"
+            write_group(path, arrays, attrs)
+            splits = np.bincount(arrays["model_split"], minlength=len(fmt.SPLITS))
+            directory.add_shard(
+                {
+                    "name": entry["name"],
+                    "path": f"{fmt.SHARDS_DIR}/{path.name}",
+                    "models": len(attrs["model_ids"]),
+                    "meshes": int(len(arrays["mesh_variant"])),
+                    "rejected": len(attrs["rejections"]),
+                    "dropped_variants": len(attrs["dropped_variants"]),
+                    "faces": int(len(arrays["faces"])),
+                    **{f"split_{name}": int(n) for name, n in zip(fmt.SPLITS, splits)},
+                }
+            )
+            if progress:
+                progress.advance(len(shard.ids))
+        keys = ("models", "meshes", "rejected", "dropped_variants", "faces")
+        directory.finish(len(decimate_index["shards"]), keys + tuple(f"split_{s}" for s in fmt.SPLITS))
+        index = directory.index
+    finally:
+        directory.close()
+    rejections = []
+    for entry in index["shards"]:
+        rejections.extend(Shard(out / entry["path"], fmt.TOKENIZED_FORMAT_NAME).attrs["rejections"])
+    totals = index["totals"]
+    return TokenizeSummary(
+        out=str(out),
+        models=totals["models"],
+        meshes=totals["meshes"],
+        rejected=totals["rejected"],
+        dropped_variants=totals["dropped_variants"],
+        resumed_shards=len(written),
+        splits={s: totals[f"split_{s}"] for s in fmt.SPLITS},
+        seconds=time.perf_counter() - t0,
+        rejections=rejections,
+    )

@@ -1,0 +1,186 @@
+"""Reading a tokenized dataset: ``len``, access by position or id, shard-order iteration, filters.
+
+A shard's arrays are read whole on first use (one zarr call per array) and kept; every mesh is
+then a handful of numpy slices. One zarr call per mesh would cost about a millisecond each.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .dataset import Shard
+from .format import SPLITS, TOKENIZED_FORMAT_NAME, VARIANT_KINDS, read_index
+
+
+@dataclass
+class TokenizedMesh:
+    """One stored mesh (a model's selected variant or one of its augmentation variants).
+
+    vertices : (V, 3) uint8 (uint16 when levels > 256), discretized, sorted z, y, x.
+    faces : (F, 3) int32, canonical order.
+    adjacency : (E, 2) int32, pairs of faces sharing an edge, i < j.
+    float_vertices : (Vf, 3) float32 and float_faces : (Ff, 3) int32, the mesh before
+    discretization, for online augmentation.
+    """
+
+    id: str
+    category: str
+    split: str
+    variant: str
+    angle: float
+    hausdorff: float
+    vertices: np.ndarray
+    faces: np.ndarray
+    adjacency: np.ndarray
+    float_vertices: np.ndarray
+    float_faces: np.ndarray
+
+
+def _as_set(value: str | Iterable[str] | None) -> set[str] | None:
+    if value is None:
+        return None
+    return {value} if isinstance(value, str) else set(value)
+
+
+class TokenizedDataset:
+    """A tokenized dataset, or a filtered view of one.
+
+    ``split``: "train", "test", "pretrain" (or several); ``category``: names or synset ids;
+    ``variant``: "selected" (default: one mesh per model), "augmentation" or "all".
+
+    >>> ds = TokenizedDataset("data/tokenized", split="train")    # doctest: +SKIP
+    >>> mesh = ds[0]; mesh.vertices.shape, mesh.faces.shape         # doctest: +SKIP
+    """
+
+    def __init__(self, path: str | Path, split=None, category=None, variant: str = "selected"):
+        self.path = Path(path)
+        self.index = read_index(self.path, TOKENIZED_FORMAT_NAME)
+        self.levels = int(self.index["config"]["levels"])
+        self._shards: list[Shard] = []
+        ids, categories, splits, first, count, kinds, mesh_shard, mesh_local = [], [], [], [], [], [], [], []
+        n_meshes = 0
+        for s, entry in enumerate(self.index["shards"]):
+            shard = Shard(self.path / entry["path"], TOKENIZED_FORMAT_NAME)
+            self._shards.append(shard)
+            group = shard._group
+            offsets = group["model_mesh_offsets"][...]
+            ids += shard.attrs["model_ids"]
+            categories += shard.attrs["model_categories"]
+            splits.append(group["model_split"][...])
+            first.append(offsets[:-1] + n_meshes)
+            count.append(np.diff(offsets))
+            kinds.append(group["mesh_variant"][...])
+            mesh_shard.append(np.full(offsets[-1], s, np.int32))
+            mesh_local.append(np.arange(offsets[-1], dtype=np.int64))
+            n_meshes += int(offsets[-1])
+
+        def cat(parts, dtype):
+            return np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)
+
+        self.model_ids: list[str] = ids
+        self.model_categories: list[str] = categories
+        self.model_split = cat(splits, np.uint8)
+        self._model_first = cat(first, np.int64)
+        self._model_count = cat(count, np.int64)
+        self._mesh_variant = cat(kinds, np.uint8)
+        self._mesh_shard = cat(mesh_shard, np.int32)
+        self._mesh_local = cat(mesh_local, np.int64)
+        self._mesh_model = np.repeat(np.arange(len(ids)), self._model_count)
+        self._row = {model_id: i for i, model_id in enumerate(ids)}
+        self._select = self._selection(split, category, variant)
+
+    # -- filtering ----------------------------------------------------------------------------
+    def _selection(self, split, category, variant) -> np.ndarray:
+        if variant not in ("selected", "augmentation", "all"):
+            raise ValueError("variant must be 'selected', 'augmentation' or 'all'")
+        keep = np.ones(len(self._mesh_variant), bool)
+        if variant != "all":
+            keep &= self._mesh_variant == VARIANT_KINDS.index(variant)
+        splits = _as_set(split)
+        if splits is not None:
+            unknown = splits - set(SPLITS)
+            if unknown:
+                raise ValueError(f"unknown split {sorted(unknown)}; splits are {SPLITS}")
+            codes = [SPLITS.index(s) for s in splits]
+            keep &= np.isin(self.model_split, codes)[self._mesh_model]
+        cats = _as_set(category)
+        if cats is not None:
+            match = np.array(
+                [c in cats or i.split("/", 1)[0] in cats for i, c in zip(self.model_ids, self.model_categories)],
+                bool,
+            )
+            keep &= match[self._mesh_model] if len(match) else keep
+        return np.flatnonzero(keep)
+
+    def filter(self, split=None, category=None, variant: str = "selected") -> "TokenizedDataset":
+        """A view with other filters, sharing this dataset's loaded shards."""
+        view = object.__new__(TokenizedDataset)
+        view.__dict__.update(self.__dict__)
+        view._select = self._selection(split, category, variant)
+        return view
+
+    # -- access -------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._select)
+
+    def mesh(self, g: int) -> TokenizedMesh:
+        """The mesh at global mesh index ``g`` (ignoring the filters)."""
+        shard = self._shards[self._mesh_shard[g]]
+        a = shard.arrays
+        n = self._mesh_local[g]
+        m = self._mesh_model[g]
+
+        def rows(name: str, offsets: str) -> np.ndarray:
+            o = a[offsets]
+            return a[name][o[n] : o[n + 1]]
+
+        return TokenizedMesh(
+            id=self.model_ids[m],
+            category=self.model_categories[m],
+            split=SPLITS[self.model_split[m]],
+            variant=VARIANT_KINDS[a["mesh_variant"][n]],
+            angle=float(a["mesh_angle"][n]),
+            hausdorff=float(a["mesh_hausdorff"][n]),
+            vertices=rows("vertices", "mesh_vertex_offsets"),
+            faces=rows("faces", "mesh_face_offsets"),
+            adjacency=rows("adjacency", "mesh_adjacency_offsets"),
+            float_vertices=rows("float_vertices", "mesh_float_vertex_offsets"),
+            float_faces=rows("float_faces", "mesh_float_face_offsets"),
+        )
+
+    def __getitem__(self, key: int | str) -> TokenizedMesh:
+        """By position in this view, or by model id (that model's selected variant)."""
+        if isinstance(key, str):
+            if key not in self._row:
+                raise KeyError(f"no model {key!r} in {self.path}")
+            return self.mesh(int(self._model_first[self._row[key]]))
+        if key < 0:
+            key += len(self._select)
+        return self.mesh(int(self._select[key]))
+
+    def __iter__(self) -> Iterator[TokenizedMesh]:
+        for g in self._select:
+            yield self.mesh(int(g))
+
+    def __contains__(self, model_id: str) -> bool:
+        return model_id in self._row
+
+    def variants(self, key: int | str) -> list[TokenizedMesh]:
+        """Every stored mesh of a model (by id, or of the item at a position), selected first."""
+        m = self._row[key] if isinstance(key, str) else int(self._mesh_model[self._select[key]])
+        first = int(self._model_first[m])
+        return [self.mesh(g) for g in range(first, first + int(self._model_count[m]))]
+
+    def model_mesh_range(self, i: int) -> tuple[int, int]:
+        """Global mesh indices ``[start, stop)`` of the model of item ``i`` (for random variants)."""
+        m = int(self._mesh_model[self._select[i]])
+        first = int(self._model_first[m])
+        return first, first + int(self._model_count[m])
+
+    @property
+    def rejections(self) -> list[dict[str, str]]:
+        return [r for shard in self._shards for r in shard.attrs["rejections"]]

@@ -1,0 +1,97 @@
+"""torch Dataset over a tokenized dataset, with the paper's online augmentation, and a collate
+function that pads faces and adjacency.
+
+Kept in the model package so that ``meshgpt_data`` imports without torch.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from meshgpt_data.augment import augmented_tokens
+from meshgpt_data.tokenized import TokenizedDataset
+
+PAD = -1
+
+
+class MeshTokenDataset(Dataset):
+    """One item per model (its selected variant), or per stored mesh with ``variant="all"``.
+
+    With ``augment=True`` each access picks one of the model's stored variants at random
+    (decimation augmentation below delta), scales, renormalises and shifts its float vertices
+    and re-discretizes them with the canonical ``quantize_mesh``; otherwise the stored tokens are
+    returned as they are. Randomness comes from ``seed``, the item index and an epoch counter
+    (:meth:`set_epoch`), so runs are reproducible whatever the worker count.
+
+    Items: ``{"vertices": (V, 3) int64, "faces": (F, 3) int64, "adjacency": (E, 2) int64,
+    "index": int}``.
+    """
+
+    def __init__(
+        self,
+        path: str | Path | TokenizedDataset,
+        split=None,
+        category=None,
+        variant: str = "selected",
+        augment: bool = False,
+        seed: int = 0,
+    ):
+        base = path if isinstance(path, TokenizedDataset) else TokenizedDataset(path)
+        self.data = base.filter(split=split, category=category, variant=variant)
+        self.augment = augment
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def __getitem__(self, i: int) -> dict:
+        if self.augment:
+            rng = np.random.default_rng((self.seed, self.epoch, i))
+            start, stop = self.data.model_mesh_range(i)
+            mesh = self.data.mesh(int(rng.integers(start, stop)))
+            q, f, adj = augmented_tokens(mesh.float_vertices, mesh.float_faces, rng, self.data.levels)
+        else:
+            mesh = self.data[i]
+            q, f, adj = mesh.vertices, mesh.faces, mesh.adjacency
+        return {
+            "vertices": torch.from_numpy(q.astype(np.int64)),
+            "faces": torch.from_numpy(f.astype(np.int64)),
+            "adjacency": torch.from_numpy(adj.astype(np.int64)),
+            "index": i,
+        }
+
+
+def collate_meshes(items: list[dict]) -> dict:
+    """Pad a batch: ``vertices (B, Vmax, 3)``, ``faces (B, Fmax, 3)``, ``adjacency (B, Emax, 2)``
+    filled with -1 past each mesh's length, plus ``vertex_counts``, ``face_counts``,
+    ``adjacency_counts`` (B,) and ``face_mask (B, Fmax)`` bool."""
+
+    def pad(key: str, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+        counts = torch.tensor([len(item[key]) for item in items], dtype=torch.int64)
+        out = torch.full((len(items), int(counts.max()) if len(items) else 0, width), PAD, dtype=torch.int64)
+        for b, item in enumerate(items):
+            out[b, : len(item[key])] = item[key]
+        return out, counts
+
+    vertices, vertex_counts = pad("vertices", 3)
+    faces, face_counts = pad("faces", 3)
+    adjacency, adjacency_counts = pad("adjacency", 2)
+    face_mask = torch.arange(faces.shape[1])[None, :] < face_counts[:, None]
+    return {
+        "vertices": vertices,
+        "faces": faces,
+        "adjacency": adjacency,
+        "vertex_counts": vertex_counts,
+        "face_counts": face_counts,
+        "adjacency_counts": adjacency_counts,
+        "face_mask": face_mask,
+        "index": torch.tensor([item["index"] for item in items], dtype=torch.int64),
+    }
