@@ -303,6 +303,25 @@ def verify(
 
 
 @app.command()
+def preview(
+    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A decimated or tokenized dataset.")],
+    out: Annotated[Path, typer.Option(help="PNG file to write.")],
+    ids: Annotated[Optional[list[str]], typer.Option("--ids", help="Model ids to show (repeatable; default: the first --count).")] = None,
+    count: Annotated[int, typer.Option(min=1, help="How many models when --ids is not given.")] = 6,
+    cell_size: Annotated[int, typer.Option(min=64, help="Pixels per cell.")] = 256,
+) -> None:
+    """Render a grid: original beside decimated beside quantized, with visible edges (Blender)."""
+    from .toolkit import preview as render_preview
+
+    _open_or_fail(dataset)
+    try:
+        path = render_preview(dataset, out, ids=ids, count=count, cell_size=cell_size)
+    except KeyError as e:
+        _fail(str(e))
+    err.print(f"wrote {path}")
+
+
+@app.command()
 def export(
     dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A decimated or tokenized dataset.")],
     out: Annotated[Path, typer.Option(help="Directory for <synset>/<model_id>.<ext> and manifest.jsonl.")],

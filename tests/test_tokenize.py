@@ -250,3 +250,21 @@ def test_tokenize_cli(decimated, tmp_path):
     assert report["models"] == len(DecimatedDataset(decimated)) and set(report["splits"]) == {"train", "test", "pretrain"}
     r = runner.invoke(app, ["tokenize", str(tmp_path / "t"), "--out", str(tmp_path / "t2")])
     assert r.exit_code == 2 and "expected 'meshgpt-decimated'" in flat(r.output)
+
+
+def test_preview_grid(tokenized, decimated, tmp_path):
+    from PIL import Image
+
+    from meshgpt_data.render import grid_size
+
+    ids = TokenizedDataset(tokenized).model_ids[:2]
+    png = tmp_path / "preview.png"
+    args = ["preview", str(tokenized), "--out", str(png), "--cell-size", "96"]
+    r = runner.invoke(app, args + sum((["--ids", i] for i in ids), []))
+    assert r.exit_code == 0, r.output
+    with Image.open(png) as im:
+        assert im.size == grid_size(2, 3, 96, titles=True)
+        pixels = np.asarray(im.convert("L"))
+    assert pixels.std() > 20  # meshes were drawn
+    r = runner.invoke(app, ["preview", str(decimated), "--out", str(png), "--ids", "no/such"])
+    assert r.exit_code == 2 and "no/such" in flat(r.output)
