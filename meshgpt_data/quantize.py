@@ -189,14 +189,15 @@ def _unique_zyx(qvertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Returns ``unique : (U, 3)`` (input dtype) and ``inverse : (V,) int64``.
     """
     n = len(qvertices)
-    lo = qvertices.min(axis=0)
-    hi = qvertices.max(axis=0)
-    spans = [int(hi[i]) - int(lo[i]) + 1 for i in (2, 1, 0)]
+    # Column by column: numpy reduces a (V, 3) array along axis 0 far slower than three columns.
+    zyx = [qvertices[:, 2], qvertices[:, 1], qvertices[:, 0]]
+    lo = [int(c.min()) for c in zyx]
+    spans = [int(c.max()) - low + 1 for c, low in zip(zyx, lo)]
     if qvertices.dtype == np.uint64:  # subtract first: the values may not fit int64
-        offset = (qvertices - lo).astype(np.int64)
+        offsets = [(c - np.uint64(low)).astype(np.int64) for c, low in zip(zyx, lo)]
     else:
-        offset = qvertices.astype(np.int64) - lo.astype(np.int64)
-    key = _pack_key([offset[:, 2], offset[:, 1], offset[:, 0]], spans)
+        offsets = [c.astype(np.int64) - low for c, low in zip(zyx, lo)]
+    key = _pack_key(offsets, spans)
     if key is None:
         order = np.lexsort((qvertices[:, 0], qvertices[:, 1], qvertices[:, 2]))
         s = qvertices[order]
@@ -210,8 +211,9 @@ def _unique_zyx(qvertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             # presence table over all cells ranks them in O(cells), cheaper than the sort.
             present = np.zeros(key_range, dtype=bool)
             present[key] = True
-            rank = np.cumsum(present, dtype=np.int64)
-            inverse = rank[key] - 1
+            rank = np.cumsum(present, dtype=np.int32)  # key_range < 2**31 here
+            inverse = rank[key].astype(np.int64)
+            inverse -= 1
             representative = np.empty(int(rank[-1]), dtype=np.int64)
             representative[inverse] = np.arange(n)
             return qvertices[representative], inverse
@@ -282,15 +284,13 @@ def _order_checked(qvertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     # 1 + 3. Ranking distinct coordinates in (z, y, x) order merges coincident vertices and gives
     # the final vertex order in one sort; dropping unused vertices later keeps that order.
     unique, inverse = _unique_zyx(qvertices)
-    f = inverse[faces]  # (F, 3) int64
-    f0, f1, f2 = f[:, 0], f[:, 1], f[:, 2]
+    f0, f1, f2 = inverse[faces[:, 0]], inverse[faces[:, 1]], inverse[faces[:, 2]]  # (F,) int64
 
     # 2a. Degenerate faces (a repeated index, including ones created by merging).
     keep = (f0 != f1) & (f1 != f2) & (f2 != f0)
     if not keep.all():
-        f = f[keep]
-        f0, f1, f2 = f[:, 0], f[:, 1], f[:, 2]
-    if len(f) == 0:
+        f0, f1, f2 = f0[keep], f1[keep], f2[keep]
+    if len(f0) == 0:
         return _empty_mesh(qvertices.dtype)
 
     # 4 + 5. Describe each face by its sorted triple (a, b, c) and one winding bit: 0 when the

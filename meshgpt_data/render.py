@@ -367,7 +367,7 @@ class _Scene:
             mod.offset = 0.0  # centred on the surface: half of each tube stands out of it
             mod.use_replace = False  # keep the faces
             mod.use_boundary = True
-            mod.use_even_offset = False  # even offset makes spikes at sliver triangles
+            mod.use_even_offset = True
             mod.use_relative_offset = False
             mod.use_crease = False
             mod.material_offset = 1
