@@ -211,12 +211,13 @@ def _unique_zyx(qvertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             # presence table over all cells ranks them in O(cells), cheaper than the sort.
             present = np.zeros(key_range, dtype=bool)
             present[key] = True
-            rank = np.cumsum(present, dtype=np.int32)  # key_range < 2**31 here
+            # (a uint8 view: numpy's cumsum over bool is several times slower)
+            rank = np.cumsum(present.view(np.uint8), dtype=np.int32)  # key_range < 2**31
             inverse = rank[key].astype(np.int64)
             inverse -= 1
             representative = np.empty(int(rank[-1]), dtype=np.int64)
             representative[inverse] = np.arange(n)
-            return qvertices[representative], inverse
+            return np.take(qvertices, representative, axis=0), inverse
         order = np.argsort(key)
         key = key[order]
         first = np.empty(n, dtype=bool)
@@ -224,7 +225,8 @@ def _unique_zyx(qvertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         np.not_equal(key[1:], key[:-1], out=first[1:])
     inverse = np.empty(n, dtype=np.int64)
     inverse[order] = np.cumsum(first) - 1
-    return qvertices[order[first]], inverse
+    # np.take: several times faster than fancy indexing on narrow (V, 3) rows
+    return np.take(qvertices, order[first], axis=0), inverse
 
 
 def _empty_mesh(dtype) -> tuple[np.ndarray, np.ndarray]:
@@ -338,7 +340,7 @@ def _order_checked(qvertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     if used.all():
         return unique, out.astype(np.int32)
     remap = np.cumsum(used, dtype=np.int64) - 1
-    return unique[used], remap[out].astype(np.int32)
+    return np.take(unique, np.flatnonzero(used), axis=0), remap[out].astype(np.int32)
 
 
 def quantize_mesh(vertices, faces, levels: int = DEFAULT_LEVELS) -> tuple[np.ndarray, np.ndarray]:
