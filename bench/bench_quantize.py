@@ -41,11 +41,13 @@ def shape_mix(n_faces: int, seed: int = 0) -> dict[str, tuple[np.ndarray, np.nda
     box = trimesh.creation.box()
     while len(box.faces) * 2 < n_faces:  # 12 * 4**k faces, nearest from below-ish
         box = box.subdivide()
-    uv = max(3, int(round(np.sqrt(n_faces / 4))))
+    uv = max(3, round(np.sqrt(n_faces / 4)))
     meshes = {
         "icosphere": trimesh.creation.icosphere(subdivisions=ico_level),
         "uv_sphere": trimesh.creation.uv_sphere(count=[uv, uv]),
-        "cylinder": trimesh.creation.cylinder(radius=0.2, height=1.0, sections=max(3, n_faces // 4)),
+        "cylinder": trimesh.creation.cylinder(
+            radius=0.2, height=1.0, sections=max(3, n_faces // 4)
+        ),
         "box": box,
     }
     out = {k: (unit_box(np.asarray(m.vertices)), np.asarray(m.faces)) for k, m in meshes.items()}
@@ -82,9 +84,9 @@ def throughput(repeat: int) -> list[dict]:
     for size in SIZES:
         for name, (v, f) in shape_mix(size).items():
             qv, qf = quantize_mesh(v, f)
-            t_quantize = best_time(lambda: quantize_mesh(v, f), repeat)
-            t_adjacency = best_time(lambda: face_adjacency(qf), repeat)
-            t_both = best_time(lambda: face_adjacency(quantize_mesh(v, f)[1]), repeat)
+            t_quantize = best_time(lambda v=v, f=f: quantize_mesh(v, f), repeat)
+            t_adjacency = best_time(lambda qf=qf: face_adjacency(qf), repeat)
+            t_both = best_time(lambda v=v, f=f: face_adjacency(quantize_mesh(v, f)[1]), repeat)
             rows.append(
                 dict(
                     size=size,
@@ -140,12 +142,15 @@ def main() -> None:
         throughput=throughput(args.repeat),
         dense_800=dense_comparison(args.repeat),
     )
-    sizes = {}
+    # Per size, over shapes: the median and the slowest shape's rate. (Not total faces over
+    # total time: the dense cylinder collapses to a few hundred faces at 7 bits and would
+    # dominate such a figure.)
+    rates: dict[int, list[float]] = {}
     for row in report["throughput"]:
-        s = sizes.setdefault(row["size"], [0, 0.0])
-        s[0] += row["faces_in"]
-        s[1] += row["total_s"]
-    report["mix_faces_per_s"] = {size: n / t for size, (n, t) in sizes.items()}
+        rates.setdefault(row["size"], []).append(row["faces_per_s"])
+    report["faces_per_s_by_size"] = {
+        size: dict(median=float(np.median(r)), slowest=float(min(r))) for size, r in rates.items()
+    }
 
     if args.json:
         print(json.dumps(report, indent=2))
@@ -163,9 +168,9 @@ def main() -> None:
             f"{r['quantize_s'] * 1e3:>8.3f}ms {r['adjacency_s'] * 1e3:>8.3f}ms "
             f"{r['total_s'] * 1e3:>8.3f}ms {r['faces_per_s']:>11,.0f}"
         )
-    print("mix (all shapes of a size, total faces / total time):")
-    for size, rate in report["mix_faces_per_s"].items():
-        print(f"{size:>7} faces: {rate:>12,.0f} faces/s")
+    print("faces/s over the shapes of each size:")
+    for size, r in report["faces_per_s_by_size"].items():
+        print(f"{size:>7} faces: median {r['median']:>12,.0f}   slowest {r['slowest']:>12,.0f}")
     d = report["dense_800"]
     print(
         f"face_adjacency at {d['faces']} faces ({d['pairs']} pairs): sorted edges "

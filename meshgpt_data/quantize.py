@@ -289,7 +289,7 @@ def _order_checked(qvertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     f0, f1, f2 = inverse[faces[:, 0]], inverse[faces[:, 1]], inverse[faces[:, 2]]  # (F,) int64
 
     # 2a. Degenerate faces (a repeated index, including ones created by merging).
-    keep = (f0 != f1) & (f1 != f2) & (f2 != f0)
+    keep = (f0 != f1) & (f1 != f2)
     if not keep.all():
         f0, f1, f2 = f0[keep], f1[keep], f2[keep]
     if len(f0) == 0:
@@ -488,8 +488,7 @@ def adjacency_csr(pairs, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"pairs must be an integer array, not dtype {pairs.dtype}")
     if pairs.size and (pairs.min() < 0 or pairs.max() >= n_faces):
         raise ValueError(
-            f"pairs reference faces {int(pairs.min())}..{int(pairs.max())} but n_faces is "
-            f"{n_faces}"
+            f"pairs reference faces {int(pairs.min())}..{int(pairs.max())} but n_faces is {n_faces}"
         )
     p = pairs.astype(np.int64, copy=False)
     src = np.concatenate([p[:, 0], p[:, 1]])

@@ -1,14 +1,19 @@
 #!/usr/bin/env bash
-# Quickstart on the bundled sample data: sample -> decimate -> export, in one command.
+# Quickstart on the bundled sample data, in one command:
+#   sample -> decimate -> tokenize -> verify -> export -> stats -> preview
 #
 #   bash pipelines/quickstart.sh [WORKDIR]      (default WORKDIR: data/quickstart)
 #
-# Writes WORKDIR/shapenet (a ShapeNetCore v2-style sample tree), WORKDIR/decimated (the sharded
-# zarr dataset) and WORKDIR/export (OBJ files + manifest.jsonl to open in MeshLab or Blender).
-# Rerunning resumes / reuses what is already there.
+# Writes under WORKDIR: shapenet/ (a ShapeNetCore v2-style sample tree), decimated/ and
+# tokenized/ (sharded zarr datasets), export/ (OBJ files + manifest.jsonl to open in MeshLab or
+# Blender), stats.png and preview.png. Rerunning resumes / reuses what is already there.
 set -euo pipefail
 work="${1:-data/quickstart}"
 meshgpt-data sample "$work/shapenet" --count 3 --seed 0
 meshgpt-data decimate "$work/shapenet" --out "$work/decimated"
+meshgpt-data tokenize "$work/decimated" --out "$work/tokenized"
+meshgpt-data verify "$work/tokenized"
 meshgpt-data export "$work/decimated" --out "$work/export" --variants all
-echo "done: dataset in $work/decimated, meshes in $work/export (see manifest.jsonl)"
+meshgpt-data stats "$work/tokenized" --plot "$work/stats.png"
+meshgpt-data preview "$work/tokenized" --out "$work/preview.png" --count 6 2>/dev/null
+echo "done: datasets in $work/decimated and $work/tokenized, meshes in $work/export, $work/stats.png, $work/preview.png"

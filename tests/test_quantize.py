@@ -4,7 +4,7 @@ Hand-made meshes with exact expected arrays, then Hypothesis properties checked 
 independent brute-force references (Python sets over coordinate tuples, all-pairs adjacency).
 """
 
-from itertools import combinations
+from itertools import combinations, pairwise
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +62,7 @@ def assert_canonical(v, f, dtype=None):
     if dtype is not None:
         assert v.dtype == dtype
     rows = [tuple(r) for r in v[:, [2, 1, 0]].tolist()]
-    assert all(p < q for p, q in zip(rows, rows[1:])), "vertices unique and sorted by z, y, x"
+    assert all(p < q for p, q in pairwise(rows)), "vertices unique and sorted by z, y, x"
     if len(f) == 0:
         assert len(v) == 0
         return
@@ -71,7 +71,7 @@ def assert_canonical(v, f, dtype=None):
     assert ((f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])).all()
     assert ((f[:, 0] < f[:, 1]) & (f[:, 0] < f[:, 2])).all(), "smallest index first"
     triples = [tuple(t) for t in np.sort(f, axis=1).tolist()]
-    assert all(p < q for p, q in zip(triples, triples[1:])), "sorted triples, strictly (unique)"
+    assert all(p < q for p, q in pairwise(triples)), "sorted triples, strictly (unique)"
 
 
 def brute_force_adjacency(faces):
@@ -89,15 +89,50 @@ def brute_force_adjacency(faces):
 # --------------------------------------------------------------------------------------------
 
 
+DUPLICATE_ORDERS = [(0, 1, 2), (1, 2, 0), (2, 0, 1), (0, 2, 1), (2, 1, 0), (1, 0, 2)]
+
+
 @st.composite
-def integer_meshes(draw, max_coord=3, max_vertices=14, max_faces=24):
-    """Small integer meshes with coincident vertices, repeated indices and duplicate faces."""
-    n_v = draw(st.integers(1, max_vertices))
-    coord = st.integers(0, max_coord)
+def drawn_meshes(draw, max_coord, max_vertices, max_faces):
+    """Meshes drawn element by element: Hypothesis shrinks these to minimal failing cases."""
+    n_v = draw(st.integers(3, max_vertices))
+    coord = st.integers(0, draw(st.integers(1, max_coord)))
     qv = np.array(draw(st.lists(st.tuples(coord, coord, coord), min_size=n_v, max_size=n_v)))
     idx = st.integers(0, n_v - 1)
-    f = draw(st.lists(st.tuples(idx, idx, idx), max_size=max_faces))
-    return qv.astype(np.uint8), np.array(f, dtype=np.int64).reshape(-1, 3)
+    faces = draw(st.lists(st.tuples(idx, idx, idx), min_size=1, max_size=max_faces))
+    if faces:
+        copies = draw(
+            st.lists(st.tuples(st.integers(0, len(faces) - 1), st.integers(0, 5)), max_size=6)
+        )
+        for k, how in copies:  # duplicates: rotated (same winding) or reversed
+            faces.append(tuple(faces[k][i] for i in DUPLICATE_ORDERS[how]))
+    return qv.astype(np.uint8), np.array(faces, dtype=np.int64).reshape(-1, 3)
+
+
+@st.composite
+def seeded_meshes(draw, max_coord, max_vertices, max_faces):
+    """Meshes from a seeded generator: bulkier, more faces survive cleaning."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    n_v = int(rng.integers(3, max_vertices + 1))
+    qv = rng.integers(0, int(rng.integers(1, max_coord + 1)) + 1, (n_v, 3))
+    faces = rng.integers(0, n_v, (int(rng.integers(1, max_faces + 1)), 3))
+    copies = faces[rng.integers(0, len(faces), int(rng.integers(0, 7)))]
+    copies = copies[
+        np.arange(len(copies))[:, None], np.array(DUPLICATE_ORDERS)[rng.integers(0, 6, len(copies))]
+    ]
+    return qv.astype(np.uint8), np.concatenate([faces, copies]).astype(np.int64)
+
+
+def integer_meshes(max_coord=4, max_vertices=14, max_faces=24):
+    """Small integer meshes with coincident vertices, repeated indices and duplicate faces.
+
+    Coordinates come from a small grid (so vertices coincide), and some faces are appended again
+    rotated or reversed (duplicates of either winding).
+    """
+    return st.one_of(
+        drawn_meshes(max_coord, max_vertices, max_faces),
+        seeded_meshes(max_coord, max_vertices, max_faces),
+    )
 
 
 def shuffle_mesh(qv, f, seed):
@@ -341,7 +376,7 @@ def test_sorting_indices_would_flip_faces():
 # --------------------------------------------------------------------------------------------
 
 
-@settings(deadline=None, max_examples=300)
+@settings(deadline=None, max_examples=1000)
 @given(integer_meshes())
 def test_order_mesh_output_invariants(mesh):
     qv, f = mesh
@@ -349,7 +384,7 @@ def test_order_mesh_output_invariants(mesh):
     assert_canonical(v, faces, np.uint8)
 
 
-@settings(deadline=None, max_examples=300)
+@settings(deadline=None, max_examples=1000)
 @given(integer_meshes(), st.integers(0, 2**32 - 1))
 def test_order_mesh_ignores_input_order(mesh, seed):
     qv, f = mesh
@@ -360,7 +395,7 @@ def test_order_mesh_ignores_input_order(mesh, seed):
     assert v.dtype == v2.dtype and faces.dtype == faces2.dtype
 
 
-@settings(deadline=None, max_examples=300)
+@settings(deadline=None, max_examples=1000)
 @given(integer_meshes())
 def test_order_mesh_keeps_geometry_and_winding(mesh):
     """Compared over oriented coordinate triples, independently of any index bookkeeping."""
@@ -447,7 +482,7 @@ def test_real_meshes(name):
     np.testing.assert_array_equal(quantize_mesh(dequantize(qv), qf)[1], qf)
     pairs = face_adjacency(qf)
     offsets, neighbours = adjacency_csr(pairs, len(qf))
-    assert offsets[-1] == 2 * len(pairs)
+    assert offsets[-1] == len(neighbours) == 2 * len(pairs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -493,7 +528,7 @@ def test_adjacency_matches_trimesh_on_a_closed_mesh():
     np.testing.assert_array_equal(face_adjacency(mesh.faces), expect)
 
 
-@settings(deadline=None, max_examples=300)
+@settings(deadline=None, max_examples=1000)
 @given(integer_meshes(max_vertices=8, max_faces=20))
 def test_adjacency_matches_brute_force(mesh):
     _, f = mesh
@@ -537,7 +572,7 @@ def test_adjacency_csr_hand_made_and_validation():
 @given(integer_meshes(max_coord=127))
 def test_lexsort_fallback_agrees_with_packed_keys(mesh):
     """Keys too wide for 62 bits (huge meshes, wide coordinates) take np.lexsort instead."""
-    import meshgpt_data.quantize as quantize
+    from meshgpt_data import quantize
 
     qv, f = mesh
     packed = order_mesh(qv, f), face_adjacency(f)
@@ -556,7 +591,7 @@ def test_lexsort_fallback_agrees_with_packed_keys(mesh):
 @given(integer_meshes())
 def test_presence_table_agrees_with_sort(mesh):
     """Dense vertex sets are ranked with a presence table: same result as the sort."""
-    import meshgpt_data.quantize as quantize
+    from meshgpt_data import quantize
 
     qv, f = mesh
     original = quantize._TABLE_RATIO
