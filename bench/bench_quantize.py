@@ -112,9 +112,9 @@ def dense_face_adjacency(faces: np.ndarray) -> np.ndarray:
     return np.argwhere(np.triu(shared, 1)).astype(np.int32)  # (F, F, 3, 3, 2) bools above
 
 
-def dense_comparison(repeat: int, n_faces: int = 800) -> dict:
-    v, f = shape_mix(n_faces)["uv_sphere"]
-    _, qf = quantize_mesh(v, f)
+def dense_comparison(repeat: int) -> dict:
+    sphere = trimesh.creation.uv_sphere(count=[12, 20])  # 800 faces
+    _, qf = quantize_mesh(unit_box(np.asarray(sphere.vertices)), np.asarray(sphere.faces))
     assert np.array_equal(face_adjacency(qf), dense_face_adjacency(qf))
     t_sorted = best_time(lambda: face_adjacency(qf), repeat)
     t_dense = best_time(lambda: dense_face_adjacency(qf), repeat)

@@ -1,4 +1,4 @@
-"""Discretization and canonical ordering of triangle meshes: the one definition MeshGPT's data uses.
+"""Discretization and canonical ordering of triangle meshes, the one definition MeshGPT data uses.
 
 MeshGPT (Siddiqui et al., CVPR 2024) feeds a transformer with a mesh as a sequence of faces, each
 face three vertices, each vertex three coordinates quantized to 7 bits. The sequence is only
@@ -17,8 +17,9 @@ stage and by the training loader (which augments, then calls :func:`quantize_mes
   encoder runs on, found by sorting edges (O(E log E)) instead of comparing every face with every
   face.
 
-Everything is vectorised numpy: the only sorts are of one packed integer key per vertex, face,
-edge or pair, so run time grows as n log n with small constants.
+Everything is vectorised numpy: each step sorts one packed integer key per vertex, face, edge or
+pair (dense vertex sets use a presence table instead), so run time grows as n log n with small
+constants.
 
 The result of :func:`order_mesh` depends only on the mesh, not on how its arrays happen to be
 laid out: permuting the input vertices or faces, or rotating a face's indices cyclically, gives
@@ -289,7 +290,7 @@ def _order_checked(qvertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     f0, f1, f2 = inverse[faces[:, 0]], inverse[faces[:, 1]], inverse[faces[:, 2]]  # (F,) int64
 
     # 2a. Degenerate faces (a repeated index, including ones created by merging).
-    keep = (f0 != f1) & (f1 != f2)
+    keep = (f0 != f1) & (f1 != f2) & (f2 != f0)
     if not keep.all():
         f0, f1, f2 = f0[keep], f1[keep], f2[keep]
     if len(f0) == 0:

@@ -100,12 +100,11 @@ def drawn_meshes(draw, max_coord, max_vertices, max_faces):
     qv = np.array(draw(st.lists(st.tuples(coord, coord, coord), min_size=n_v, max_size=n_v)))
     idx = st.integers(0, n_v - 1)
     faces = draw(st.lists(st.tuples(idx, idx, idx), min_size=1, max_size=max_faces))
-    if faces:
-        copies = draw(
-            st.lists(st.tuples(st.integers(0, len(faces) - 1), st.integers(0, 5)), max_size=6)
-        )
-        for k, how in copies:  # duplicates: rotated (same winding) or reversed
-            faces.append(tuple(faces[k][i] for i in DUPLICATE_ORDERS[how]))
+    copies = draw(
+        st.lists(st.tuples(st.integers(0, len(faces) - 1), st.integers(0, 5)), max_size=6)
+    )
+    for k, how in copies:  # duplicates: rotated (same winding) or reversed
+        faces.append(tuple(faces[k][i] for i in DUPLICATE_ORDERS[how]))
     return qv.astype(np.uint8), np.array(faces, dtype=np.int64).reshape(-1, 3)
 
 
