@@ -145,16 +145,25 @@ def check_model_invariants(original_v, original_f, variants, config):
 
 @pytest.mark.parametrize("name", REAL_MESHES)
 def test_real_meshes_invariants(name):
-    """pymeshlab's shipped meshes (cube, bone, cow): the whole selection, then the invariants."""
+    """pymeshlab's shipped meshes (cube, bone, cow): the whole selection, then the invariants.
+
+    Bone and cow are organic and stay above 800 faces within delta, so they are rejected with
+    the paper's limit; with the limit lifted they are kept and every invariant is checked.
+    """
     root = PYMESHLAB_MESHES
     [entry] = [e for e in discover(root) if e.path == name]
-    result = process_model(entry, root, CONFIG)
     v, f, _ = load_clean_mesh(root / name, up_axis="y")
-    if not result.kept:
-        assert result.reason == "too_many_faces"
-        return
-    check_model_invariants(v, f, result.variants, CONFIG)
+    paper = process_model(entry, root, CONFIG)
+    assert paper.kept == (name == "cube.obj")
+    if not paper.kept:
+        assert paper.reason == "too_many_faces" and "800" in paper.detail
+    lifted = DecimateConfig(max_faces=100_000)
+    result = process_model(entry, root, lifted)
+    assert result.kept
+    check_model_invariants(v, f, result.variants, lifted)
     assert result.source_faces >= len(result.variants[0].faces)
+    if name != "cube.obj":
+        assert len(result.variants[0].faces) < len(f)  # planar decimation removed faces
 
 
 def test_sample_tree_invariants(decimated, sample_tree, small_config):
