@@ -48,6 +48,20 @@ def real_tree(tmp_path_factory) -> Path:
     return root
 
 
+def copy_without_last_shard(dataset: Path, out: Path) -> dict:
+    """Copy a finished dataset as an interrupted run would have left it: its last shard missing.
+    Returns that shard's index entry."""
+    import json
+
+    shutil.copytree(dataset, out)
+    index = json.loads((out / "index.json").read_text())
+    last = index["shards"].pop()
+    index["complete"] = False
+    (out / "index.json").write_text(json.dumps(index))
+    shutil.rmtree(out / last["path"])
+    return last
+
+
 def fingerprint(dataset: Path) -> dict:
     """Everything a dataset stores, as comparable values (shard attributes carry checksums)."""
     import json

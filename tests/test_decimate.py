@@ -11,7 +11,7 @@ import time
 import pytest
 from typer.testing import CliRunner
 
-from conftest import fingerprint
+from conftest import copy_without_last_shard, fingerprint
 from meshgpt_data.cli import app
 from meshgpt_data.config import DecimateConfig
 from meshgpt_data.dataset import DecimatedDataset, read_model
@@ -88,13 +88,18 @@ def test_refuses_foreign_output_directory(sample_tree, small_config, tmp_path):
     assert (tmp_path / "precious.txt").read_text() == "keep me"
 
 
-def test_kill_9_then_rerun_equals_uninterrupted(decimated, sample_tree, small_config, tmp_path):
-    out = tmp_path / "killed"
-    cmd = [
-        sys.executable, "-m", "meshgpt_data.cli", "decimate", str(sample_tree), "--out", str(out),
-        "--shard-size", str(small_config.shard_size), "--timeout", str(int(small_config.timeout)),
+def cli_command(src, out, config) -> list[str]:
+    """The decimate CLI as a separate process, with the run's config, two workers."""
+    return [
+        sys.executable, "-m", "meshgpt_data.cli", "decimate", str(src), "--out", str(out),
+        "--shard-size", str(config.shard_size), "--timeout", str(int(config.timeout)),
         "--workers", "2", "--no-progress",
     ]
+
+
+def test_kill_9_then_rerun_equals_uninterrupted(decimated, sample_tree, small_config, tmp_path):
+    out = tmp_path / "killed"
+    cmd = cli_command(sample_tree, out, small_config)
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     # wait until the run is part-way: the first shard is written, not everything
     deadline = time.time() + 120
@@ -111,11 +116,7 @@ def test_kill_9_then_rerun_equals_uninterrupted(decimated, sample_tree, small_co
 
 def test_ctrl_c_then_rerun_equals_uninterrupted(decimated, sample_tree, small_config, tmp_path):
     out = tmp_path / "interrupted"
-    cmd = [
-        sys.executable, "-m", "meshgpt_data.cli", "decimate", str(sample_tree), "--out", str(out),
-        "--shard-size", str(small_config.shard_size), "--timeout", str(int(small_config.timeout)),
-        "--workers", "2", "--no-progress",
-    ]
+    cmd = cli_command(sample_tree, out, small_config)
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and not list((out / "staging").glob("*/*.npz")):
@@ -152,12 +153,7 @@ def test_second_writer_is_refused(sample_tree, small_config, tmp_path):
 def test_damaged_staged_file_is_redone(decimated, sample_tree, small_config, tmp_path):
     """A staged result torn by a crash (not possible with rename, but disks lie) is redone."""
     out = tmp_path / "ds"
-    shutil.copytree(decimated, out)
-    index = json.loads((out / "index.json").read_text())
-    last = index["shards"].pop()
-    index["complete"] = False
-    (out / "index.json").write_text(json.dumps(index))
-    shutil.rmtree(out / last["path"])
+    last = copy_without_last_shard(decimated, out)
     (out / "staging" / last["name"]).mkdir(parents=True)
     (out / "staging" / last["name"] / "00000.npz").write_bytes(b"torn")
     summary = decimate_tree(sample_tree, out, small_config, workers=1)

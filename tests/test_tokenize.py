@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from conftest import fingerprint
+from conftest import copy_without_last_shard, fingerprint
 from meshgpt_data.cli import app
 from meshgpt_data.dataset import DecimatedDataset
 from meshgpt_data.quantize import dequantize, face_adjacency, order_mesh, quantize_mesh
@@ -96,14 +96,9 @@ def test_rejections_and_dropped_variants(decimated, tmp_path):
 
 def test_resume_and_determinism(decimated, tokenized, tmp_path):
     out = tmp_path / "tok"
-    shutil.copytree(tokenized, out)
-    index = json.loads((out / "index.json").read_text())
-    dropped = index["shards"].pop()
-    index["complete"] = False
-    (out / "index.json").write_text(json.dumps(index))
-    shutil.rmtree(out / dropped["path"])
+    copy_without_last_shard(tokenized, out)
     summary = tokenize_dataset(decimated, out)
-    assert summary.resumed_shards == len(index["shards"])
+    assert summary.resumed_shards == len(json.loads((tokenized / "index.json").read_text())["shards"]) - 1
     assert fingerprint(out) == fingerprint(tokenized)
     with pytest.raises(TokenizeError, match="levels differ"):
         tokenize_dataset(decimated, out, TokenizeConfig(levels=64))
