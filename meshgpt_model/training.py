@@ -1,0 +1,398 @@
+"""Training machinery shared by the models: data order, AdamW, accumulation, DDP, checkpoints.
+
+A model is any ``nn.Module`` whose ``forward(batch)`` returns a dict with a scalar ``loss`` and
+optionally other scalar metrics (logged as they are). Everything that decides the result is
+restorable, so ``resume`` continues exactly where a run stopped:
+
+- data order: a permutation of the dataset per epoch from ``(seed, epoch)``, split across DDP
+  ranks, consumed from an offset after a resume (no global RNG draws by the loader);
+- model, optimizer (AdamW) and LR schedule state, the step, the epoch and the offset in it;
+- the torch, numpy and Python RNG states.
+
+Checkpoints are a directory: ``model.safetensors`` + ``model.json`` (the model's config, to
+rebuild it), ``optimizer.safetensors`` + ``trainer.json`` (everything else). No pickles: a
+checkpoint never runs code when loaded.
+
+Under ``torchrun`` the trainer joins the process group (NCCL on CUDA, gloo on CPU), wraps the
+model in DistributedDataParallel, shards the data by rank, and only rank 0 logs and saves.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import random
+import time
+from collections.abc import Callable
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings; the paper: AdamW, lr 1e-4, batch 64."""
+
+    max_steps: int = 1000
+    #: Micro-batch per process; effective batch = batch_size * grad_accum * world size.
+    batch_size: int = 8
+    grad_accum: int = 8
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    betas: tuple[float, float] = (0.9, 0.99)
+    #: Linear warm-up steps, then constant.
+    warmup_steps: int = 0
+    grad_clip: float = 1.0
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 500
+    device: str = "auto"
+    num_workers: int = 0
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["betas"] = list(self.betas)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        d["betas"] = tuple(d.get("betas", (0.9, 0.99)))
+        return cls(**d)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError("--device cuda asked for, but torch sees no CUDA device")
+    return torch.device(name)
+
+
+# -- distributed ----------------------------------------------------------------------------------
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> Dist:
+    """Join the process group when started by ``torchrun`` (WORLD_SIZE > 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch.distributed as td
+
+    if not td.is_initialized():
+        td.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return Dist(td.get_rank(), td.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+# -- data order -----------------------------------------------------------------------------------
+
+
+def epoch_indices(n: int, seed: int, epoch: int, dist: Dist) -> np.ndarray:
+    """This rank's item order for an epoch: a seeded permutation, cut to a multiple of the
+    world size, every ``world``-th item from ``rank``."""
+    perm = np.random.default_rng((seed, epoch)).permutation(n)
+    usable = (n // dist.world) * dist.world
+    return perm[:usable][dist.rank :: dist.world]
+
+
+# -- checkpoints ------------------------------------------------------------------------------------
+
+
+def _flatten_optimizer(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
+    tensors, meta = {}, {"param_groups": state["param_groups"], "state": {}}
+    for pid, entries in state["state"].items():
+        meta["state"][str(pid)] = {}
+        for key, value in entries.items():
+            if torch.is_tensor(value):
+                tensors[f"{pid}.{key}"] = value.detach().cpu().contiguous()
+                meta["state"][str(pid)][key] = {"tensor": f"{pid}.{key}"}
+            else:
+                meta["state"][str(pid)][key] = {"value": value}
+    return tensors, meta
+
+
+def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
+    state = {}
+    for pid, entries in meta["state"].items():
+        state[int(pid)] = {
+            key: tensors[e["tensor"]] if "tensor" in e else e["value"] for key, e in entries.items()
+        }
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def _rng_state() -> tuple[dict[str, torch.Tensor], dict]:
+    tensors = {"torch_cpu": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"torch_cuda_{i}"] = s
+    py = random.getstate()
+    meta = {
+        "numpy": _jsonable(np.random.get_state()),
+        "python": [py[0], list(py[1]), py[2]],
+    }
+    return tensors, meta
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return {"ndarray": x.tolist(), "dtype": str(x.dtype)}
+    if isinstance(x, (tuple, list)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def _set_rng_state(tensors: dict[str, torch.Tensor], meta: dict) -> None:
+    torch.set_rng_state(tensors["torch_cpu"])
+    if torch.cuda.is_available():
+        states = [tensors[k] for k in sorted(t for t in tensors if t.startswith("torch_cuda_"))]
+        if states:
+            torch.cuda.set_rng_state_all(states)
+    name, keys, pos, has_gauss, cached = meta["numpy"]
+    np.random.set_state((name, np.array(keys["ndarray"], dtype=keys["dtype"]), pos, has_gauss, cached))
+    version, internal, gauss = meta["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+def save_checkpoint(directory: Path, model: nn.Module, model_config: dict, optimizer, scheduler, state: dict) -> None:
+    """Write a checkpoint directory atomically (temp dir, then rename over the old one)."""
+    from safetensors.torch import save_file
+
+    directory = Path(directory)
+    tmp = directory.with_name(directory.name + ".tmp")
+    tmp.mkdir(parents=True, exist_ok=True)
+    weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    save_file(weights, str(tmp / "model.safetensors"))
+    (tmp / "model.json").write_text(json.dumps(model_config, indent=1))
+    opt_tensors, opt_meta = _flatten_optimizer(optimizer.state_dict())
+    rng_tensors, rng_meta = _rng_state()
+    save_file({**{f"opt.{k}": v for k, v in opt_tensors.items()}, **{f"rng.{k}": v for k, v in rng_tensors.items()}},
+              str(tmp / "optimizer.safetensors"))
+    trainer = {**state, "optimizer": opt_meta, "scheduler": scheduler.state_dict(), "rng": rng_meta}
+    (tmp / "trainer.json").write_text(json.dumps(trainer, indent=1))
+    old = directory.with_name(directory.name + ".old")
+    if directory.exists():
+        directory.rename(old)
+    tmp.rename(directory)
+    if old.exists():
+        import shutil
+
+        shutil.rmtree(old)
+
+
+def load_weights(directory: Path, model: nn.Module) -> None:
+    from safetensors.torch import load_file
+
+    model.load_state_dict(load_file(str(Path(directory) / "model.safetensors")))
+
+
+# -- the loop -----------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    step: int
+    metrics: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+class Trainer:
+    """Trains ``model`` on ``dataset`` (a map-style dataset) with ``collate``.
+
+    ``out``: run directory (``checkpoint/``, ``metrics.csv``, ``train_config.json``).
+    ``model_config``: the JSON saved beside the weights so the model can be rebuilt.
+    ``on_epoch(epoch)``: called before each epoch (e.g. ``dataset.set_epoch``).
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        model_config: dict,
+        dataset,
+        collate: Callable,
+        out: str | Path,
+        config: TrainConfig,
+        progress: bool = True,
+    ):
+        self.config = config
+        self.device = resolve_device(config.device)
+        self.dist = init_distributed(self.device)
+        if self.device.type == "cuda" and self.dist.world > 1:
+            self.device = torch.device("cuda", self.dist.local_rank)
+            torch.cuda.set_device(self.device)
+        self.out = Path(out)
+        self.dataset, self.collate = dataset, collate
+        self.model_config = model_config
+        torch.manual_seed(config.seed)
+        self.model = model.to(self.device)
+        self.optimizer = torch.optim.AdamW(
+            self.model.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
+        )
+        warmup = max(config.warmup_steps, 0)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: min(1.0, (s + 1) / warmup) if warmup else 1.0
+        )
+        self.step, self.epoch, self.offset = 0, 0, 0
+        self.progress = progress
+        if self.dist.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.ddp = DistributedDataParallel(self.model, device_ids=ids)
+        else:
+            self.ddp = self.model
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.out / "checkpoint"
+
+    def resume(self) -> bool:
+        """Continue from ``out/checkpoint`` if there is one; returns whether it did."""
+        from safetensors.torch import load_file
+
+        ckpt = self.checkpoint_dir
+        if not (ckpt / "trainer.json").is_file():
+            return False
+        state = json.loads((ckpt / "trainer.json").read_text())
+        if state["train_config"] != self.config.to_dict() | {"max_steps": state["train_config"]["max_steps"]}:
+            raise RuntimeError(f"{ckpt} was written with other training settings; use a new --out")
+        load_weights(ckpt, self.model)
+        saved = load_file(str(ckpt / "optimizer.safetensors"))
+        opt = {k[4:]: v for k, v in saved.items() if k.startswith("opt.")}
+        self.optimizer.load_state_dict(_unflatten_optimizer(opt, state["optimizer"]))
+        self.scheduler.load_state_dict(state["scheduler"])
+        _set_rng_state({k[4:]: v for k, v in saved.items() if k.startswith("rng.")}, state["rng"])
+        self.step, self.epoch, self.offset = state["step"], state["epoch"], state["offset"]
+        return True
+
+    def _save(self) -> None:
+        if not self.dist.main:
+            return
+        state = {
+            "step": self.step,
+            "epoch": self.epoch,
+            "offset": self.offset,
+            "train_config": self.config.to_dict(),
+            "world_size": self.dist.world,
+        }
+        save_checkpoint(self.checkpoint_dir, self.model, self.model_config, self.optimizer, self.scheduler, state)
+
+    def _batches(self):
+        """Micro-batches from the current (epoch, offset), forever."""
+        b = self.config.batch_size
+        while True:
+            order = epoch_indices(len(self.dataset), self.config.seed, self.epoch, self.dist)
+            if hasattr(self.dataset, "set_epoch"):
+                self.dataset.set_epoch(self.epoch)
+            starts = range(self.offset, len(order) - b + 1, b)
+            for start in starts:
+                items = [self.dataset[int(i)] for i in order[start : start + b]]
+                self.offset = start + b
+                yield self.collate(items)
+            self.epoch += 1
+            self.offset = 0
+            if len(order) < b:
+                raise RuntimeError(f"the dataset has {len(order)} items per rank, fewer than --batch-size {b}")
+
+    def _to_device(self, batch: dict) -> dict:
+        return {k: v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+    def train(self) -> TrainResult:
+        cfg = self.config
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.dist.main:
+            (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+        metrics_path = self.out / "metrics.csv"
+        writer, fh = None, None
+        tb = None
+        if self.dist.main:
+            fh = open(metrics_path, "a", newline="")
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                tb = SummaryWriter(str(self.out / "tensorboard"))
+            except Exception:  # TensorBoard is optional
+                tb = None
+        autocast = (
+            torch.autocast("cuda", dtype=torch.bfloat16) if self.device.type == "cuda" else nullcontext()
+        )
+        bar = None
+        if self.progress and self.dist.main:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+                           TextColumn("{task.fields[info]}"), TimeRemainingColumn())
+            task = bar.add_task("train", total=cfg.max_steps, completed=self.step, info="")
+            bar.start()
+        result = TrainResult(self.step)
+        t0 = time.perf_counter()
+        batches = self._batches()
+        self.model.train()
+        try:
+            while self.step < cfg.max_steps:
+                sums: dict[str, float] = {}
+                for micro in range(cfg.grad_accum):
+                    batch = self._to_device(next(batches))
+                    sync = micro == cfg.grad_accum - 1 or self.dist.world == 1
+                    ctx = nullcontext() if sync else self.ddp.no_sync()
+                    with ctx, autocast:
+                        out = self.ddp(batch)
+                        loss = out["loss"] / cfg.grad_accum
+                    loss.backward()
+                    for k, v in out.items():
+                        if torch.is_tensor(v) and v.dim() == 0:
+                            sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
+                if cfg.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+                self.optimizer.step()
+                self.scheduler.step()
+                self.optimizer.zero_grad(set_to_none=True)
+                self.step += 1
+                row = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], **sums}
+                result.metrics.append(row)
+                if self.dist.main:
+                    if writer is None:
+                        writer = csv.DictWriter(fh, fieldnames=list(row))
+                        if metrics_path.stat().st_size == 0:
+                            writer.writeheader()
+                    if self.step % cfg.log_every == 0 or self.step == cfg.max_steps:
+                        writer.writerow({k: row.get(k, "") for k in writer.fieldnames})
+                        fh.flush()
+                        if tb:
+                            for k, v in row.items():
+                                if k != "step":
+                                    tb.add_scalar(k, v, self.step)
+                    if bar:
+                        info = " ".join(f"{k} {v:.4g}" for k, v in sums.items() if k in ("loss", "triangle_accuracy"))
+                        bar.update(task, completed=self.step, info=info)
+                if self.step % cfg.checkpoint_every == 0 or self.step == cfg.max_steps:
+                    self._save()
+        finally:
+            if bar:
+                bar.stop()
+            if fh:
+                fh.close()
+            if tb:
+                tb.close()
+        result.step = self.step
+        result.seconds = time.perf_counter() - t0
+        return result
+
