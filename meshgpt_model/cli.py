@@ -4,7 +4,8 @@ reports what the model side would run on."""
 from __future__ import annotations
 
 import json
-from typing import Annotated
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
 
@@ -35,6 +36,22 @@ def environment() -> dict:
 @app.callback()
 def main() -> None:
     """Train and use MeshGPT models."""
+
+
+@app.command()
+def plot(
+    run: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A training run directory.")],
+    out: Annotated[Optional[Path], typer.Option(help="PNG to write (default RUN/curves.png).")] = None,
+) -> None:
+    """Draw the loss and triangle-accuracy curves of a run to PNG."""
+    from .plots import plot_run
+
+    try:
+        path = plot_run(run, out)
+    except FileNotFoundError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"wrote {path}", err=True)
 
 
 @app.command()

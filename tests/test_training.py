@@ -108,3 +108,18 @@ def test_ddp_on_cpu_with_two_processes(tokenized, tmp_path):
     assert (out / "checkpoint" / "model.safetensors").is_file()
     rows = list(csv.DictReader(open(out / "metrics.csv")))
     assert [int(r["step"]) for r in rows] == [1, 2, 3]  # rank 0 alone writes metrics
+
+
+def test_plot_run(tokenized, tmp_path):
+    from PIL import Image
+    from typer.testing import CliRunner
+
+    from meshgpt_model.cli import app
+
+    train(tokenized, tmp_path / "run", 4)
+    r = CliRunner().invoke(app, ["plot", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    with Image.open(tmp_path / "run" / "curves.png") as im:
+        assert im.size[0] > 500
+    r = CliRunner().invoke(app, ["plot", str(tmp_path)])
+    assert r.exit_code == 2 and "metrics.csv" in r.output
