@@ -31,8 +31,15 @@ FORMAT_NAME = "meshgpt-decimated"
 FORMAT_VERSION = 1
 TOKENIZED_FORMAT_NAME = "meshgpt-tokenized"
 TOKENIZED_FORMAT_VERSION = 1
+#: Code sequences written by ``meshgpt-model encode`` (see meshgpt_model.autoencoder_run).
+CODES_FORMAT_NAME = "meshgpt-codes"
+CODES_FORMAT_VERSION = 1
 #: Every format this code reads, with the one version it reads.
-FORMATS: dict[str, int] = {FORMAT_NAME: FORMAT_VERSION, TOKENIZED_FORMAT_NAME: TOKENIZED_FORMAT_VERSION}
+FORMATS: dict[str, int] = {
+    FORMAT_NAME: FORMAT_VERSION,
+    TOKENIZED_FORMAT_NAME: TOKENIZED_FORMAT_VERSION,
+    CODES_FORMAT_NAME: CODES_FORMAT_VERSION,
+}
 INDEX_FILE = "index.json"
 SHARDS_DIR = "shards"
 STAGING_DIR = "staging"

@@ -181,6 +181,10 @@ class TokenizedDataset:
         first = int(self._model_first[m])
         return first, first + int(self._model_count[m])
 
+    def shard_model_ids(self, s: int) -> list[str]:
+        """Ids of the models of shard ``s``, in order."""
+        return list(self._shards[s].attrs["model_ids"])
+
     @property
     def rejections(self) -> list[dict[str, str]]:
         return [r for shard in self._shards for r in shard.attrs["rejections"]]

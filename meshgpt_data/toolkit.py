@@ -20,7 +20,14 @@ def dataset_format(path: str | Path) -> str:
     return fmt.read_index(Path(path))["format"]
 
 
+MESH_FORMATS = (fmt.FORMAT_NAME, fmt.TOKENIZED_FORMAT_NAME)
+
+
 def _shards(path: Path, index: dict) -> list[Shard]:
+    if index["format"] not in MESH_FORMATS:
+        raise fmt.FormatError(
+            f"{path} is a {index['format']} dataset; this tool reads {' and '.join(MESH_FORMATS)}"
+        )
     return [Shard(path / entry["path"], index["format"]) for entry in index["shards"]]
 
 
@@ -199,6 +206,9 @@ def verify(path: str | Path, deep: bool = True) -> VerifyReport:
         report.problems.append(str(e))
         return report
     report.format = index["format"]
+    if report.format not in MESH_FORMATS:
+        report.problems.append(f"{path}: verify reads {' and '.join(MESH_FORMATS)}, not {report.format}")
+        return report
     tokenized = report.format == fmt.TOKENIZED_FORMAT_NAME
     specs = fmt.TOKENIZED_ARRAYS if tokenized else fmt.SHARD_ARRAYS
     config = index.get("config", {})

@@ -38,6 +38,117 @@ def main() -> None:
     """Train and use MeshGPT models."""
 
 
+train_app = typer.Typer(help="Train a model.", no_args_is_help=True)
+evaluate_app = typer.Typer(help="Evaluate a trained model.", no_args_is_help=True)
+app.add_typer(train_app, name="train")
+app.add_typer(evaluate_app, name="evaluate")
+
+DataOpt = Annotated[Path, typer.Option("--data", exists=True, file_okay=False, help="A tokenized dataset (meshgpt-data tokenize).")]
+RunArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A training run directory (or its checkpoint/).")]
+DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when available), cpu, cuda or cuda:N.")]
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+@train_app.command("autoencoder")
+def train_autoencoder_cmd(
+    data: DataOpt,
+    out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, curves.")],
+    preset: Annotated[str, typer.Option(help="'tiny' (CPU in minutes) or 'paper' (the paper's sizes).")] = "tiny",
+    max_steps: Annotated[int, typer.Option(min=1, help="Optimizer steps.")] = 1000,
+    batch_size: Annotated[int, typer.Option(min=1, help="Meshes per micro-batch per process.")] = 8,
+    grad_accum: Annotated[int, typer.Option(min=1, help="Micro-batches per step (effective batch = batch-size x grad-accum x GPUs; paper: 64).")] = 8,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate (paper: 1e-4).")] = 1e-4,
+    warmup_steps: Annotated[int, typer.Option(min=0, help="Linear warm-up steps.")] = 0,
+    device: DeviceOpt = "auto",
+    seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
+    augment: Annotated[bool, typer.Option(help="Online augmentation (scale, shift, decimation variants).")] = True,
+    checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
+    log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics rows.")] = 10,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out exactly where it stopped.")] = False,
+) -> None:
+    """Train the graph-conv encoder, per-vertex residual VQ and ResNet decoder (paper Sec. 3.1).
+
+    Trains on the train and pretrain splits with online augmentation; bf16 autocast on CUDA; run
+    under torchrun for DDP. Checkpoints (safetensors + JSON) land in OUT/checkpoint.
+    """
+    from .autoencoder_run import train_autoencoder
+    from .training import TrainConfig
+
+    if preset not in ("tiny", "paper"):
+        _fail("--preset must be tiny or paper")
+    config = TrainConfig(max_steps=max_steps, batch_size=batch_size, grad_accum=grad_accum, lr=lr,
+                         warmup_steps=warmup_steps, device=device, seed=seed,
+                         checkpoint_every=checkpoint_every, log_every=log_every)
+    try:
+        trainer = train_autoencoder(data, out, preset, config, augment=augment, resume=resume)
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
+        _fail(str(e))
+    if trainer.dist.main:
+        typer.echo(f"trained to step {trainer.step}; checkpoint {trainer.checkpoint_dir}", err=True)
+
+
+@evaluate_app.command("autoencoder")
+def evaluate_autoencoder_cmd(
+    run: RunArg,
+    data: DataOpt,
+    split: Annotated[str, typer.Option(help="train, test, pretrain or all.")] = "test",
+    batch_size: Annotated[int, typer.Option(min=1)] = 16,
+    device: DeviceOpt = "auto",
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Triangle accuracy and cross-entropy over a split, un-augmented."""
+    from .autoencoder_run import evaluate_autoencoder
+
+    try:
+        result = evaluate_autoencoder(run, data, None if split == "all" else split, batch_size, device).to_dict()
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+    typer.echo(json.dumps(result) if as_json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+
+
+@app.command()
+def reconstruct(
+    run: RunArg,
+    data: DataOpt,
+    out: Annotated[Path, typer.Option(help="Directory for <id>.orig.obj and <id>.recon.obj.")],
+    split: Annotated[str, typer.Option(help="train, test, pretrain or all.")] = "test",
+    limit: Annotated[int, typer.Option(min=0, help="At most this many meshes (0: all).")] = 0,
+    device: DeviceOpt = "auto",
+) -> None:
+    """Encode and decode meshes; write the reconstruction (close vertices merged) beside the original."""
+    from .autoencoder_run import reconstruct as run_reconstruct
+
+    try:
+        n = run_reconstruct(run, data, out, None if split == "all" else split, limit, device=device)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+    typer.echo(f"wrote {n} reconstructions to {out}", err=True)
+
+
+@app.command()
+def encode(
+    run: RunArg,
+    data: DataOpt,
+    out: Annotated[Path, typer.Option(help="Sharded dataset of code sequences to write.")],
+    device: DeviceOpt = "auto",
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing codes dataset.")] = False,
+) -> None:
+    """Write each mesh's code sequence (faces x 6) to a sharded zarr dataset (meshgpt-codes)."""
+    from meshgpt_data.storage import OutputError
+
+    from .autoencoder_run import encode_dataset
+
+    try:
+        totals = encode_dataset(run, data, out, device=device, overwrite=overwrite)
+    except (FileNotFoundError, ValueError, OutputError) as e:
+        _fail(str(e))
+    typer.echo(f"encoded {totals['models']} meshes ({totals['faces']} faces) into {out}", err=True)
+
+
 @app.command()
 def plot(
     run: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A training run directory.")],

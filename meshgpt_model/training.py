@@ -9,8 +9,9 @@ restorable, so ``resume`` continues exactly where a run stopped:
 - model, optimizer (AdamW) and LR schedule state, the step, the epoch and the offset in it;
 - the torch, numpy and Python RNG states.
 
-Checkpoints are a directory: ``model.safetensors`` + ``model.json`` (the model's config, to
-rebuild it), ``optimizer.safetensors`` + ``trainer.json`` (everything else). No pickles: a
+Checkpoints are a directory: ``model.safetensors`` + ``config.json`` (the model's config, to
+rebuild it; the layout ``MeshAutoencoder.load`` reads), ``optimizer.safetensors`` +
+``trainer.json`` (everything else). No pickles: a
 checkpoint never runs code when loaded.
 
 Under ``torchrun`` the trainer joins the process group (NCCL on CUDA, gloo on CPU), wraps the
@@ -174,14 +175,13 @@ def _set_rng_state(tensors: dict[str, torch.Tensor], meta: dict) -> None:
 
 def save_checkpoint(directory: Path, model: nn.Module, model_config: dict, optimizer, scheduler, state: dict) -> None:
     """Write a checkpoint directory atomically (temp dir, then rename over the old one)."""
-    from safetensors.torch import save_file
+    from safetensors.torch import save_file, save_model
 
     directory = Path(directory)
     tmp = directory.with_name(directory.name + ".tmp")
     tmp.mkdir(parents=True, exist_ok=True)
-    weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(weights, str(tmp / "model.safetensors"))
-    (tmp / "model.json").write_text(json.dumps(model_config, indent=1))
+    save_model(model, str(tmp / "model.safetensors"))  # handles shared tensors (one codebook)
+    (tmp / "config.json").write_text(json.dumps(model_config, indent=1))
     opt_tensors, opt_meta = _flatten_optimizer(optimizer.state_dict())
     rng_tensors, rng_meta = _rng_state()
     save_file({**{f"opt.{k}": v for k, v in opt_tensors.items()}, **{f"rng.{k}": v for k, v in rng_tensors.items()}},
@@ -199,9 +199,9 @@ def save_checkpoint(directory: Path, model: nn.Module, model_config: dict, optim
 
 
 def load_weights(directory: Path, model: nn.Module) -> None:
-    from safetensors.torch import load_file
+    from safetensors.torch import load_model
 
-    model.load_state_dict(load_file(str(Path(directory) / "model.safetensors")))
+    load_model(model, str(Path(directory) / "model.safetensors"), strict=True)
 
 
 # -- the loop -----------------------------------------------------------------------------------------

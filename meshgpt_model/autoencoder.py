@@ -1,0 +1,382 @@
+"""MeshGPT's encoder-decoder that learns the triangle vocabulary, top-down in one file.
+
+MeshGPT (Siddiqui et al., CVPR 2024), Sec. 3.1 "Learning Quantized Triangle Embeddings" and the
+appendix sections "Architecture", "Residual Vector Quantization" and "Loss Functions":
+
+1. features (:mod:`meshgpt_model.features`): per face, the 9 dequantized coordinates with a
+   sinusoidal encoding, the normal, the 3 angles and the area;
+2. encoder E (:mod:`meshgpt_model.encoder`): SAGEConv layers over the face graph -> 576 per face;
+3. per-vertex residual VQ (:mod:`meshgpt_model.quantizer`): 3 x 192 corner features, averaged per
+   vertex, 2 levels over one shared codebook of 16384 -> D = 6 codes per face, corner-major
+   ``(c0 l0, c0 l1, c1 l0, c1 l1, c2 l0, c2 l1)``;
+4. decoder G (:mod:`meshgpt_model.decoder`): 1D ResNet-34 over the faces in dataset order -> 9 x 128
+   logits per face;
+5. loss: cross-entropy against targets smoothed over neighbouring bins, plus the commitment loss.
+
+Batches are :func:`meshgpt_model.data.collate_meshes` dicts. Checkpoints are a directory holding
+``model.safetensors`` (weights and buffers, never a pickle) and ``config.json`` (this module's
+:class:`AutoencoderConfig`, with a format name and version that :meth:`MeshAutoencoder.load`
+checks).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_model, save_model
+from torch import nn
+
+from meshgpt_model.decoder import ResNetDecoder
+from meshgpt_model.encoder import FaceGraphEncoder, batch_face_graph
+from meshgpt_model.features import dequantize, face_feature_dim, face_features
+from meshgpt_model.quantizer import VertexResidualQuantizer
+
+#: Name and version written to ``config.json``; :meth:`MeshAutoencoder.load` refuses others.
+CHECKPOINT_FORMAT = "meshgpt-autoencoder"
+CHECKPOINT_VERSION = 1
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+@dataclass(frozen=True)
+class AutoencoderConfig:
+    """Sizes and training constants of :class:`MeshAutoencoder`; the defaults are the paper's.
+
+    Where each default comes from ("paper" = arXiv 2311.15475; "official" = the authors' code
+    release, for numbers the paper's text leaves out, its architecture being given as a figure):
+
+    - ``levels`` 128: Sec. 3.3 and appendix "Architecture", coordinates in 128 classes.
+    - ``num_frequencies`` 10: official (the paper says only "positionally encoded").
+    - ``encoder_widths`` (64, 128, 256, 256, 576): the last is the paper's 576 (appendix RVQ);
+      the depth and the others are official.
+    - ``code_dim`` 192 and ``rq_depth`` 2: Sec. 3.3 "depth of 2, yielding D = 6 embeddings per
+      face, each with dimension 192".
+    - ``codebook_size`` 16384: appendix "Architecture".
+    - ``ema_decay`` 0.99, ``sample_temperature`` 0.1: paper (EMA updates, stochastic sampling
+      after RQ-VAE) with the official values.
+    - ``commitment_weight`` 0.1: the project's reference value (the paper adds L_commit unweighted,
+      the official config weights it 1.0).
+    - ``decoder_blocks`` (3, 4, 6, 3): ResNet-34 (Sec. 3.1); ``decoder_widths`` (512, 384, 384, 320):
+      official.
+    - ``smoothing_kernel`` (2, 10, 200, 10, 2): official; the paper says only "a smoothening
+      kernel applied across the one-hot probability distribution".
+    - ``kmeans_init`` and ``dead_code_threshold``: not in the paper; codebook initialisation by
+      k-means on the first batch and re-seeding of codes used less than 0.1 of the mean, which
+      keep a 16384-code EMA codebook from collapsing to a few codes.
+    """
+
+    levels: int = 128
+    num_frequencies: int = 10
+    encoder_widths: tuple[int, ...] = (64, 128, 256, 256, 576)
+    code_dim: int = 192
+    codebook_size: int = 16384
+    rq_depth: int = 2
+    ema_decay: float = 0.99
+    sample_temperature: float = 0.1
+    kmeans_init: bool = True
+    kmeans_iters: int = 10
+    dead_code_threshold: float = 0.1
+    commitment_weight: float = 0.1
+    decoder_widths: tuple[int, ...] = (512, 384, 384, 320)
+    decoder_blocks: tuple[int, ...] = (3, 4, 6, 3)
+    smoothing_kernel: tuple[float, ...] = (2.0, 10.0, 200.0, 10.0, 2.0)
+
+    def __post_init__(self):
+        # Lists arrive from JSON; keep the dataclass hashable and its fields one type.
+        for name in ("encoder_widths", "decoder_widths", "decoder_blocks", "smoothing_kernel"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        if self.encoder_widths[-1] != 3 * self.code_dim:
+            raise ValueError(
+                f"the encoder's last width ({self.encoder_widths[-1]}) must be 3 x code_dim "
+                f"({3 * self.code_dim}): each face feature splits into one feature per corner"
+            )
+        if len(self.decoder_widths) != len(self.decoder_blocks):
+            raise ValueError("decoder_widths and decoder_blocks need one entry per stage")
+        if len(self.smoothing_kernel) % 2 != 1 or min(self.smoothing_kernel) < 0:
+            raise ValueError("smoothing_kernel must have an odd number of non-negative weights")
+        if not 0.0 <= self.dead_code_threshold < 1.0:
+            raise ValueError("dead_code_threshold is a fraction of the mean code use, in [0, 1)")
+
+    @property
+    def codes_per_face(self) -> int:
+        """D: 3 corners x ``rq_depth`` levels (6 in the paper)."""
+        return 3 * self.rq_depth
+
+    @classmethod
+    def preset(cls, name: str) -> AutoencoderConfig:
+        """``"paper"``: the sizes above. ``"tiny"``: a few hundred thousand parameters that train
+        on a CPU in minutes (tests, smoke runs), same structure and constants."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+        return PRESETS[name]
+
+    def to_dict(self) -> dict:
+        out = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> AutoencoderConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown AutoencoderConfig fields: {sorted(unknown)}")
+        return cls(**d)
+
+
+PRESETS = {
+    "paper": AutoencoderConfig(),
+    "tiny": AutoencoderConfig(
+        encoder_widths=(32, 64, 96),
+        code_dim=32,
+        codebook_size=256,
+        decoder_widths=(64, 64, 64, 64),
+        decoder_blocks=(1, 1, 1, 1),
+    ),
+}
+
+
+def smoothing_matrix(levels: int, kernel: tuple[float, ...]) -> torch.Tensor:
+    """Row ``t`` is the training target for true bin ``t``: ``kernel`` centred on ``t``, cut at
+    the ends of the range and renormalised to sum 1 (appendix "Loss Functions": w =
+    smooth(one-hot(V))). Nearby bins are physically close positions, so predicting them costs less
+    than predicting a far bin.
+
+    Shapes: -> ``(levels, levels)`` float32.
+    """
+    k = torch.tensor(kernel, dtype=torch.float32)
+    r = len(kernel) // 2
+    offset = torch.arange(levels)[None, :] - torch.arange(levels)[:, None]  # (t, k): k - t
+    w = torch.where(offset.abs() <= r, k[(offset + r).clamp(0, 2 * r)], torch.zeros(()))
+    return w / w.sum(1, keepdim=True)
+
+
+def face_coordinates(vertices: torch.Tensor, faces: torch.Tensor, face_mask: torch.Tensor) -> torch.Tensor:
+    """The 9 discrete coordinates of every face, corner by corner, ``-1`` on padded faces.
+
+    Shapes: vertices ``(B, V, 3)`` int, faces ``(B, F, 3)`` int, face_mask ``(B, F)`` bool
+    -> ``(B, F, 9)`` int64 (v0 xyz, v1 xyz, v2 xyz).
+    """
+    b = torch.arange(vertices.shape[0], device=vertices.device)[:, None, None]
+    corners = vertices[b, faces.clamp_min(0)]  # (B, F, 3, 3)
+    coords = corners.reshape(*faces.shape[:2], 9).long()  # (B, F, 9)
+    return coords.masked_fill(~face_mask[..., None], -1)
+
+
+class MeshAutoencoder(nn.Module):
+    """MeshGPT's vocabulary learner: graph encoder, per-vertex residual VQ, ResNet decoder.
+
+    Train mode updates the codebook by EMA and samples codes stochastically; eval mode uses
+    running batch-norm statistics and nearest codes, so it is deterministic and a mesh's result
+    does not depend on the rest of its batch.
+
+    Batch keys used (see :func:`meshgpt_model.data.collate_meshes`): ``vertices (B, V, 3)``,
+    ``faces (B, F, 3)``, ``face_mask (B, F)``, ``adjacency (B, E, 2)``, ``adjacency_counts (B,)``;
+    tensors are moved to the model's device.
+    """
+
+    def __init__(self, config: AutoencoderConfig | None = None):
+        super().__init__()
+        config = config or AutoencoderConfig()
+        self.config = config
+        self.encoder = FaceGraphEncoder(face_feature_dim(config.num_frequencies), config.encoder_widths)
+        self.quantizer = VertexResidualQuantizer(
+            dim=config.code_dim,
+            codebook_size=config.codebook_size,
+            depth=config.rq_depth,
+            ema_decay=config.ema_decay,
+            sample_temperature=config.sample_temperature,
+            kmeans_init=config.kmeans_init,
+            kmeans_iters=config.kmeans_iters,
+            dead_code_threshold=config.dead_code_threshold,
+        )
+        self.decoder = ResNetDecoder(
+            3 * config.code_dim, config.decoder_widths, config.decoder_blocks, config.levels
+        )
+        # Derived from the config, so not saved in checkpoints.
+        smoothing = smoothing_matrix(config.levels, config.smoothing_kernel)
+        self.register_buffer("target_smoothing", smoothing, persistent=False)
+
+    # ---------------------------------------------------------------------------------------
+    # The pipeline, one step per method
+    # ---------------------------------------------------------------------------------------
+
+    def _prepare(self, batch: dict) -> dict:
+        """The tensors this model reads, on its device, checked."""
+        device = self.target_smoothing.device
+        keys = ("vertices", "faces", "face_mask", "adjacency", "adjacency_counts")
+        missing = [k for k in keys if k not in batch]
+        if missing:
+            raise KeyError(f"batch lacks {missing}; build it with meshgpt_model.data.collate_meshes")
+        out = {k: batch[k].to(device) for k in keys}
+        if not out["face_mask"].any():
+            raise ValueError("the batch has no faces")
+        real = out["vertices"][out["vertices"] >= 0]
+        if real.numel() and int(real.max()) >= self.config.levels:
+            raise ValueError(f"vertex coordinates reach {int(real.max())}, past the {self.config.levels} levels")
+        return out
+
+    def encode_faces(self, batch: dict) -> torch.Tensor:
+        """Encoder output for the real faces of the batch, packed row-major (``z[face_mask]`` order).
+
+        Shapes: -> ``(N, 3 * code_dim)`` with ``N = face_mask.sum()`` (576 wide in the paper).
+        """
+        batch = self._prepare(batch)
+        return self._encode(batch)
+
+    def _encode(self, batch: dict) -> torch.Tensor:
+        mask = batch["face_mask"]
+        coords = face_coordinates(batch["vertices"], batch["faces"], mask)[mask]  # (N, 9)
+        triangles = dequantize(coords, self.config.levels).reshape(-1, 3, 3)  # (N, 3, 3)
+        x = face_features(triangles, self.config.num_frequencies)  # (N, 196)
+        edge_index = batch_face_graph(mask, batch["adjacency"], batch["adjacency_counts"])  # (2, 2E)
+        return self.encoder(x, edge_index)  # (N, 576)
+
+    def _quantize(self, batch: dict, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        mask = batch["face_mask"]
+        n_vertices = batch["vertices"].shape[1]
+        row = torch.arange(mask.shape[0], device=mask.device)[:, None, None]
+        vertex_ids = (row * n_vertices + batch["faces"])[mask]  # (N, 3) unique across the batch
+        corners = z.reshape(-1, 3, self.config.code_dim)  # (N, 3, 192)
+        return self.quantizer(corners, vertex_ids)  # (N, 3, 192), (N, 3, 2), ()
+
+    def _decode(self, quantized: torch.Tensor, face_mask: torch.Tensor) -> torch.Tensor:
+        """Decoder over the sequence of face embeddings. (N, 3, d) packed -> (B, F, 9, levels)."""
+        b, f = face_mask.shape
+        embeddings = quantized.new_zeros(b, f, 3 * self.config.code_dim)  # (B, F, 576)
+        embeddings[face_mask] = quantized.reshape(quantized.shape[0], -1)  # corner embeddings concatenated
+        return self.decoder(embeddings, face_mask)  # (B, F, 9, 128)
+
+    def reconstruction_loss(
+        self, logits: torch.Tensor, targets: torch.Tensor, face_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """Cross-entropy against smoothed targets, mean over the real faces' coordinates.
+
+        The appendix sums over faces; the mean keeps the loss scale (and the learning rate) the
+        same whatever the batch's face count.
+
+        Shapes: logits ``(B, F, 9, levels)``, targets ``(B, F, 9)`` int, face_mask ``(B, F)``.
+        """
+        log_probs = F.log_softmax(logits[face_mask].float(), dim=-1)  # (N, 9, levels)
+        soft = self.target_smoothing[targets[face_mask]]  # (N, 9, levels)
+        return -(soft * log_probs).sum(-1).mean()
+
+    # ---------------------------------------------------------------------------------------
+    # Public API
+    # ---------------------------------------------------------------------------------------
+
+    def forward(self, batch: dict) -> dict:
+        """Encode, quantize, decode and score a batch.
+
+        Returns a dict:
+            loss: ``()`` recon_loss + commitment_weight * commit_loss, what to minimise.
+            recon_loss: ``()`` smoothed cross-entropy (:meth:`reconstruction_loss`).
+            commit_loss: ``()`` appendix L_commit, unweighted (computed in eval mode too).
+            logits: ``(B, F, 9, levels)``; rows of padded faces are meaningless.
+            codes: ``(B, F, D)`` int64 codebook indices, corner-major; ``-1`` on padded faces.
+            triangle_accuracy: ``()`` fraction of real faces whose 9 argmax coordinates are all
+                right.
+        """
+        batch = self._prepare(batch)
+        mask = batch["face_mask"]
+        z = self._encode(batch)  # (N, 576)
+        quantized, codes, commit_loss = self._quantize(batch, z)  # (N, 3, 192), (N, 3, 2), ()
+        logits = self._decode(quantized, mask)  # (B, F, 9, 128)
+
+        targets = face_coordinates(batch["vertices"], batch["faces"], mask)  # (B, F, 9)
+        recon_loss = self.reconstruction_loss(logits, targets, mask)
+        with torch.no_grad():
+            exact = (logits[mask].argmax(-1) == targets[mask]).all(-1)  # (N,)
+            triangle_accuracy = exact.float().mean()
+
+        padded_codes = codes.new_full((*mask.shape, self.config.codes_per_face), -1)  # (B, F, 6)
+        padded_codes[mask] = codes.reshape(codes.shape[0], -1)
+        return {
+            "loss": recon_loss + self.config.commitment_weight * commit_loss,
+            "recon_loss": recon_loss,
+            "commit_loss": commit_loss,
+            "logits": logits,
+            "codes": padded_codes,
+            "triangle_accuracy": triangle_accuracy,
+        }
+
+    @torch.no_grad()
+    def encode(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """The token stacks of a batch: ``codes (B, F, D)`` int64 (``-1`` on padded faces) and
+        ``face_mask (B, F)``. Call in eval mode: train mode samples codes and moves the codebook."""
+        batch = self._prepare(batch)
+        mask = batch["face_mask"]
+        _, codes, _ = self._quantize(batch, self._encode(batch))  # (N, 3, 2)
+        padded = codes.new_full((*mask.shape, self.config.codes_per_face), -1)  # (B, F, 6)
+        padded[mask] = codes.reshape(codes.shape[0], -1)
+        return padded, mask
+
+    def decode_codes(self, codes: torch.Tensor, face_mask: torch.Tensor) -> dict:
+        """Decode token stacks (from :meth:`encode` or a transformer) into faces.
+
+        Each corner's embedding is the sum of its ``rq_depth`` code embeddings, the three corners
+        are concatenated (Sec. 3.1, the equation for z_hat_i) and the sequence is decoded.
+
+        Args:
+            codes: ``(B, F, D)`` int64, corner-major; entries on padded faces are ignored.
+            face_mask: ``(B, F)`` bool, True on real faces.
+
+        Returns a dict: ``logits (B, F, 9, levels)`` and ``coordinates (B, F, 9)`` int64, the
+        argmax bins (v0 xyz, v1 xyz, v2 xyz), ``-1`` on padded faces.
+        """
+        device = self.target_smoothing.device
+        codes, face_mask = codes.to(device), face_mask.to(device)
+        if codes.ndim != 3 or codes.shape[-1] != self.config.codes_per_face:
+            raise ValueError(
+                f"codes must be (B, F, {self.config.codes_per_face}), not {tuple(codes.shape)}"
+            )
+        real = codes[face_mask].reshape(-1, 3, self.config.rq_depth)  # (N, 3, 2)
+        if real.numel() and (int(real.min()) < 0 or int(real.max()) >= self.config.codebook_size):
+            raise ValueError(f"codes must lie in 0..{self.config.codebook_size - 1} on real faces")
+        quantized = self.quantizer.lookup(real)  # (N, 3, 192)
+        logits = self._decode(quantized, face_mask)  # (B, F, 9, 128)
+        coordinates = logits.argmax(-1).masked_fill(~face_mask[..., None], -1)  # (B, F, 9)
+        return {"logits": logits, "coordinates": coordinates}
+
+    def num_parameters(self) -> int:
+        """Trained parameters (the EMA codebook is a buffer and not counted; it holds
+        ``codebook_size * code_dim`` more numbers)."""
+        return sum(p.numel() for p in self.parameters())
+
+    def save(self, directory: str | Path) -> Path:
+        """Write ``model.safetensors`` and ``config.json`` into ``directory`` (created if needed).
+
+        The codebook is shared by all RQ levels; safetensors' ``save_model`` stores the shared
+        tensor once. Returns the directory.
+        """
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        save_model(self, str(directory / WEIGHTS_FILE), metadata={"format": CHECKPOINT_FORMAT})
+        meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": self.config.to_dict()}
+        (directory / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path, device: str | torch.device = "cpu") -> MeshAutoencoder:
+        """Rebuild a model from :meth:`save`'s directory, in eval mode, on ``device``."""
+        directory = Path(directory)
+        meta = json.loads((directory / CONFIG_FILE).read_text())
+        if meta.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(
+                f"{directory} is not a {CHECKPOINT_FORMAT} checkpoint (format {meta.get('format')!r})"
+            )
+        if meta.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(
+                f"{directory} has checkpoint version {meta.get('version')!r}; "
+                f"this code reads version {CHECKPOINT_VERSION}"
+            )
+        model = cls(AutoencoderConfig.from_dict(meta["config"])).to(device)
+        load_model(model, str(directory / WEIGHTS_FILE), strict=True, device=str(device))
+        return model.eval()

@@ -1,0 +1,238 @@
+"""Training, evaluating and using the autoencoder on a tokenized dataset (the CLI's library side)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from meshgpt_data import format as fmt
+from meshgpt_data.export import obj_text
+from meshgpt_data.geometry import clean_mesh
+from meshgpt_data.quantize import dequantize
+from meshgpt_data.storage import DatasetDir, write_group
+from meshgpt_data.tokenized import TokenizedDataset
+
+from .autoencoder import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, AutoencoderConfig, MeshAutoencoder
+from .data import MeshTokenDataset, collate_meshes
+from .training import TrainConfig, Trainer, resolve_device
+
+#: The autoencoder learns the vocabulary of every shape but the test split (paper: all 55
+#: ShapeNet categories; the fine-tuning categories' test models are held out).
+TRAIN_SPLITS = ("train", "pretrain")
+
+
+def checkpoint_of(run: str | Path) -> Path:
+    """A run directory's checkpoint (or the checkpoint directory itself)."""
+    run = Path(run)
+    for candidate in (run / "checkpoint", run):
+        if (candidate / "config.json").is_file() and (candidate / "model.safetensors").is_file():
+            return candidate
+    raise FileNotFoundError(f"{run} holds no autoencoder checkpoint (checkpoint/config.json)")
+
+
+def train_autoencoder(
+    data: str | Path,
+    out: str | Path,
+    preset: str = "tiny",
+    config: TrainConfig = TrainConfig(),
+    splits: tuple[str, ...] = TRAIN_SPLITS,
+    augment: bool = True,
+    resume: bool = False,
+    progress: bool = True,
+):
+    """Train (or, with ``resume``, continue) an autoencoder; returns the finished Trainer."""
+    model_config = AutoencoderConfig.preset(preset)
+    torch.manual_seed(config.seed)
+    model = MeshAutoencoder(model_config)
+    dataset = MeshTokenDataset(data, split=list(splits), augment=augment, seed=config.seed)
+    if len(dataset) == 0:
+        raise ValueError(f"{data} has no meshes in the splits {splits}")
+    meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": model_config.to_dict()}
+    trainer = Trainer(model, meta, dataset, collate_meshes, out, config, progress=progress)
+    if resume and not trainer.resume():
+        raise FileNotFoundError(f"--resume: {out} has no checkpoint to resume from")
+    if trainer.dist.main:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "data.json").write_text(
+            json.dumps({"data": str(Path(data).resolve()), "splits": list(splits), "augment": augment, "preset": preset})
+        )
+    trainer.train()
+    return trainer
+
+
+def _batches(dataset: TokenizedDataset, batch_size: int):
+    for start in range(0, len(dataset), batch_size):
+        idx = range(start, min(start + batch_size, len(dataset)))
+        items = []
+        for i in idx:
+            m = dataset[i]
+            items.append(
+                {
+                    "vertices": torch.from_numpy(m.vertices.astype(np.int64)),
+                    "faces": torch.from_numpy(m.faces.astype(np.int64)),
+                    "adjacency": torch.from_numpy(m.adjacency.astype(np.int64)),
+                    "index": i,
+                }
+            )
+        yield list(idx), collate_meshes(items)
+
+
+@dataclass
+class Evaluation:
+    triangle_accuracy: float
+    cross_entropy: float
+    coordinate_accuracy: float
+    meshes: int
+    faces: int
+
+    def to_dict(self) -> dict:
+        return self.__dict__.copy()
+
+
+@torch.no_grad()
+def evaluate_autoencoder(
+    run: str | Path, data: str | Path, split: str | None = "test", batch_size: int = 16, device: str = "auto"
+) -> Evaluation:
+    """Triangle accuracy (all 9 coordinates of a face right), mean cross-entropy per coordinate
+    (plain, unsmoothed) and coordinate accuracy over a split, un-augmented, in eval mode."""
+    dev = resolve_device(device)
+    model = MeshAutoencoder.load(checkpoint_of(run), dev)
+    dataset = TokenizedDataset(data, split=split)
+    exact = ce = right = faces = 0.0
+    for _, batch in _batches(dataset, batch_size):
+        batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
+        out = model(batch)
+        mask = batch["face_mask"]
+        b = torch.arange(mask.shape[0], device=dev)[:, None, None]
+        targets = batch["vertices"][b, batch["faces"].clamp(min=0)].flatten(2)[mask]  # (N, 9)
+        logits = out["logits"][mask].float()  # (N, 9, L)
+        ce += torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), reduction="sum").item()
+        hit = logits.argmax(-1) == targets
+        right += hit.sum().item()
+        exact += hit.all(-1).sum().item()
+        faces += len(targets)
+    if faces == 0:
+        raise ValueError(f"{data} has no meshes in split {split!r}")
+    return Evaluation(exact / faces, ce / (9 * faces), right / (9 * faces), len(dataset), int(faces))
+
+
+def soup_to_mesh(coordinates: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Decoded faces ``(F, 9)`` int bins -> welded mesh: vertices ``(V, 3)`` float (bin centres),
+    faces ``(F', 3)``; equal bins merge, degenerate and duplicate faces are dropped."""
+    corners = dequantize(coordinates.reshape(-1, 3).astype(np.int64), levels).astype(np.float64)
+    faces = np.arange(len(corners)).reshape(-1, 3)
+    return clean_mesh(corners, faces, weld_tolerance=0.0, min_area=0.0)
+
+
+@torch.no_grad()
+def reconstruct(
+    run: str | Path, data: str | Path, out: str | Path, split: str | None = "test",
+    limit: int = 0, batch_size: int = 16, device: str = "auto",
+) -> int:
+    """Write ``out/<id>.orig.obj`` (the stored mesh) beside ``out/<id>.recon.obj`` (encoded and
+    decoded) for every mesh of a split, plus ``manifest.jsonl``; returns the mesh count."""
+    dev = resolve_device(device)
+    model = MeshAutoencoder.load(checkpoint_of(run), dev)
+    dataset = TokenizedDataset(data, split=split)
+    levels = dataset.levels
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    n = 0
+    with open(out / "manifest.jsonl", "w") as manifest:
+        for idx, batch in _batches(dataset, batch_size):
+            batch_dev = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
+            codes, mask = model.encode(batch_dev)
+            coords = model.decode_codes(codes, mask)["coordinates"].cpu().numpy()
+            for row, i in enumerate(idx):
+                if limit and n >= limit:
+                    return n
+                mesh = dataset[i]
+                nf = int(batch["face_counts"][row])
+                v, f = soup_to_mesh(coords[row, :nf], levels)
+                base = out / mesh.id
+                base.parent.mkdir(parents=True, exist_ok=True)
+                Path(f"{base}.orig.obj").write_text(obj_text(dequantize(mesh.vertices, levels), mesh.faces, f"{mesh.id} stored"))
+                Path(f"{base}.recon.obj").write_text(obj_text(v, f, f"{mesh.id} reconstructed by {run}"))
+                target = mesh.vertices[mesh.faces].reshape(-1, 9)
+                exact = float((coords[row, :nf] == target).all(-1).mean())
+                manifest.write(json.dumps({"id": mesh.id, "faces": nf, "recon_faces": int(len(f)), "triangle_accuracy": exact}) + "\n")
+                n += 1
+    return n
+
+
+CODES_FORMAT = fmt.CODES_FORMAT_NAME
+
+
+@torch.no_grad()
+def encode_dataset(
+    run: str | Path, data: str | Path, out: str | Path, batch_size: int = 16, device: str = "auto",
+    overwrite: bool = False,
+) -> dict:
+    """Each selected mesh's code sequence ``(F, 6)`` into a sharded dataset (one shard per
+    tokenized shard; format ``meshgpt-codes``, arrays ``codes`` int32 (ΣF, D) and
+    ``mesh_face_offsets`` int64 (N+1,), attributes ``model_ids``, ``model_categories``,
+    ``splits``)."""
+    dev = resolve_device(device)
+    ckpt = checkpoint_of(run)
+    model = MeshAutoencoder.load(ckpt, dev)
+    source = TokenizedDataset(data)
+    fresh = {
+        "format": CODES_FORMAT,
+        "version": fmt.CODES_FORMAT_VERSION,
+        "stage": "encode",
+        "source": str(Path(data).resolve()),
+        "config": {"autoencoder": str(ckpt.resolve()), "codebook_size": model.config.codebook_size,
+                   "codes_per_face": model.config.codes_per_face},
+        "plan_digest": str(source.index.get("plan_digest")),
+    }
+    directory = DatasetDir(out, fresh, overwrite)
+    try:
+        written = directory.written()
+        for s, entry in enumerate(source.index["shards"]):
+            if entry["name"] in written:
+                continue
+            sub = [source[m] for m in source.shard_model_ids(s)]
+            codes_all, counts = [], []
+            for start in range(0, len(sub), batch_size):
+                chunk = sub[start : start + batch_size]
+                items = [{"vertices": torch.from_numpy(m.vertices.astype(np.int64)),
+                          "faces": torch.from_numpy(m.faces.astype(np.int64)),
+                          "adjacency": torch.from_numpy(m.adjacency.astype(np.int64)), "index": 0} for m in chunk]
+                batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in collate_meshes(items).items()}
+                codes, mask = model.encode(batch)
+                for row in range(len(chunk)):
+                    c = codes[row][mask[row]].cpu().numpy().astype(np.int32)
+                    codes_all.append(c)
+                    counts.append(len(c))
+            arrays = {
+                "codes": np.concatenate(codes_all) if codes_all else np.zeros((0, model.config.codes_per_face), np.int32),
+                "mesh_face_offsets": np.concatenate([[0], np.cumsum(counts, dtype=np.int64)]).astype(np.int64),
+            }
+            path = Path(out) / fmt.SHARDS_DIR / f"{entry['name']}.zarr"
+            write_group(path, arrays, {"format": CODES_FORMAT, "version": 1, "shard": entry["name"],
+                                       "model_ids": [m.id for m in sub], "model_categories": [m.category for m in sub],
+                                       "splits": [m.split for m in sub]})
+            directory.add_shard({"name": entry["name"], "path": f"{fmt.SHARDS_DIR}/{path.name}",
+                                 "models": len(sub), "faces": int(sum(counts))})
+        directory.finish(len(source.index["shards"]), ("models", "faces"))
+        return directory.index["totals"]
+    finally:
+        directory.close()
+
+
+def read_codes(path: str | Path) -> dict[str, np.ndarray]:
+    """Model id -> its code sequence ``(F, 6)`` int32, from an ``encode`` output."""
+    import zarr
+
+    index = fmt.read_index(Path(path), CODES_FORMAT)
+    out = {}
+    for entry in index["shards"]:
+        g = zarr.open_group(str(Path(path) / entry["path"]), mode="r")
+        codes, o = g["codes"][...], g["mesh_face_offsets"][...]
+        for i, model_id in enumerate(g.attrs["model_ids"]):
+            out[model_id] = codes[o[i] : o[i + 1]]
+    return out

@@ -1,0 +1,114 @@
+"""MeshGPT's per-vertex residual vector quantization.
+
+MeshGPT (Siddiqui et al., CVPR 2024), Sec. 3.1 and appendix "Residual Vector Quantization":
+split each 576-wide face feature into 3 corner features of 192, average the features that fall on
+the same vertex, quantize every vertex feature with residual VQ of depth D/3 = 2 over one codebook
+shared by all levels, and give every face the codes of its three corners, D = 6 per face. The
+codebook follows an exponential moving average of the features assigned to it, and codes are
+sampled stochastically during training (RQ-VAE, Lee et al., CVPR 2022).
+
+The quantizer itself is vector-quantize-pytorch's ``ResidualVQ``; this module adds the vertex
+averaging and the gather back to faces, the straight-through estimator of the paper and the
+commitment loss of the appendix.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from vector_quantize_pytorch import ResidualVQ
+
+
+class VertexResidualQuantizer(nn.Module):
+    """Average corner features per vertex, residual-quantize them, gather the result per face.
+
+    Args:
+        dim: width of one corner (vertex) feature, 192 in the paper.
+        codebook_size: codes in the shared codebook, 16384 in the paper.
+        depth: residual levels per vertex (D / 3), 2 in the paper.
+        ema_decay: decay of the codebook's moving averages, 0.99.
+        sample_temperature: temperature of stochastic code sampling in training (Gumbel noise
+            on the negative distances), 0.1; eval always takes the nearest code.
+        kmeans_init: initialise the codebook by k-means on the first batch it sees (the library
+            does this in eval mode too, so warm a fresh model up in train mode).
+        kmeans_iters: k-means iterations for that initialisation.
+        dead_code_threshold: a code whose moving-average use falls below this fraction of the
+            mean use is re-seeded from the batch's residuals (0 disables it).
+
+    Shapes:
+        corner_features: ``(N, 3, dim)``, corner_vertex_ids: ``(N, 3)`` int64 (unique across the
+        batch) -> quantized ``(N, 3, dim)``, codes ``(N, 3, depth)`` int64, commit_loss ``()``.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        codebook_size: int,
+        depth: int,
+        ema_decay: float,
+        sample_temperature: float,
+        kmeans_init: bool,
+        kmeans_iters: int,
+        dead_code_threshold: float,
+    ):
+        super().__init__()
+        self.dim, self.depth, self.codebook_size = dim, depth, codebook_size
+        self.rvq = ResidualVQ(
+            dim=dim,
+            num_quantizers=depth,
+            codebook_size=codebook_size,
+            shared_codebook=True,
+            decay=ema_decay,
+            stochastic_sample_codes=True,
+            sample_codebook_temp=sample_temperature,
+            kmeans_init=kmeans_init,
+            kmeans_iters=kmeans_iters,
+            dead_code_threshold_ratio=dead_code_threshold,
+            # The straight-through estimator and the commitment loss are applied in forward()
+            # exactly as the paper states them (the library's loss is zero in eval mode, and its
+            # default rotation trick is a later method than the paper's straight-through).
+            commitment_weight=0.0,
+            rotation_trick=False,
+        )
+
+    @property
+    def codebook(self) -> torch.Tensor:
+        """The shared codebook, ``(codebook_size, dim)`` (a buffer updated by EMA, not a parameter)."""
+        return self.rvq.codebooks[0]
+
+    def forward(
+        self, corner_features: torch.Tensor, corner_vertex_ids: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        n_faces = corner_features.shape[0]
+        # Compact ids: only vertices some face uses get a feature (and a codebook update).
+        _, corner_to_vertex = torch.unique(corner_vertex_ids.reshape(-1), return_inverse=True)  # (3N,)
+        n_vertices = int(corner_to_vertex.max()) + 1  # U
+        corners = corner_features.reshape(-1, self.dim)  # (3N, dim)
+        summed = corners.new_zeros(n_vertices, self.dim).index_add_(0, corner_to_vertex, corners)  # (U, dim)
+        counts = torch.bincount(corner_to_vertex, minlength=n_vertices).clamp_min(1)  # (U,)
+        z = summed / counts[:, None].to(summed.dtype)  # (U, dim) mean over the corners at a vertex
+
+        # The library wants (batch, sequence, dim); the packed vertices are one sequence.
+        # codes (1, U, depth); level_codes (depth, 1, U, dim), the code embedding at each level
+        _, codes, _, level_codes = self.rvq(z[None], return_all_codes=True)
+        partial_sums = level_codes[:, 0].cumsum(0)  # (depth, U, dim) z_hat^(d) = e(t^1) + ... + e(t^d)
+        z_hat = partial_sums[-1]  # (U, dim)
+
+        # Appendix, "Fundamentals": L_commit = sum_d || z - sg[z_hat^(d)] ||^2 (mean over entries).
+        commit_loss = ((z[None] - partial_sums.detach()) ** 2).mean(dim=(1, 2)).sum()
+        # Straight-through: the decoder sees z_hat, the encoder gets the decoder's gradient as if
+        # z_hat were z (the library's per-level estimator would pass it `depth` times).
+        quantized = z + (z_hat - z).detach()  # (U, dim)
+
+        quantized = quantized[corner_to_vertex].reshape(n_faces, 3, self.dim)  # (N, 3, dim)
+        codes = codes[0][corner_to_vertex].reshape(n_faces, 3, self.depth)  # (N, 3, depth)
+        return quantized, codes, commit_loss
+
+    def lookup(self, codes: torch.Tensor) -> torch.Tensor:
+        """Sum of the code embeddings at each corner, the decoder's input for given codes.
+
+        Shapes: ``(..., 3, depth)`` int64 in ``0..codebook_size - 1`` -> ``(..., 3, dim)``.
+        """
+        lead = codes.shape[:-1]
+        flat = codes.reshape(1, -1, self.depth)  # (1, M, depth)
+        return self.rvq.get_output_from_indices(flat).reshape(*lead, self.dim)

@@ -1,0 +1,92 @@
+"""meshgpt-model train/evaluate autoencoder, reconstruct and encode, through the CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("torch_geometric")
+
+from typer.testing import CliRunner  # noqa: E402
+
+from meshgpt_data.tokenized import TokenizedDataset  # noqa: E402
+from meshgpt_model.autoencoder import MeshAutoencoder  # noqa: E402
+from meshgpt_model.autoencoder_run import read_codes, soup_to_mesh  # noqa: E402
+from meshgpt_model.cli import app  # noqa: E402
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def run(tokenized, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ae") / "run"
+    args = ["train", "autoencoder", "--data", str(tokenized), "--out", str(out), "--preset", "tiny",
+            "--max-steps", "6", "--batch-size", "2", "--grad-accum", "1", "--lr", "1e-3",
+            "--device", "cpu", "--log-every", "1", "--checkpoint-every", "3"]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_train_writes_a_loadable_checkpoint_and_metrics(run):
+    model = MeshAutoencoder.load(run / "checkpoint")
+    assert model.config.codebook_size == MeshAutoencoder(model.config).config.codebook_size
+    rows = (run / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 7 and "triangle_accuracy" in rows[0] and "commit_loss" in rows[0]
+    assert json.loads((run / "checkpoint" / "trainer.json").read_text())["step"] == 6
+
+
+def test_resume_extends_the_run(run, tokenized, tmp_path):
+    import shutil
+
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    args = ["train", "autoencoder", "--data", str(tokenized), "--out", str(copy), "--preset", "tiny",
+            "--max-steps", "8", "--batch-size", "2", "--grad-accum", "1", "--lr", "1e-3",
+            "--device", "cpu", "--log-every", "1", "--checkpoint-every", "3", "--resume"]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert json.loads((copy / "checkpoint" / "trainer.json").read_text())["step"] == 8
+    assert len((copy / "metrics.csv").read_text().splitlines()) == 9  # appended, header once
+
+
+def test_evaluate_json(run, tokenized):
+    r = runner.invoke(app, ["evaluate", "autoencoder", str(run), "--data", str(tokenized), "--split", "all", "--device", "cpu", "--json"])
+    assert r.exit_code == 0, r.output
+    result = json.loads(r.stdout)
+    assert 0.0 <= result["triangle_accuracy"] <= result["coordinate_accuracy"] <= 1.0
+    assert result["cross_entropy"] > 0 and result["meshes"] == len(TokenizedDataset(tokenized))
+    assert result["faces"] == sum(len(m.faces) for m in TokenizedDataset(tokenized))
+
+
+def test_reconstruct_and_encode(run, tokenized, tmp_path):
+    r = runner.invoke(app, ["reconstruct", str(run), "--data", str(tokenized), "--out", str(tmp_path / "rec"), "--split", "all", "--limit", "3", "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    records = [json.loads(x) for x in (tmp_path / "rec" / "manifest.jsonl").read_text().splitlines()]
+    assert len(records) == 3
+    for rec in records:
+        assert (tmp_path / "rec" / f"{rec['id']}.orig.obj").is_file()
+        text = (tmp_path / "rec" / f"{rec['id']}.recon.obj").read_text()
+        assert text.count("\nf ") == rec["recon_faces"] <= rec["faces"]
+    r = runner.invoke(app, ["encode", str(run), "--data", str(tokenized), "--out", str(tmp_path / "codes"), "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    codes = read_codes(tmp_path / "codes")
+    tok = TokenizedDataset(tokenized)
+    assert set(codes) == set(tok.model_ids)
+    model = MeshAutoencoder.load(run / "checkpoint")
+    for model_id, c in codes.items():
+        assert c.shape == (len(tok[model_id].faces), 6)
+        assert c.min() >= 0 and c.max() < model.config.codebook_size
+
+
+def test_soup_to_mesh_merges_equal_bins():
+    # two triangles sharing an edge, written as a soup of 6 corners; plus a degenerate face
+    coords = np.array([[0, 0, 0, 10, 0, 0, 0, 10, 0], [10, 0, 0, 10, 10, 0, 0, 10, 0], [5, 5, 5, 5, 5, 5, 1, 2, 3]])
+    v, f = soup_to_mesh(coords, 128)
+    assert v.shape == (4, 3) and f.shape == (2, 3)
+
+
+def test_errors_are_clear(tokenized, tmp_path):
+    r = runner.invoke(app, ["evaluate", "autoencoder", str(tmp_path), "--data", str(tokenized)])
+    assert r.exit_code == 2 and "no autoencoder checkpoint" in r.output
