@@ -43,8 +43,8 @@ def test_resume_continues_exactly(tokenized, tmp_path):
 def test_checkpoint_is_safetensors_and_json(tokenized, tmp_path):
     trainer, result = train(tokenized, tmp_path / "run", 3)
     ckpt = tmp_path / "run" / "checkpoint"
-    assert {p.name for p in ckpt.iterdir()} == {"model.safetensors", "model.json", "optimizer.safetensors", "trainer.json"}
-    assert json.loads((ckpt / "model.json").read_text()) == {"name": "coordinate"}
+    assert {p.name for p in ckpt.iterdir()} == {"model.safetensors", "config.json", "optimizer.safetensors", "trainer.json"}
+    assert json.loads((ckpt / "config.json").read_text()) == {"name": "coordinate"}
     from safetensors.torch import load_file
 
     weights = load_file(str(ckpt / "model.safetensors"))
