@@ -90,3 +90,23 @@ def test_soup_to_mesh_merges_equal_bins():
 def test_errors_are_clear(tokenized, tmp_path):
     r = runner.invoke(app, ["evaluate", "autoencoder", str(tmp_path), "--data", str(tokenized)])
     assert r.exit_code == 2 and "no autoencoder checkpoint" in r.output
+
+
+def test_autoencoder_resume_is_exact(tokenized, tmp_path):
+    """Stochastic code sampling, EMA buffers, k-means state, optimizer and data order all resume."""
+    from safetensors.torch import load_file
+
+    from meshgpt_model.autoencoder_run import train_autoencoder
+    from meshgpt_model.training import TrainConfig
+
+    def config(steps):
+        return TrainConfig(max_steps=steps, batch_size=2, grad_accum=2, lr=1e-3, device="cpu", log_every=1, checkpoint_every=100)
+
+    train_autoencoder(tokenized, tmp_path / "straight", "tiny", config(4), progress=False)
+    train_autoencoder(tokenized, tmp_path / "resumed", "tiny", config(2), progress=False)
+    train_autoencoder(tokenized, tmp_path / "resumed", "tiny", config(4), resume=True, progress=False)
+    a = load_file(str(tmp_path / "straight" / "checkpoint" / "model.safetensors"))
+    b = load_file(str(tmp_path / "resumed" / "checkpoint" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
