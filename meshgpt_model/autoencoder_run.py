@@ -18,7 +18,7 @@ from meshgpt_data.tokenized import TokenizedDataset
 
 from .autoencoder import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, AutoencoderConfig, MeshAutoencoder
 from .data import MeshTokenDataset, collate_meshes
-from .training import TrainConfig, Trainer, resolve_device
+from .training import TrainConfig, Trainer, init_distributed, resolve_device
 
 #: The autoencoder learns the vocabulary of every shape but the test split (paper: all 55
 #: ShapeNet categories; the fine-tuning categories' test models are held out).
@@ -46,6 +46,9 @@ def train_autoencoder(
 ):
     """Train (or, with ``resume``, continue) an autoencoder; returns the finished Trainer."""
     model_config = AutoencoderConfig.preset(preset)
+    # Join the process group (under torchrun) before building the model: the quantizer decides at
+    # construction whether to all-reduce its k-means and EMA codebook statistics across ranks.
+    init_distributed(resolve_device(config.device))
     torch.manual_seed(config.seed)
     model = MeshAutoencoder(model_config)
     dataset = MeshTokenDataset(data, split=list(splits), augment=augment, seed=config.seed)

@@ -110,3 +110,42 @@ def test_autoencoder_resume_is_exact(tokenized, tmp_path):
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+DDP_SCRIPT = """
+import hashlib, sys, torch
+from meshgpt_model.autoencoder_run import train_autoencoder
+from meshgpt_model.training import TrainConfig
+config = TrainConfig(max_steps=2, batch_size=2, grad_accum=2, lr=1e-3, log_every=1, device="cpu")
+trainer = train_autoencoder(sys.argv[1], sys.argv[2], "tiny", config, progress=False)
+import json
+state = trainer.model.state_dict()
+params = {n for n, _ in trainer.model.named_parameters()}
+digest = {k: hashlib.sha256(state[k].detach().numpy().tobytes()).hexdigest() for k in sorted(state)}
+json.dump({"digest": digest, "params": sorted(params)}, open(f"{sys.argv[2]}/rank{trainer.dist.rank}.json", "w"))
+"""
+
+
+def test_autoencoder_ddp_on_cpu(tokenized, tmp_path):
+    """Two gloo processes: parameters and the EMA codebook (all-reduced statistics) stay identical
+    across ranks; BatchNorm running statistics are per rank (DDP broadcasts rank 0's each step)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "ddp.py"
+    script.write_text(DDP_SCRIPT)
+    out = tmp_path / "run"
+    torchrun = Path(sys.executable).parent / "torchrun"
+    proc = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node=2", str(script), str(tokenized), str(out)],
+                          capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    import json as _json
+
+    r0, r1 = (_json.loads((out / f"rank{r}.json").read_text()) for r in (0, 1))
+    differ = sorted(k for k in r0["digest"] if r0["digest"][k] != r1["digest"][k])
+    assert not set(differ) & set(r0["params"])  # parameters in sync
+    assert not [k for k in differ if "_codebook" in k], differ  # codebook statistics all-reduced
+    assert all("running_" in k for k in differ), differ
+    assert MeshAutoencoder.load(out / "checkpoint").config.codebook_size > 0
