@@ -174,3 +174,7 @@ def env(as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = F
     else:
         for k, v in info.items():
             typer.echo(f"{k}: {v}")
+
+
+if __name__ == "__main__":  # python -m meshgpt_model.cli, and torchrun -m meshgpt_model.cli
+    app()
