@@ -91,6 +91,97 @@ def train_autoencoder_cmd(
         typer.echo(f"trained to step {trainer.step}; checkpoint {trainer.checkpoint_dir}", err=True)
 
 
+@train_app.command("gpt")
+def train_gpt_cmd(
+    data: DataOpt,
+    autoencoder: Annotated[Path, typer.Option(exists=True, file_okay=False, help="A trained autoencoder run (frozen; its codes are the tokens).")],
+    out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, curves.")],
+    preset: Annotated[str, typer.Option(help="'tiny' (CPU) or 'paper' (24 layers, 16 heads, 768 wide, context 4608).")] = "tiny",
+    tokens: Annotated[str, typer.Option(help="'codes' (the paper) or 'coordinates' (the naive 9 tokens per face baseline).")] = "codes",
+    category: Annotated[Optional[list[str]], typer.Option("--categories", help="Only these categories (fine-tuning; repeatable).")] = None,
+    init_from: Annotated[Optional[Path], typer.Option(help="Start from this GPT run's weights (pretrain -> fine-tune).")] = None,
+    max_steps: Annotated[int, typer.Option(min=1)] = 1000,
+    batch_size: Annotated[int, typer.Option(min=1)] = 8,
+    grad_accum: Annotated[int, typer.Option(min=1, help="Effective batch = batch-size x grad-accum x GPUs; paper: 64.")] = 8,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate (paper: 1e-4).")] = 1e-4,
+    warmup_steps: Annotated[int, typer.Option(min=0)] = 0,
+    device: DeviceOpt = "auto",
+    seed: Annotated[int, typer.Option()] = 0,
+    augment: Annotated[bool, typer.Option(help="Online augmentation before encoding.")] = True,
+    checkpoint_every: Annotated[int, typer.Option(min=1)] = 500,
+    log_every: Annotated[int, typer.Option(min=1)] = 10,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out exactly.")] = False,
+) -> None:
+    """Train the decoder-only transformer on the frozen encoder's codes (paper Sec. 3.2).
+
+    Sequences longer than the context train as windows of the context length starting every half
+    context (whole faces), one drawn per mesh and step.
+    """
+    from .gpt_run import train_gpt
+    from .training import TrainConfig
+
+    if preset not in ("tiny", "paper") or tokens not in ("codes", "coordinates"):
+        _fail("--preset must be tiny or paper, --tokens codes or coordinates")
+    config = TrainConfig(max_steps=max_steps, batch_size=batch_size, grad_accum=grad_accum, lr=lr,
+                         warmup_steps=warmup_steps, device=device, seed=seed,
+                         checkpoint_every=checkpoint_every, log_every=log_every)
+    try:
+        trainer = train_gpt(data, autoencoder, out, preset, config, tokens=tokens, categories=category,
+                            init_from=init_from, augment=augment, resume=resume)
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
+        _fail(str(e))
+    if trainer.dist.main:
+        typer.echo(f"trained to step {trainer.step}; checkpoint {trainer.checkpoint_dir}", err=True)
+
+
+@app.command()
+def sample(
+    run: RunArg,
+    out: Annotated[Path, typer.Option(help="Directory for sample-NNNN.obj and manifest.jsonl.")],
+    num: Annotated[int, typer.Option(min=1, help="Meshes to generate.")] = 4,
+    temperature: Annotated[float, typer.Option(min=0.0, help="0 = greedy.")] = 1.0,
+    top_k: Annotated[Optional[int], typer.Option(min=1)] = None,
+    top_p: Annotated[Optional[float], typer.Option(min=0.0, max=1.0)] = None,
+    beam: Annotated[int, typer.Option(min=0, help="Beam width (0: sampling).")] = 0,
+    seed: Annotated[int, typer.Option(help="Same seed, same meshes.")] = 0,
+    batch_size: Annotated[int, typer.Option(min=1, help="Sequences generated together.")] = 8,
+    device: DeviceOpt = "auto",
+) -> None:
+    """Generate meshes: sample codes with a KV cache until END (only at a face boundary) or the
+    context limit, decode them with the VQ decoder, merge vertices, write OBJ + manifest.jsonl."""
+    from .gpt_run import sample_meshes
+
+    try:
+        records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+    typer.echo(f"wrote {len(records)} meshes to {out}", err=True)
+
+
+@app.command()
+def complete(
+    run: RunArg,
+    partial: Annotated[Path, typer.Option(exists=True, dir_okay=False, help="A partial mesh (OBJ/PLY/OFF/STL/GLB).")],
+    out: Annotated[Path, typer.Option(help="Directory for completion-NNNN.obj and manifest.jsonl.")],
+    num: Annotated[int, typer.Option(min=1)] = 4,
+    temperature: Annotated[float, typer.Option(min=0.0)] = 1.0,
+    top_k: Annotated[Optional[int], typer.Option(min=1)] = None,
+    top_p: Annotated[Optional[float], typer.Option(min=0.0, max=1.0)] = None,
+    up_axis: Annotated[str, typer.Option(help="Vertical axis of the partial mesh's file.")] = "y",
+    seed: Annotated[int, typer.Option()] = 0,
+    device: DeviceOpt = "auto",
+) -> None:
+    """Complete a partial mesh: normalise, order and encode it, use its codes as the prefix, sample."""
+    from .gpt_run import partial_prefix, sample_meshes
+
+    try:
+        prefix = partial_prefix(run, partial, up_axis=up_axis, device=device)
+        records = sample_meshes(run, out, num, temperature, top_k, top_p, 0, seed, device, prefix=prefix, stem="completion")
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+    typer.echo(f"wrote {len(records)} completions of {partial} ({len(prefix)} prefix tokens) to {out}", err=True)
+
+
 @evaluate_app.command("autoencoder")
 def evaluate_autoencoder_cmd(
     run: RunArg,

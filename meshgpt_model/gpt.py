@@ -1,0 +1,793 @@
+"""MeshGPT's mesh transformer, top-down in one file (nanoGPT layout).
+
+MeshGPT (Siddiqui et al., CVPR 2024), Sec. 3.2 "Mesh Generation with Transformers", Sec. 3.3 and
+appendix "Architecture": a GPT-2-style decoder-only transformer (24 layers, 16 heads, width 768,
+context 4608) predicts a mesh as the sequence of its faces' codebook indices, D = 6 per face, in
+dataset order. Its inputs are not learned token embeddings but the frozen codebook embeddings
+e(t) of the trained autoencoder (the paper's "w/o Encoder Features" ablation learns them
+instead), projected to the model width, plus learned positional encodings of the face index and
+of the slot inside the face, bookended by learned START and END embeddings. The naive baseline
+(``tokens="coordinates"``, the paper's "w/o Learned Tokens") runs the same model on the 9
+discretized coordinates of each face with a learned embedding per coordinate value.
+
+Token ids and the sequence
+--------------------------
+``V = vocab_size``. Output classes ``0..V-2`` are values (codebook indices, or coordinate bins
+``0..levels-1``), ``V-1`` is END (:attr:`GPTConfig.end_token`). The input side has one more id,
+``V`` = START (:attr:`GPTConfig.start_token`), which is never predicted. ``-1`` means padding: as
+a target it is ignored by the loss, as an input it is read as END.
+
+A mesh of N faces with ``D`` tokens per face (D = 6 codes, or 9 coordinates: v0 xyz, v1 xyz,
+v2 xyz) is the flat sequence ``s = (s_0 .. s_{DN-1})``, face-major as the dataset orders faces.
+Its training example has ``L = DN + 1`` positions (:func:`training_example`)::
+
+    position p   :  0       1      ...   DN-1        DN
+    input  [p]   :  START   s_0    ...   s_{DN-2}    s_{DN-1}
+    target [p]   :  s_0     s_1    ...   s_{DN-1}    END
+
+so ``T`` counts the START position. The positional encodings of position ``p`` describe the token
+that position *predicts*: face index ``p // D`` and slot ``p % D`` (START predicts face 0 slot 0;
+END is predicted at face N, slot 0, so the face table has ``max_faces + 1`` rows). Positions are
+absolute: a training window that starts at position ``a`` is passed with ``start_position=a``
+(:func:`training_windows`). The END *input* embedding is what a position after the end reads
+(padding); it is never trained by a real target, it exists because the paper suffixes the
+sequence with it, and it always takes part in the graph so DDP sees a gradient for it.
+
+Generation rules (:meth:`GPT.generate`, :meth:`GPT.beam_search`): END may only be chosen at a face
+boundary (``p % D == 0``); at the last face the context or ``max_faces`` allows
+(:attr:`GPTConfig.max_generated_faces`) END is the only choice.
+
+Checkpoints are a directory: ``model.safetensors`` (weights and the frozen code table, a buffer)
+and ``config.json`` ``{"format": "meshgpt-gpt", "version": 1, "config": {...}}``, checked by
+:meth:`GPT.load`. The layout is the one :mod:`meshgpt_model.training` writes, so a trainer given
+:meth:`GPT.checkpoint_meta` as its model config writes checkpoints :meth:`GPT.load` reads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_model, save_model
+from torch import nn
+
+#: Name and version written to ``config.json``; :meth:`GPT.load` refuses others.
+CHECKPOINT_FORMAT = "meshgpt-gpt"
+CHECKPOINT_VERSION = 1
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+#: Target id ignored by the loss (and input id read as END).
+IGNORE = -1
+#: Coordinates per face in the ``tokens="coordinates"`` baseline (3 vertices x xyz).
+COORDINATES_PER_FACE = 9
+
+
+@dataclass(frozen=True)
+class GPTConfig:
+    """Sizes of :class:`GPT`; the defaults are the paper's (appendix "Architecture", Sec. 3.3).
+
+    - ``tokens``: ``"codes"`` (the autoencoder's codebook indices, inputs are its frozen
+      embeddings) or ``"coordinates"`` (the naive 9-per-face baseline, learned embeddings).
+    - ``vocab_size``: output classes, values + END: ``codebook_size + 1`` (16385) for codes,
+      ``levels + 1`` (129) for coordinates. Set from the autoencoder with
+      :meth:`with_autoencoder`, or :meth:`with_coordinates`.
+    - ``codes_per_face`` (D = 6) and ``code_dim`` (192): the autoencoder's; codes mode only.
+    - ``levels`` (128): coordinate bins; coordinates mode only.
+    - ``max_faces`` (800): the dataset's face limit (every stored variant has at most 800
+      faces); the face-index table has ``max_faces + 1`` rows, the last for END's position.
+    - ``context_length`` (4608), ``n_layer`` (24), ``n_head`` (16), ``n_embd`` (768): the paper's
+      GPT2-medium-like transformer. 4608 positions hold 767 faces of codes (511 of coordinates);
+      longer meshes are trained in windows and generation stops there.
+    - ``dropout`` 0.0 and ``bias`` True: not in the paper; GPT-2 has biases, dropout is the
+      usual knob against overfitting when finetuning on one category.
+    """
+
+    tokens: str = "codes"
+    vocab_size: int = 16385
+    codes_per_face: int = 6
+    code_dim: int = 192
+    levels: int = 128
+    max_faces: int = 800
+    context_length: int = 4608
+    n_layer: int = 24
+    n_head: int = 16
+    n_embd: int = 768
+    dropout: float = 0.0
+    bias: bool = True
+
+    def __post_init__(self):
+        if self.tokens not in ("codes", "coordinates"):
+            raise ValueError(f"tokens must be 'codes' or 'coordinates', not {self.tokens!r}")
+        if self.tokens == "coordinates" and self.vocab_size != self.levels + 1:
+            raise ValueError(
+                f"coordinates need vocab_size = levels + 1 ({self.levels + 1}), not {self.vocab_size}; "
+                "use GPTConfig.with_coordinates(levels)"
+            )
+        if self.vocab_size < 2:
+            raise ValueError("vocab_size counts the values and END, so it is at least 2")
+        if self.n_embd % self.n_head:
+            raise ValueError(f"n_embd ({self.n_embd}) must be a multiple of n_head ({self.n_head})")
+        if self.context_length < self.tokens_per_face + 1:
+            raise ValueError("context_length must hold at least one face and END")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError("dropout is a probability in [0, 1)")
+
+    # -- derived --------------------------------------------------------------------------------
+
+    @property
+    def tokens_per_face(self) -> int:
+        """D: ``codes_per_face`` for codes, 9 for coordinates."""
+        return self.codes_per_face if self.tokens == "codes" else COORDINATES_PER_FACE
+
+    @property
+    def num_values(self) -> int:
+        """Value classes before END: the codebook size, or ``levels``."""
+        return self.vocab_size - 1
+
+    @property
+    def end_token(self) -> int:
+        return self.vocab_size - 1
+
+    @property
+    def start_token(self) -> int:
+        """Input-only id of the START position (never a target)."""
+        return self.vocab_size
+
+    @property
+    def max_generated_faces(self) -> int:
+        """Most faces a generated sequence can have: its END position ``D * N`` must lie inside
+        the context and the face table."""
+        return min(self.max_faces, (self.context_length - 1) // self.tokens_per_face)
+
+    # -- construction -----------------------------------------------------------------------------
+
+    @classmethod
+    def preset(cls, name: str) -> GPTConfig:
+        """``"paper"``: the defaults above (codes of the paper's autoencoder). ``"tiny"``: a
+        CPU-sized model for tests and smoke runs, sized for the autoencoder's ``"tiny"`` preset
+        (codebook 256, code_dim 32)."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+        return PRESETS[name]
+
+    def with_autoencoder(self, autoencoder_config) -> GPTConfig:
+        """This config reading the codes of an :class:`~meshgpt_model.autoencoder.AutoencoderConfig`."""
+        return dataclasses.replace(
+            self,
+            tokens="codes",
+            vocab_size=autoencoder_config.codebook_size + 1,
+            code_dim=autoencoder_config.code_dim,
+            codes_per_face=autoencoder_config.codes_per_face,
+        )
+
+    def with_coordinates(self, levels: int = 128) -> GPTConfig:
+        """This config as the coordinate baseline: 9 tokens per face over ``levels`` bins."""
+        return dataclasses.replace(self, tokens="coordinates", levels=levels, vocab_size=levels + 1)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GPTConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown GPTConfig fields: {sorted(unknown)}")
+        return cls(**d)
+
+
+PRESETS = {
+    "paper": GPTConfig(),
+    "tiny": GPTConfig(
+        vocab_size=257, code_dim=32, context_length=1536, n_layer=2, n_head=4, n_embd=128
+    ),
+}
+
+
+# -------------------------------------------------------------------------------------------------
+# Sequences and windows
+# -------------------------------------------------------------------------------------------------
+
+
+def training_example(sequence: torch.Tensor | Sequence[int], config: GPTConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inputs and targets of one mesh (see the module docstring for the layout).
+
+    Args:
+        sequence: the mesh's tokens, ``(N, D)`` or flat ``(D N,)`` int, face-major: its codes
+            from :meth:`MeshAutoencoder.encode` (real faces only), or for coordinates
+            ``vertices[faces].reshape(-1)``.
+
+    Shapes: -> inputs ``(D N + 1,)`` int64 ``[START, s_0 .. s_{DN-1}]``, targets ``(D N + 1,)``
+    int64 ``[s_0 .. s_{DN-1}, END]``.
+    """
+    s = torch.as_tensor(sequence, dtype=torch.long).reshape(-1)
+    if s.numel() % config.tokens_per_face:
+        raise ValueError(f"{s.numel()} tokens are not whole faces of {config.tokens_per_face}")
+    if s.numel() and (int(s.min()) < 0 or int(s.max()) >= config.num_values):
+        raise ValueError(f"tokens must lie in 0..{config.num_values - 1}")
+    inputs = torch.cat([s.new_tensor([config.start_token]), s])
+    targets = torch.cat([s, s.new_tensor([config.end_token])])
+    return inputs, targets
+
+
+def training_windows(sequence_length: int, context: int, stride: int) -> list[tuple[int, int]]:
+    """Cut a training example of ``sequence_length`` positions into windows that fit the context.
+
+    Window ``(start, stop)`` is ``inputs[start:stop], targets[start:stop]`` passed to
+    :meth:`GPT.forward` with ``start_position=start``, so the face and slot encodings stay those
+    of the whole mesh. Windows start every ``stride`` positions and the last one ends at the
+    sequence's end, so every target is in at least one window; consecutive windows overlap by
+    ``context - stride`` positions (the last pair by more), the only context a later window's
+    first targets are predicted from. Pick one window per mesh and epoch at random, or mask
+    ``targets[start:previous_stop]`` to -1 to count every target once. Only the first window holds START. A stride that is a multiple of D starts every window
+    at a face boundary. A sequence that fits is one window ``(0, sequence_length)``.
+
+    Returns ``[(start, stop), ...]`` with ``stop - start = min(context, sequence_length)``.
+    """
+    if context < 1 or stride < 1:
+        raise ValueError("context and stride must be positive")
+    if stride > context:
+        raise ValueError(f"stride {stride} > context {context} would skip targets")
+    if sequence_length <= context:
+        return [(0, sequence_length)]
+    last = sequence_length - context
+    starts = list(range(0, last, stride)) + [last]
+    return [(a, a + context) for a in starts]
+
+
+def collate_examples(examples: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Right-pad ``(inputs, targets)`` pairs to one batch: inputs with END, targets with -1.
+
+    Causal attention keeps the padding out of every real position's logits.
+
+    Shapes: -> inputs ``(B, T)``, targets ``(B, T)`` int64, ``T`` the longest example.
+    """
+    t = max(len(i) for i, _ in examples)
+    inputs = torch.full((len(examples), t), IGNORE, dtype=torch.long)
+    targets = torch.full((len(examples), t), IGNORE, dtype=torch.long)
+    for b, (i, o) in enumerate(examples):
+        inputs[b, : len(i)], targets[b, : len(o)] = i, o
+    return inputs, targets
+
+
+def sequence_faces(sequence: Sequence[int], config: GPTConfig) -> tuple[torch.Tensor, bool]:
+    """A generated sequence as whole faces: ``(N, D)`` int64 and whether it ended with END.
+
+    Drops END and any trailing incomplete face (a sequence cut by ``max_new_tokens``).
+    """
+    s = list(sequence)
+    finished = bool(s) and s[-1] == config.end_token
+    if finished:
+        s = s[:-1]
+    d = config.tokens_per_face
+    s = s[: len(s) - len(s) % d]
+    return torch.tensor(s, dtype=torch.long).reshape(-1, d), finished
+
+
+# -------------------------------------------------------------------------------------------------
+# The transformer
+# -------------------------------------------------------------------------------------------------
+
+
+class KVCache:
+    """Keys and values of every layer for incremental decoding.
+
+    Buffers ``(B, nh, max_length, hs)`` per layer are allocated on first use in the dtype the
+    layer produces (bf16 under autocast). ``length`` is the number of columns already stored.
+    """
+
+    def __init__(self, n_layer: int, max_length: int):
+        self.max_length = max_length
+        self.length = 0
+        self.keys: list[torch.Tensor | None] = [None] * n_layer
+        self.values: list[torch.Tensor | None] = [None] * n_layer
+
+    def update(self, layer: int, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Store this call's ``(B, nh, T, hs)`` keys/values; return all of them so far."""
+        b, nh, t, hs = k.shape
+        end = self.length + t
+        if end > self.max_length:
+            raise RuntimeError(f"KV cache full: {end} > {self.max_length} columns")
+        if self.keys[layer] is None:
+            self.keys[layer] = k.new_empty(b, nh, self.max_length, hs)
+            self.values[layer] = v.new_empty(b, nh, self.max_length, hs)
+        self.keys[layer][:, :, self.length : end] = k
+        self.values[layer][:, :, self.length : end] = v
+        return self.keys[layer][:, :, :end], self.values[layer][:, :, :end]  # (B, nh, Tk, hs)
+
+    def advance(self, t: int) -> None:
+        self.length += t
+
+    def reorder(self, index: torch.Tensor) -> None:
+        """Keep (and repeat) batch rows ``index``, for beam search."""
+        for cache in (self.keys, self.values):
+            for i, x in enumerate(cache):
+                if x is not None:
+                    cache[i] = x.index_select(0, index)
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, config: GPTConfig):
+        super().__init__()
+        self.n_head, self.n_embd, self.dropout = config.n_head, config.n_embd, config.dropout
+        self.c_attn = nn.Linear(config.n_embd, 3 * config.n_embd, bias=config.bias)
+        self.c_proj = nn.Linear(config.n_embd, config.n_embd, bias=config.bias)
+        self.resid_dropout = nn.Dropout(config.dropout)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        attn_mask: torch.Tensor | None = None,
+        cache: KVCache | None = None,
+        layer: int = 0,
+    ) -> torch.Tensor:
+        """``attn_mask`` ``(B, 1, Tq, Tk)`` bool (True = may attend) or None: then plain causal
+        attention, which the caller uses only when the queries are all the keys (training, first
+        cache fill) or a single new column that may see everything."""
+        b, t, c = x.shape  # (B, T, C)
+        q, k, v = self.c_attn(x).split(self.n_embd, dim=2)
+        hs = c // self.n_head
+        q = q.view(b, t, self.n_head, hs).transpose(1, 2)  # (B, nh, T, hs)
+        k = k.view(b, t, self.n_head, hs).transpose(1, 2)  # (B, nh, T, hs)
+        v = v.view(b, t, self.n_head, hs).transpose(1, 2)  # (B, nh, T, hs)
+        if cache is not None:
+            k, v = cache.update(layer, k, v)  # (B, nh, Tk, hs)
+        dropout = self.dropout if self.training else 0.0
+        if attn_mask is None:
+            # is_causal without a mask lets GPUs use flash attention.
+            y = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout, is_causal=t > 1)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout)
+        y = y.transpose(1, 2).contiguous().view(b, t, c)  # (B, T, C)
+        return self.resid_dropout(self.c_proj(y))
+
+
+class MLP(nn.Module):
+    def __init__(self, config: GPTConfig):
+        super().__init__()
+        self.c_fc = nn.Linear(config.n_embd, 4 * config.n_embd, bias=config.bias)
+        self.gelu = nn.GELU()
+        self.c_proj = nn.Linear(4 * config.n_embd, config.n_embd, bias=config.bias)
+        self.dropout = nn.Dropout(config.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.dropout(self.c_proj(self.gelu(self.c_fc(x))))
+
+
+class Block(nn.Module):
+    """Pre-LayerNorm transformer block (GPT-2)."""
+
+    def __init__(self, config: GPTConfig):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(config.n_embd, bias=config.bias)
+        self.attn = CausalSelfAttention(config)
+        self.ln_2 = nn.LayerNorm(config.n_embd, bias=config.bias)
+        self.mlp = MLP(config)
+
+    def forward(self, x, attn_mask=None, cache=None, layer=0):
+        x = x + self.attn(self.ln_1(x), attn_mask, cache, layer)
+        return x + self.mlp(self.ln_2(x))
+
+
+class GPT(nn.Module):
+    """MeshGPT's transformer over code (or coordinate) sequences.
+
+    Args:
+        config: :class:`GPTConfig`.
+        code_embeddings: codes mode, the autoencoder's codebook ``(codebook_size, code_dim)``
+            (``autoencoder.quantizer.codebook``); stored as a buffer, frozen and saved with the
+            model. May be given later with :meth:`set_code_embeddings` or come from
+            :meth:`load`; :meth:`from_autoencoder` does both steps.
+    """
+
+    def __init__(self, config: GPTConfig, code_embeddings: torch.Tensor | None = None):
+        super().__init__()
+        self.config = config
+        c = config
+        if c.tokens == "codes":
+            self.register_buffer("code_embeddings", torch.zeros(c.num_values, c.code_dim))
+            self.code_proj = nn.Linear(c.code_dim, c.n_embd, bias=c.bias)
+        else:
+            self.value_embedding = nn.Embedding(c.num_values, c.n_embd)
+        self.start_embedding = nn.Parameter(torch.zeros(c.n_embd))
+        self.end_embedding = nn.Parameter(torch.zeros(c.n_embd))
+        self.face_position = nn.Embedding(c.max_faces + 1, c.n_embd)
+        self.slot_position = nn.Embedding(c.tokens_per_face, c.n_embd)
+        self.drop = nn.Dropout(c.dropout)
+        self.blocks = nn.ModuleList([Block(c) for _ in range(c.n_layer)])
+        self.ln_f = nn.LayerNorm(c.n_embd, bias=c.bias)
+        # No weight tying: the inputs are projected frozen embeddings, not a learned table.
+        self.lm_head = nn.Linear(c.n_embd, c.vocab_size, bias=False)
+
+        self.apply(self._init_weights)
+        for name, p in self.named_parameters():
+            if name.endswith("c_proj.weight"):  # GPT-2: scale residual projections by depth
+                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * c.n_layer))
+        nn.init.normal_(self.start_embedding, std=0.02)
+        nn.init.normal_(self.end_embedding, std=0.02)
+
+        self._code_embeddings_set = c.tokens != "codes"
+        self.register_load_state_dict_post_hook(self._after_load)
+        if code_embeddings is not None:
+            self.set_code_embeddings(code_embeddings)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.Embedding):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+
+    @staticmethod
+    def _after_load(module: GPT, incompatible) -> None:
+        if module.config.tokens == "codes" and "code_embeddings" not in incompatible.missing_keys:
+            module._code_embeddings_set = True
+
+    @classmethod
+    def from_autoencoder(cls, autoencoder, config: GPTConfig | None = None) -> GPT:
+        """A model for ``autoencoder``'s codes: ``config`` (default the paper preset) with the
+        autoencoder's vocabulary, and a copy of its codebook as the frozen input table."""
+        config = (config or GPTConfig.preset("paper")).with_autoencoder(autoencoder.config)
+        table = autoencoder.quantizer.codebook.detach().float().cpu()
+        return cls(config, table)
+
+    def set_code_embeddings(self, table: torch.Tensor) -> None:
+        """Copy the frozen ``(codebook_size, code_dim)`` input table into the model."""
+        if self.config.tokens != "codes":
+            raise ValueError("the coordinates model has no code embeddings")
+        want = (self.config.num_values, self.config.code_dim)
+        if tuple(table.shape) != want:
+            raise ValueError(f"code embeddings must be {want}, not {tuple(table.shape)}")
+        with torch.no_grad():
+            self.code_embeddings.copy_(table.detach())
+        self._code_embeddings_set = True
+
+    def num_parameters(self) -> int:
+        """Trained parameters (the frozen code table is a buffer and not counted)."""
+        return sum(p.numel() for p in self.parameters())
+
+    # ---------------------------------------------------------------------------------------
+    # The network
+    # ---------------------------------------------------------------------------------------
+
+    def _embed(self, idx: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        """Input embeddings. idx ``(B, T)`` in ``-1..V`` and absolute positions ``(B, T)`` -> ``(B, T, C)``."""
+        c = self.config
+        if c.tokens == "codes":
+            if not self._code_embeddings_set:
+                raise RuntimeError(
+                    "the code embedding table was never set: pass the autoencoder's codebook "
+                    "(GPT.from_autoencoder, set_code_embeddings) or load a checkpoint"
+                )
+            values = self.code_embeddings[idx.clamp(0, c.num_values - 1)]  # (B, T, code_dim)
+            x = self.code_proj(values)  # (B, T, C)
+        else:
+            x = self.value_embedding(idx.clamp(0, c.num_values - 1))  # (B, T, C)
+        # torch.where keeps both special embeddings in the graph even when a batch lacks them.
+        x = torch.where(((idx == c.end_token) | (idx < 0))[..., None], self.end_embedding, x)
+        x = torch.where((idx == c.start_token)[..., None], self.start_embedding, x)
+        d = c.tokens_per_face
+        positions = positions.clamp_min(0)  # left padding in batched generation
+        face = (positions // d).clamp_max(c.max_faces)  # (B, T); clamped only past a sequence's END
+        x = x + self.face_position(face) + self.slot_position(positions % d)
+        return self.drop(x)
+
+    def _run(
+        self,
+        idx: torch.Tensor,
+        positions: torch.Tensor,
+        cache: KVCache | None = None,
+        key_valid: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Logits of ``idx (B, T)`` at absolute ``positions (B, T)`` -> ``(B, T, V)``.
+
+        ``cache``: earlier columns, extended by these. ``key_valid (B, Tk)`` bool over all columns
+        (cached + these): False for left padding, which no real column attends to.
+        """
+        t = idx.shape[1]
+        past = cache.length if cache is not None else 0
+        attn_mask = None
+        if key_valid is not None or (past > 0 and t > 1):
+            tk = past + t
+            cols = torch.arange(tk, device=idx.device)
+            q_cols = cols[past:]
+            allowed = cols[None, :] <= q_cols[:, None]  # (Tq, Tk) causal
+            if key_valid is not None:
+                allowed = allowed[None] & key_valid[:, None, :]  # (B, Tq, Tk)
+            # A padding column attends to itself, so no row is empty (an empty row is NaN, and
+            # a NaN value poisons every query even at weight zero).
+            allowed = allowed | (cols[None, :] == q_cols[:, None])
+            attn_mask = allowed.reshape(-1, 1, t, tk) if allowed.ndim == 3 else allowed[None, None]
+        x = self._embed(idx, positions)  # (B, T, C)
+        for i, block in enumerate(self.blocks):
+            x = block(x, attn_mask, cache, i)
+        if cache is not None:
+            cache.advance(t)
+        return self.lm_head(self.ln_f(x))  # (B, T, V)
+
+    def forward(
+        self,
+        tokens: torch.Tensor,
+        targets: torch.Tensor | None = None,
+        start_position: int | torch.Tensor = 0,
+        cache: KVCache | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Next-token logits and loss.
+
+        Args:
+            tokens: ``(B, T)`` int64 inputs, ``[START, s_0, ...]`` (:func:`training_example`) or a
+                window of them; ``-1`` = padding. ``T <= context_length``.
+            targets: ``(B, T)`` int64, the token each position predicts, ``-1`` = ignore.
+            start_position: absolute position of column 0, an int or ``(B,)`` per sample (a
+                window's ``start``, see :func:`training_windows`).
+            cache: a :class:`KVCache` holding earlier columns of these sequences (then
+                ``start_position`` should be ``cache.length``) and extended by these.
+
+        Returns ``logits (B, T, V)`` and the mean cross-entropy over targets != -1 (None without
+        targets; 0 when every target is ignored).
+        """
+        b, t = tokens.shape
+        if t > self.config.context_length:
+            raise ValueError(f"{t} positions exceed the context of {self.config.context_length}")
+        start = torch.as_tensor(start_position, dtype=torch.long, device=tokens.device).reshape(-1, 1)
+        positions = start + torch.arange(t, device=tokens.device)[None, :]  # (B or 1, T)
+        logits = self._run(tokens, positions.expand(b, t), cache)  # (B, T, V)
+        loss = None
+        if targets is not None:
+            flat = targets.reshape(-1)
+            total = F.cross_entropy(
+                logits.reshape(-1, logits.shape[-1]).float(), flat, ignore_index=IGNORE, reduction="sum"
+            )
+            loss = total / (flat != IGNORE).sum().clamp_min(1)
+        return logits, loss
+
+    # ---------------------------------------------------------------------------------------
+    # Generation
+    # ---------------------------------------------------------------------------------------
+
+    def constrain_logits(self, logits: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        """Apply the sequence rules to logits ``(B, V)`` predicting tokens at ``positions (B,)``:
+        END only at a face boundary, and only END at the last face allowed
+        (:attr:`GPTConfig.max_generated_faces`)."""
+        c = self.config
+        boundary = positions % c.tokens_per_face == 0  # (B,)
+        force_end = boundary & (positions // c.tokens_per_face >= c.max_generated_faces)
+        logits = logits.clone()
+        logits[:, c.end_token] = logits[:, c.end_token].masked_fill(~boundary, float("-inf"))
+        logits[:, : c.end_token] = logits[:, : c.end_token].masked_fill(force_end[:, None], float("-inf"))
+        return logits
+
+    def _prefixes(self, prefix, batch_size: int) -> list[list[int]]:
+        c = self.config
+        if hasattr(prefix, "tolist"):  # a tensor or an array
+            prefix = prefix.tolist()
+        if prefix is None:
+            prefixes = [[] for _ in range(batch_size)]
+        elif len(prefix) == 0 or not hasattr(prefix[0], "__len__"):
+            prefixes = [[int(t) for t in prefix] for _ in range(batch_size)]  # one, shared
+        else:
+            prefixes = [[int(t) for t in (p.tolist() if hasattr(p, "tolist") else p)] for p in prefix]
+            if len(prefixes) != batch_size:
+                raise ValueError(f"{len(prefixes)} prefixes for a batch of {batch_size}")
+        for p in prefixes:
+            if len(p) % c.tokens_per_face:
+                raise ValueError(f"a prefix must be whole faces of {c.tokens_per_face} tokens, not {len(p)}")
+            if len(p) // c.tokens_per_face > c.max_generated_faces:
+                raise ValueError(f"a prefix of {len(p) // c.tokens_per_face} faces exceeds {c.max_generated_faces}")
+            if p and (min(p) < 0 or max(p) >= c.num_values):
+                raise ValueError(f"prefix tokens must lie in 0..{c.num_values - 1} (no END)")
+        return prefixes
+
+    @staticmethod
+    def _choose(logits: torch.Tensor, temperature: float, top_k, top_p, generator) -> torch.Tensor:
+        """One token per row of ``(B, V)`` constrained logits."""
+        if temperature == 0:
+            return logits.argmax(-1)
+        logits = logits.float() / temperature
+        if top_k is not None:
+            kth = torch.topk(logits, min(top_k, logits.shape[-1]), dim=-1).values[:, -1:]  # (B, 1)
+            logits = logits.masked_fill(logits < kth, float("-inf"))
+        if top_p is not None:
+            sorted_logits, order = torch.sort(logits, descending=True, dim=-1)
+            cumulative = sorted_logits.softmax(-1).cumsum(-1)
+            drop = cumulative - sorted_logits.softmax(-1) >= top_p  # mass before this token already >= p
+            drop[:, 0] = False
+            logits = logits.masked_fill(drop.scatter(1, order, drop), float("-inf"))
+        probs = logits.softmax(-1)
+        return torch.multinomial(probs, 1, generator=generator)[:, 0]
+
+    @torch.no_grad()
+    def generate(
+        self,
+        batch_size: int,
+        max_new_tokens: int,
+        temperature: float = 1.0,
+        top_k: int | None = None,
+        top_p: float | None = None,
+        prefix: Sequence[int] | Sequence[Sequence[int]] | None = None,
+        use_cache: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> list[list[int]]:
+        """Sample ``batch_size`` sequences, all advancing together.
+
+        Args:
+            max_new_tokens: tokens to add after the prefix (END included); a sequence that runs
+                out before END is returned without it, possibly ending mid-face.
+            temperature: 0 = greedy argmax (then ``top_k``/``top_p`` do nothing).
+            top_k, top_p: keep the k likeliest tokens / the smallest set holding mass ``top_p``.
+            prefix: whole faces of a partial mesh to continue (shape completion): one list for
+                all samples or one per sample (lengths may differ; they are left-padded).
+            use_cache: KV cache (one new column per step) or a full forward per step; both give
+                the same sequences.
+            generator: a ``torch.Generator`` on the model's device, for reproducible sampling.
+
+        Returns one list of ints per sample: the prefix, then the sampled tokens, ending with
+        END (``config.end_token``) when the model stopped. :func:`sequence_faces` turns one into
+        ``(N, D)`` faces.
+        """
+        c = self.config
+        if batch_size < 1:
+            raise ValueError("batch_size must be at least 1")
+        was_training = self.training
+        self.eval()
+        try:
+            device = self.lm_head.weight.device
+            prefixes = self._prefixes(prefix, batch_size)
+            lengths = torch.tensor([len(p) for p in prefixes], device=device)  # (B,)
+            width = int(lengths.max()) + 1  # START + longest prefix
+            pad = width - 1 - lengths  # (B,) left padding
+            idx = torch.full((batch_size, width), IGNORE, dtype=torch.long, device=device)
+            for b, p in enumerate(prefixes):
+                idx[b, int(pad[b])] = c.start_token
+                idx[b, int(pad[b]) + 1 :] = torch.tensor(p, dtype=torch.long)
+            positions = torch.arange(width, device=device)[None, :] - pad[:, None]  # (B, T)
+            padded = bool((pad > 0).any())
+            key_valid = positions >= 0 if padded else None  # (B, T)
+
+            longest = c.max_generated_faces * c.tokens_per_face + 1  # positions up to END
+            steps = max(0, min(max_new_tokens, longest - int(lengths.min())))
+            cache = KVCache(c.n_layer, width + steps) if use_cache else None
+            out = [list(p) for p in prefixes]
+            if steps == 0:
+                return out
+            logits = self._run(idx, positions, cache, key_valid)[:, -1]  # (B, V)
+            next_pos = lengths.clone()  # (B,) the position the last logits predict
+            finished = torch.zeros(batch_size, dtype=torch.bool, device=device)
+            for step in range(steps):
+                logits = self.constrain_logits(logits, next_pos)
+                token = self._choose(logits, temperature, top_k, top_p, generator)  # (B,)
+                token = token.masked_fill(finished, c.end_token)
+                for b, (t, done) in enumerate(zip(token.tolist(), finished.tolist())):
+                    if not done:
+                        out[b].append(t)
+                finished |= token == c.end_token
+                if bool(finished.all()) or step == steps - 1:
+                    break
+                next_pos = next_pos + 1
+                if key_valid is not None:
+                    key_valid = torch.cat([key_valid, key_valid.new_ones(batch_size, 1)], dim=1)
+                if cache is not None:
+                    logits = self._run(token[:, None], next_pos[:, None], cache, key_valid)[:, -1]
+                else:
+                    idx = torch.cat([idx, token[:, None]], dim=1)
+                    positions = torch.cat([positions, next_pos[:, None]], dim=1)
+                    logits = self._run(idx, positions, None, key_valid)[:, -1]
+            return out
+        finally:
+            self.train(was_training)
+
+    @torch.no_grad()
+    def beam_search(
+        self,
+        width: int,
+        max_new_tokens: int,
+        prefix: Sequence[int] | None = None,
+        num_return: int = 1,
+    ) -> list[tuple[list[int], float]]:
+        """The likeliest sequences by total log-probability (beam search, the paper's sampling).
+
+        Keeps ``width`` unfinished beams; each step scores every extension under the same rules
+        as :meth:`generate` (the constrained distribution, renormalised), moves beams that chose
+        END to the finished list, and stops when no unfinished beam can still beat the
+        ``num_return``-th best finished one (log-probabilities only fall as a sequence grows).
+
+        Returns up to ``num_return`` ``(tokens, log_prob)`` best first: tokens as
+        :meth:`generate` returns them (prefix, codes, END), log_prob of the tokens after the
+        prefix. If ``max_new_tokens`` runs out, unfinished beams fill the list.
+        """
+        c = self.config
+        if width < 1 or num_return < 1 or num_return > width:
+            raise ValueError("need 1 <= num_return <= width")
+        was_training = self.training
+        self.eval()
+        try:
+            device = self.lm_head.weight.device
+            start = self._prefixes(prefix, 1)[0]
+            p0 = len(start)
+            longest = c.max_generated_faces * c.tokens_per_face + 1
+            steps = max(0, min(max_new_tokens, longest - p0))
+            if steps == 0:
+                return [(start, 0.0)]
+            cache = KVCache(c.n_layer, p0 + 1 + steps)
+            idx = torch.tensor([[c.start_token, *start]], dtype=torch.long, device=device)
+            logits = self._run(idx, torch.arange(p0 + 1, device=device)[None], cache)[:, -1]  # (1, V)
+            alive: list[list[int]] = [list(start)]
+            scores = torch.zeros(1, device=device)  # (A,)
+            finished: list[tuple[list[int], float]] = []
+            for step in range(steps):
+                pos = torch.full((len(alive),), p0 + step, dtype=torch.long, device=device)
+                logp = self.constrain_logits(logits, pos).float().log_softmax(-1)  # (A, V)
+                candidates = (scores[:, None] + logp).reshape(-1)  # (A * V,)
+                # At most one END per beam, so 2 * width candidates hold width unfinished ones.
+                best = torch.topk(candidates, min(2 * width, candidates.numel()))
+                origins, tokens, new_scores = [], [], []
+                for score, flat in zip(best.values.tolist(), best.indices.tolist()):
+                    if score == float("-inf"):
+                        break
+                    beam, token = divmod(flat, c.vocab_size)
+                    if token == c.end_token:
+                        finished.append((alive[beam] + [token], score))
+                    elif len(origins) < width:
+                        origins.append(beam)
+                        tokens.append(token)
+                        new_scores.append(score)
+                finished = sorted(finished, key=lambda f: -f[1])[:width]
+                if not origins:  # every beam had to end (the face limit)
+                    alive, scores = [], scores[:0]
+                    break
+                alive = [alive[o] + [t] for o, t in zip(origins, tokens)]
+                scores = torch.tensor(new_scores, device=device)
+                if len(finished) >= num_return and new_scores[0] <= finished[num_return - 1][1]:
+                    break
+                if step == steps - 1:
+                    break
+                cache.reorder(torch.tensor(origins, device=device))
+                token_ids = torch.tensor(tokens, device=device)[:, None]  # (A, 1)
+                next_pos = torch.full((len(origins), 1), p0 + step + 1, dtype=torch.long, device=device)
+                logits = self._run(token_ids, next_pos, cache)[:, -1]
+            unfinished = [(a, float(s)) for a, s in zip(alive, scores.tolist())]
+            ranked = finished + sorted(unfinished, key=lambda f: -f[1]) if len(finished) < num_return else finished
+            return ranked[:num_return]
+        finally:
+            self.train(was_training)
+
+    # ---------------------------------------------------------------------------------------
+    # Checkpoints
+    # ---------------------------------------------------------------------------------------
+
+    def checkpoint_meta(self) -> dict:
+        """The ``config.json`` contents: format, version and config."""
+        return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": self.config.to_dict()}
+
+    def save(self, directory: str | Path) -> Path:
+        """Write ``model.safetensors`` (weights and the code table) and ``config.json``."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        save_model(self, str(directory / WEIGHTS_FILE), metadata={"format": CHECKPOINT_FORMAT})
+        (directory / CONFIG_FILE).write_text(json.dumps(self.checkpoint_meta(), indent=2) + "\n")
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path, device: str | torch.device = "cpu") -> GPT:
+        """Rebuild a model from :meth:`save`'s directory, in eval mode, on ``device``."""
+        directory = Path(directory)
+        meta = json.loads((directory / CONFIG_FILE).read_text())
+        if meta.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{directory} is not a {CHECKPOINT_FORMAT} checkpoint (format {meta.get('format')!r})")
+        if meta.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(
+                f"{directory} has checkpoint version {meta.get('version')!r}; "
+                f"this code reads version {CHECKPOINT_VERSION}"
+            )
+        model = cls(GPTConfig.from_dict(meta["config"])).to(device)
+        load_model(model, str(directory / WEIGHTS_FILE), strict=True, device=str(device))
+        return model.eval()

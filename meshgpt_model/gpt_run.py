@@ -1,0 +1,215 @@
+"""Training the GPT on tokens from a frozen autoencoder, sampling and completing meshes.
+
+The trained unit is :class:`MeshGPTRun`: the frozen autoencoder (encoder for tokens, decoder for
+meshes) and the GPT, saved together, so one checkpoint samples meshes on its own.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from meshgpt_data.export import obj_text
+
+from .autoencoder import MeshAutoencoder
+from .autoencoder_run import checkpoint_of, soup_to_mesh
+from .data import MeshTokenDataset, collate_meshes
+from .gpt import GPT, GPTConfig, collate_examples, training_example, training_windows
+from .training import TrainConfig, Trainer, init_distributed, load_weights, resolve_device
+
+RUN_FORMAT = "meshgpt-gpt-run"
+RUN_VERSION = 1
+
+
+class MeshGPTRun(nn.Module):
+    """A frozen autoencoder plus the GPT trained on its codes (or on coordinates).
+
+    ``forward(batch)`` encodes a collated batch with the frozen encoder (eval mode, no gradient:
+    the tokens are the paper's learned triangle tokens), flattens each mesh's codes into one
+    sequence and returns the GPT's next-token loss.
+    """
+
+    def __init__(self, autoencoder: MeshAutoencoder, gpt_config: GPTConfig):
+        super().__init__()
+        self.autoencoder = autoencoder.eval()
+        for p in self.autoencoder.parameters():
+            p.requires_grad_(False)
+        table = autoencoder.quantizer.codebook.detach().clone() if gpt_config.tokens == "codes" else None
+        self.gpt = GPT(gpt_config, code_embeddings=table)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.autoencoder.eval()  # frozen: no stochastic codes, no EMA updates
+        return self
+
+    @property
+    def per_face(self) -> int:
+        return self.gpt.config.tokens_per_face
+
+    def sequences(self, batch: dict) -> list[torch.Tensor]:
+        """Each mesh's token sequence (without START/END): codes (F * 6) or coordinates (F * 9)."""
+        mask = batch["face_mask"]
+        if self.gpt.config.tokens == "codes":
+            with torch.no_grad():
+                codes, mask = self.autoencoder.encode(batch)  # (B, F, 6)
+            return [codes[b][mask[b]].reshape(-1) for b in range(len(codes))]
+        faces = batch["faces"].clamp(min=0)
+        coords = batch["vertices"].clamp(min=0)[torch.arange(len(faces))[:, None, None], faces]  # (B, F, 3, 3)
+        return [coords[b][mask[b]].reshape(-1) for b in range(len(coords))]
+
+    def window_stride(self) -> int:
+        """Sequences longer than the context train as windows starting every half context,
+        rounded down to whole faces (each window's first targets then still see half a context);
+        one window per mesh and step is drawn at random (torch RNG, so resumable)."""
+        d = self.per_face
+        return max(d, (self.gpt.config.context_length // 2) // d * d)
+
+    def forward(self, batch: dict) -> dict:
+        examples, starts = [], []
+        for seq in self.sequences(batch):
+            inputs, targets = training_example(seq, self.gpt.config)
+            windows = training_windows(len(inputs), self.gpt.config.context_length, self.window_stride())
+            a, b = windows[int(torch.randint(len(windows), (1,)))] if len(windows) > 1 else windows[0]
+            examples.append((inputs[a:b], targets[a:b]))
+            starts.append(a)
+        tokens, targets = collate_examples(examples)
+        device = batch["faces"].device
+        start = torch.tensor(starts, device=device)
+        _, loss = self.gpt(tokens.to(device), targets.to(device), start_position=start)
+        return {"loss": loss}
+
+    def config_json(self) -> dict:
+        return {
+            "format": RUN_FORMAT,
+            "version": RUN_VERSION,
+            "autoencoder": self.autoencoder.config.to_dict(),
+            "gpt": self.gpt.config.to_dict(),
+        }
+
+    @classmethod
+    def load(cls, run: str | Path, device="cpu") -> "MeshGPTRun":
+        from .autoencoder import AutoencoderConfig
+
+        ckpt = Path(run) / "checkpoint" if (Path(run) / "checkpoint").is_dir() else Path(run)
+        meta = json.loads((ckpt / "config.json").read_text())
+        if meta.get("format") != RUN_FORMAT or meta.get("version") != RUN_VERSION:
+            raise ValueError(f"{ckpt} is not a {RUN_FORMAT} v{RUN_VERSION} checkpoint")
+        model = cls(MeshAutoencoder(AutoencoderConfig.from_dict(meta["autoencoder"])), GPTConfig.from_dict(meta["gpt"]))
+        load_weights(ckpt, model)
+        return model.to(device).eval()
+
+
+def train_gpt(
+    data: str | Path,
+    autoencoder: str | Path,
+    out: str | Path,
+    preset: str = "tiny",
+    config: TrainConfig = TrainConfig(),
+    tokens: str = "codes",
+    categories=None,
+    init_from: str | Path | None = None,
+    splits=("train", "pretrain"),
+    augment: bool = True,
+    resume: bool = False,
+    progress: bool = True,
+) -> Trainer:
+    """Pretrain (all categories) or fine-tune (``categories`` + ``init_from``) the GPT."""
+    device = resolve_device(config.device)
+    init_distributed(device)
+    ae = MeshAutoencoder.load(checkpoint_of(autoencoder), "cpu")
+    base = GPTConfig.preset(preset)
+    gpt_config = base.with_autoencoder(ae.config) if tokens == "codes" else base.with_coordinates(ae.config.levels)
+    torch.manual_seed(config.seed)
+    model = MeshGPTRun(ae, gpt_config)
+    if init_from is not None:
+        source = MeshGPTRun.load(init_from)
+        if source.gpt.config.to_dict() != gpt_config.to_dict():
+            raise ValueError(f"--init-from {init_from} has another GPT configuration")
+        model.gpt.load_state_dict(source.gpt.state_dict())
+    dataset = MeshTokenDataset(data, split=list(splits), category=categories, augment=augment, seed=config.seed)
+    if len(dataset) == 0:
+        raise ValueError(f"{data} has no meshes in splits {splits} and categories {categories}")
+    trainer = Trainer(model, model.config_json(), dataset, collate_meshes, out, config, progress=progress)
+    if resume and not trainer.resume():
+        raise FileNotFoundError(f"--resume: {out} has no checkpoint to resume from")
+    trainer.train()
+    return trainer
+
+
+def tokens_to_mesh(model: MeshGPTRun, tokens: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Decode one generated sequence (whole faces; END and anything after it dropped) into a
+    welded mesh."""
+    per_face = model.per_face
+    end = model.gpt.config.end_token
+    if end in tokens:
+        tokens = tokens[: tokens.index(end)]
+    n = len(tokens) // per_face
+    if n == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    t = torch.tensor(tokens[: n * per_face]).view(1, n, per_face)
+    levels = model.autoencoder.config.levels
+    if model.gpt.config.tokens == "codes":
+        device = next(model.autoencoder.parameters()).device
+        coords = model.autoencoder.decode_codes(t.to(device), torch.ones(1, n, dtype=torch.bool, device=device))["coordinates"][0].cpu().numpy()
+    else:
+        coords = t[0].numpy()
+    return soup_to_mesh(coords, levels)
+
+
+@torch.no_grad()
+def sample_meshes(
+    run: str | Path, out: str | Path, num: int = 4, temperature: float = 1.0, top_k: int | None = None,
+    top_p: float | None = None, beam: int = 0, seed: int = 0, device: str = "auto", batch_size: int = 8,
+    prefix: list[int] | None = None, stem: str = "sample",
+) -> list[dict]:
+    """Generate ``num`` meshes, write ``out/<stem>-<i>.obj`` and ``out/manifest.jsonl``."""
+    dev = resolve_device(device)
+    model = MeshGPTRun.load(run, dev)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    generator = torch.Generator(device=dev).manual_seed(seed)
+    records = []
+    max_new = model.gpt.config.context_length - 1 - len(prefix or [])
+    done = 0
+    with open(out / "manifest.jsonl", "w") as manifest:
+        while done < num:
+            n = 1 if beam else min(batch_size, num - done)
+            t = time.perf_counter()
+            if beam:
+                seqs = [model.gpt.beam_search(beam, max_new, prefix=prefix)[0][0]]
+            else:
+                seqs = model.gpt.generate(n, max_new, temperature=temperature, top_k=top_k, top_p=top_p,
+                                          prefix=prefix, generator=generator)
+            seconds = (time.perf_counter() - t) / len(seqs)
+            for seq in seqs:
+                v, f = tokens_to_mesh(model, list(seq))
+                path = out / f"{stem}-{done:04d}.obj"
+                path.write_text(obj_text(v, f, f"meshgpt sample {done} from {run}"))
+                seq = list(seq)
+                rec = {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)), "tokens": len(seq),
+                       "ended": model.gpt.config.end_token in seq,
+                       "seconds": round(seconds, 4)}
+                manifest.write(json.dumps(rec) + "\n")
+                records.append(rec)
+                done += 1
+    return records
+
+
+def partial_prefix(run: str | Path, mesh_path: str | Path, up_axis: str = "y", device: str = "auto") -> list[int]:
+    """The token prefix of a partial mesh: normalise, order, encode (whole faces)."""
+    from meshgpt_data.quantize import face_adjacency, quantize_mesh
+    from meshgpt_data.reading import load_clean_mesh
+
+    model = MeshGPTRun.load(run, resolve_device(device))
+    v, f, _ = load_clean_mesh(mesh_path, up_axis=up_axis)
+    q, qf = quantize_mesh(v, f, model.autoencoder.config.levels)
+    item = {"vertices": torch.from_numpy(q.astype(np.int64)), "faces": torch.from_numpy(qf.astype(np.int64)),
+            "adjacency": torch.from_numpy(face_adjacency(qf).astype(np.int64)), "index": 0}
+    batch = collate_meshes([item])
+    batch = {k: v.to(next(model.parameters()).device) if torch.is_tensor(v) else v for k, v in batch.items()}
+    return [int(x) for x in model.sequences(batch)[0].tolist()]

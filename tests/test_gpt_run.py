@@ -1,0 +1,99 @@
+"""meshgpt-model train gpt, sample and complete, through the CLI, on a tiny frozen autoencoder."""
+
+import json
+
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("torch_geometric")
+
+from typer.testing import CliRunner  # noqa: E402
+
+from meshgpt_data.tokenized import TokenizedDataset  # noqa: E402
+from meshgpt_model.cli import app  # noqa: E402
+from meshgpt_model.gpt_run import MeshGPTRun, tokens_to_mesh  # noqa: E402
+
+runner = CliRunner()
+COMMON = ["--preset", "tiny", "--batch-size", "2", "--grad-accum", "1", "--lr", "1e-3", "--device", "cpu", "--log-every", "1"]
+
+
+@pytest.fixture(scope="module")
+def autoencoder(tokenized, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ae") / "ae"
+    r = runner.invoke(app, ["train", "autoencoder", "--data", str(tokenized), "--out", str(out), "--max-steps", "4", *COMMON])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def gpt(tokenized, autoencoder, tmp_path_factory):
+    out = tmp_path_factory.mktemp("gpt") / "gpt"
+    r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--autoencoder", str(autoencoder), "--out", str(out), "--max-steps", "4", *COMMON])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_gpt_run_holds_the_frozen_autoencoder(gpt, autoencoder):
+    from meshgpt_model.autoencoder import MeshAutoencoder
+
+    run = MeshGPTRun.load(gpt)
+    ae = MeshAutoencoder.load(autoencoder / "checkpoint")
+    for k, v in ae.state_dict().items():
+        assert torch.equal(run.autoencoder.state_dict()[k], v), k  # not trained by the GPT run
+    assert torch.equal(run.gpt.code_embeddings, ae.quantizer.codebook)
+    rows = (gpt / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 5 and rows[0].startswith("step,lr,loss")
+
+
+def test_sample_writes_meshes_and_manifest(gpt, tmp_path):
+    out = tmp_path / "samples"
+    r = runner.invoke(app, ["sample", str(gpt), "--out", str(out), "--num", "3", "--seed", "1", "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    records = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
+    assert len(records) == 3
+    run = MeshGPTRun.load(gpt)
+    for rec in records:
+        assert {"faces", "vertices", "tokens", "seconds"} <= set(rec)
+        text = (out / rec["file"]).read_text()
+        assert text.count("\nf ") == rec["faces"]
+        if rec["ended"]:
+            assert (rec["tokens"] - 1) % run.per_face == 0  # END only at a face boundary
+    again = tmp_path / "again"
+    runner.invoke(app, ["sample", str(gpt), "--out", str(again), "--num", "3", "--seed", "1", "--device", "cpu"])
+    assert [(again / r["file"]).read_text() for r in records] == [(out / r["file"]).read_text() for r in records]
+
+
+def test_complete_keeps_the_partial_mesh(gpt, tokenized, tmp_path):
+    from meshgpt_data.export import obj_text
+    from meshgpt_data.quantize import dequantize
+    from meshgpt_model.gpt_run import partial_prefix
+
+    mesh = TokenizedDataset(tokenized)[0]
+    half = mesh.faces[: len(mesh.faces) // 2]
+    partial = tmp_path / "partial.obj"
+    partial.write_text(obj_text(dequantize(mesh.vertices), half))
+    prefix = partial_prefix(gpt, partial, up_axis="z", device="cpu")
+    assert len(prefix) % 6 == 0 and len(prefix) > 0
+    r = runner.invoke(app, ["complete", str(gpt), "--partial", str(partial), "--out", str(tmp_path / "c"), "--num", "2",
+                            "--up-axis", "z", "--temperature", "0", "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    records = [json.loads(x) for x in (tmp_path / "c" / "manifest.jsonl").read_text().splitlines()]
+    assert len(records) == 2 and all(rec["tokens"] >= len(prefix) for rec in records)
+
+
+def test_coordinates_baseline_and_fine_tuning(gpt, tokenized, autoencoder, tmp_path):
+    out = tmp_path / "coords"
+    r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--autoencoder", str(autoencoder), "--out", str(out),
+                            "--tokens", "coordinates", "--max-steps", "2", *COMMON])
+    assert r.exit_code == 0, r.output
+    run = MeshGPTRun.load(out)
+    assert run.per_face == 9 and run.gpt.config.tokens == "coordinates"
+    v, f = tokens_to_mesh(run, [0, 0, 0, 10, 0, 0, 0, 10, 0, run.gpt.config.end_token])
+    assert f.shape == (1, 3)
+    tuned = tmp_path / "chairs"
+    r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--autoencoder", str(autoencoder), "--out", str(tuned),
+                            "--init-from", str(gpt), "--categories", "chair", "--max-steps", "1", *COMMON, "--batch-size", "1"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--autoencoder", str(autoencoder), "--out", str(tmp_path / "x"),
+                            "--init-from", str(out), "--max-steps", "1", *COMMON])
+    assert r.exit_code == 2 and "another GPT configuration" in r.output
