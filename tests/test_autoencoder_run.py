@@ -92,27 +92,43 @@ def test_errors_are_clear(tokenized, tmp_path):
     assert r.exit_code == 2 and "no autoencoder checkpoint" in r.output
 
 
+RESUME_SCRIPT = """
+import sys, torch
+torch.set_num_threads(1)
+from meshgpt_model.autoencoder_run import train_autoencoder
+from meshgpt_model.training import TrainConfig
+steps, resume = int(sys.argv[3]), sys.argv[4] == "resume"
+config = TrainConfig(max_steps=steps, batch_size=2, grad_accum=2, lr=1e-3, device="cpu", log_every=1, checkpoint_every=100)
+train_autoencoder(sys.argv[1], sys.argv[2], "tiny", config, resume=resume, progress=False)
+"""
+
+
 def test_autoencoder_resume_is_exact(tokenized, tmp_path):
-    """Stochastic code sampling, EMA buffers, k-means state, optimizer and data order all resume."""
+    """Stochastic code sampling, EMA buffers, k-means state, optimizer and data order all resume:
+    4 steps straight equal 2 steps, then a resumed run to 4, bit for bit. Each run is a fresh
+    single-threaded process (in a process that ran other work, MKL can take other code paths
+    and round differently in the last bit, which the discrete code choices then amplify)."""
+    import subprocess
+    import sys
+
     from safetensors.torch import load_file
 
-    from meshgpt_model.autoencoder_run import train_autoencoder
-    from meshgpt_model.training import TrainConfig
+    script = tmp_path / "resume.py"
+    script.write_text(RESUME_SCRIPT)
 
-    def config(steps):
-        return TrainConfig(max_steps=steps, batch_size=2, grad_accum=2, lr=1e-3, device="cpu", log_every=1, checkpoint_every=100)
+    def run(out, steps, mode):
+        proc = subprocess.run([sys.executable, str(script), str(tokenized), str(out), str(steps), mode],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
 
-    train_autoencoder(tokenized, tmp_path / "straight", "tiny", config(4), progress=False)
-    train_autoencoder(tokenized, tmp_path / "resumed", "tiny", config(2), progress=False)
-    train_autoencoder(tokenized, tmp_path / "resumed", "tiny", config(4), resume=True, progress=False)
+    run(tmp_path / "straight", 4, "new")
+    run(tmp_path / "resumed", 2, "new")
+    run(tmp_path / "resumed", 4, "resume")
     a = load_file(str(tmp_path / "straight" / "checkpoint" / "model.safetensors"))
     b = load_file(str(tmp_path / "resumed" / "checkpoint" / "model.safetensors"))
     assert a.keys() == b.keys()
-    # Bit-exact when the two runs are alone in a process; after other tests MKL may take other
-    # code paths (memory alignment) and round differently in the last bits. A wrong resume (data
-    # order, RNG, optimizer or codebook state) moves weights by orders of magnitude more.
     for k in a:
-        assert torch.allclose(a[k].double(), b[k].double(), rtol=1e-4, atol=1e-6), k
+        assert torch.equal(a[k], b[k]), k
 
 
 DDP_SCRIPT = """
