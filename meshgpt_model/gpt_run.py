@@ -165,7 +165,7 @@ def tokens_to_mesh(model: MeshGPTRun, tokens: list[int]) -> tuple[np.ndarray, np
 def sample_meshes(
     run: str | Path, out: str | Path, num: int = 4, temperature: float = 1.0, top_k: int | None = None,
     top_p: float | None = None, beam: int = 0, seed: int = 0, device: str = "auto", batch_size: int = 8,
-    prefix: list[int] | None = None, stem: str = "sample",
+    prefix: list[int] | None = None, stem: str = "sample", progress: bool = True,
 ) -> list[dict]:
     """Generate ``num`` meshes, write ``out/<stem>-<i>.obj`` and ``out/manifest.jsonl``."""
     dev = resolve_device(device)
@@ -176,7 +176,13 @@ def sample_meshes(
     records = []
     max_new = model.gpt.config.context_length - 1 - len(prefix or [])
     done = 0
-    with open(out / "manifest.jsonl", "w") as manifest:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    bar = Progress(TextColumn(f"[bold]{stem}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                   console=Console(stderr=True), disable=not progress)
+    task = bar.add_task(stem, total=num)
+    with bar, open(out / "manifest.jsonl", "w") as manifest:
         while done < num:
             n = 1 if beam else min(batch_size, num - done)
             t = time.perf_counter()
@@ -197,6 +203,7 @@ def sample_meshes(
                 manifest.write(json.dumps(rec) + "\n")
                 records.append(rec)
                 done += 1
+                bar.update(task, completed=done)
     return records
 
 

@@ -97,3 +97,25 @@ def test_coordinates_baseline_and_fine_tuning(gpt, tokenized, autoencoder, tmp_p
     r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--autoencoder", str(autoencoder), "--out", str(tmp_path / "x"),
                             "--init-from", str(out), "--max-steps", "1", *COMMON])
     assert r.exit_code == 2 and "another GPT configuration" in r.output
+
+
+def test_sampler_decodes_codes_like_the_autoencoder(gpt, tokenized):
+    """A known code sequence (a mesh's own codes) decodes in the sampler exactly as the
+    autoencoder's reconstruction of that mesh does. (With an autoencoder trained to 100 %,
+    bench/overfit_meshgpt.py shows the full round trip regenerating the mesh itself.)"""
+    import numpy as np
+
+    from meshgpt_model.autoencoder_run import soup_to_mesh
+    from meshgpt_model.data import collate_meshes
+
+    run = MeshGPTRun.load(gpt)
+    mesh = TokenizedDataset(tokenized)[0]
+    item = {"vertices": torch.from_numpy(mesh.vertices.astype(np.int64)), "faces": torch.from_numpy(mesh.faces.astype(np.int64)),
+            "adjacency": torch.from_numpy(mesh.adjacency.astype(np.int64)), "index": 0}
+    batch = collate_meshes([item])
+    codes = run.sequences(batch)[0].tolist()
+    assert len(codes) == 6 * len(mesh.faces)
+    v, f = tokens_to_mesh(run, codes + [run.gpt.config.end_token])
+    c, m = run.autoencoder.encode(batch)
+    rv, rf = soup_to_mesh(run.autoencoder.decode_codes(c, m)["coordinates"][0].numpy(), 128)
+    assert np.array_equal(v, rv) and np.array_equal(f, rf)
