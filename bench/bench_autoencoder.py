@@ -33,16 +33,10 @@ def sample_tokenized(tmp: Path) -> Path:
 
 def batch_of(data: Path, n: int, device):
     from meshgpt_data.tokenized import TokenizedDataset
-    from meshgpt_model.data import collate_meshes
+    from meshgpt_model.data import collate_meshes, mesh_item
 
     ds = TokenizedDataset(data)
-    items = []
-    for i in range(min(n, len(ds))):
-        m = ds[i]
-        items.append({"vertices": torch.from_numpy(m.vertices.astype(np.int64)),
-                      "faces": torch.from_numpy(m.faces.astype(np.int64)),
-                      "adjacency": torch.from_numpy(m.adjacency.astype(np.int64)), "index": i})
-    batch = collate_meshes(items)
+    batch = collate_meshes([mesh_item(ds[i].vertices, ds[i].faces, ds[i].adjacency, i) for i in range(min(n, len(ds)))])
     return {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 

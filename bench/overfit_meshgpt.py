@@ -40,16 +40,14 @@ def main() -> None:
     from meshgpt_data.tokenized import TokenizedDataset
     from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
     from meshgpt_model.autoencoder_run import soup_to_mesh
-    from meshgpt_model.data import collate_meshes
+    from meshgpt_model.data import collate_meshes, mesh_item
     from meshgpt_model.gpt import GPT, GPTConfig, collate_examples, training_example
 
     with tempfile.TemporaryDirectory() as tmp:
         ds = TokenizedDataset(sample_tokenized(Path(tmp)))
         order = sorted(range(len(ds)), key=lambda i: len(ds[i].faces))[: args.meshes]
         meshes = [ds[i] for i in order]
-    items = [{"vertices": torch.from_numpy(m.vertices.astype(np.int64)), "faces": torch.from_numpy(m.faces.astype(np.int64)),
-              "adjacency": torch.from_numpy(m.adjacency.astype(np.int64)), "index": i} for i, m in enumerate(meshes)]
-    batch = collate_meshes(items)
+    batch = collate_meshes([mesh_item(m.vertices, m.faces, m.adjacency, i) for i, m in enumerate(meshes)])
 
     torch.manual_seed(0)
     t0 = time.perf_counter()

@@ -17,7 +17,7 @@ from meshgpt_data.storage import DatasetDir, write_group
 from meshgpt_data.tokenized import TokenizedDataset
 
 from .autoencoder import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, AutoencoderConfig, MeshAutoencoder
-from .data import MeshTokenDataset, collate_meshes
+from .data import MeshTokenDataset, collate_meshes, mesh_item
 from .training import TrainConfig, Trainer, init_distributed, resolve_device
 
 #: The autoencoder learns the vocabulary of every shape but the test split (paper: all 55
@@ -70,17 +70,7 @@ def train_autoencoder(
 def _batches(dataset: TokenizedDataset, batch_size: int):
     for start in range(0, len(dataset), batch_size):
         idx = range(start, min(start + batch_size, len(dataset)))
-        items = []
-        for i in idx:
-            m = dataset[i]
-            items.append(
-                {
-                    "vertices": torch.from_numpy(m.vertices.astype(np.int64)),
-                    "faces": torch.from_numpy(m.faces.astype(np.int64)),
-                    "adjacency": torch.from_numpy(m.adjacency.astype(np.int64)),
-                    "index": i,
-                }
-            )
+        items = [mesh_item(dataset[i].vertices, dataset[i].faces, dataset[i].adjacency, i) for i in idx]
         yield list(idx), collate_meshes(items)
 
 
@@ -202,9 +192,7 @@ def encode_dataset(
             codes_all, counts = [], []
             for start in range(0, len(sub), batch_size):
                 chunk = sub[start : start + batch_size]
-                items = [{"vertices": torch.from_numpy(m.vertices.astype(np.int64)),
-                          "faces": torch.from_numpy(m.faces.astype(np.int64)),
-                          "adjacency": torch.from_numpy(m.adjacency.astype(np.int64)), "index": 0} for m in chunk]
+                items = [mesh_item(m.vertices, m.faces, m.adjacency) for m in chunk]
                 batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in collate_meshes(items).items()}
                 codes, mask = model.encode(batch)
                 for row in range(len(chunk)):

@@ -18,6 +18,17 @@ from meshgpt_data.tokenized import TokenizedDataset
 PAD = -1
 
 
+def mesh_item(vertices: np.ndarray, faces: np.ndarray, adjacency: np.ndarray, index: int = 0) -> dict:
+    """One dataset item from token arrays: ``vertices (V, 3)``, ``faces (F, 3)``,
+    ``adjacency (E, 2)`` as int64 tensors, plus ``index``; what :func:`collate_meshes` takes."""
+    return {
+        "vertices": torch.from_numpy(np.asarray(vertices).astype(np.int64)),
+        "faces": torch.from_numpy(np.asarray(faces).astype(np.int64)),
+        "adjacency": torch.from_numpy(np.asarray(adjacency).astype(np.int64)),
+        "index": index,
+    }
+
+
 class MeshTokenDataset(Dataset):
     """One item per model (its selected variant), or per stored mesh with ``variant="all"``.
 
@@ -61,12 +72,7 @@ class MeshTokenDataset(Dataset):
         else:
             mesh = self.data[i]
             q, f, adj = mesh.vertices, mesh.faces, mesh.adjacency
-        return {
-            "vertices": torch.from_numpy(q.astype(np.int64)),
-            "faces": torch.from_numpy(f.astype(np.int64)),
-            "adjacency": torch.from_numpy(adj.astype(np.int64)),
-            "index": i,
-        }
+        return mesh_item(q, f, adj, i)
 
 
 def collate_meshes(items: list[dict]) -> dict:

@@ -18,7 +18,7 @@ from meshgpt_data.export import obj_text
 
 from .autoencoder import MeshAutoencoder
 from .autoencoder_run import checkpoint_of, soup_to_mesh
-from .data import MeshTokenDataset, collate_meshes
+from .data import MeshTokenDataset, collate_meshes, mesh_item
 from .gpt import GPT, GPTConfig, collate_examples, training_example, training_windows
 from .training import TrainConfig, Trainer, init_distributed, load_weights, resolve_device
 
@@ -215,8 +215,6 @@ def partial_prefix(run: str | Path, mesh_path: str | Path, up_axis: str = "y", d
     model = MeshGPTRun.load(run, resolve_device(device))
     v, f, _ = load_clean_mesh(mesh_path, up_axis=up_axis)
     q, qf = quantize_mesh(v, f, model.autoencoder.config.levels)
-    item = {"vertices": torch.from_numpy(q.astype(np.int64)), "faces": torch.from_numpy(qf.astype(np.int64)),
-            "adjacency": torch.from_numpy(face_adjacency(qf).astype(np.int64)), "index": 0}
-    batch = collate_meshes([item])
+    batch = collate_meshes([mesh_item(q, qf, face_adjacency(qf))])
     batch = {k: v.to(next(model.parameters()).device) if torch.is_tensor(v) else v for k, v in batch.items()}
     return [int(x) for x in model.sequences(batch)[0].tolist()]

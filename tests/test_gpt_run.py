@@ -106,13 +106,11 @@ def test_sampler_decodes_codes_like_the_autoencoder(gpt, tokenized):
     import numpy as np
 
     from meshgpt_model.autoencoder_run import soup_to_mesh
-    from meshgpt_model.data import collate_meshes
+    from meshgpt_model.data import collate_meshes, mesh_item
 
     run = MeshGPTRun.load(gpt)
     mesh = TokenizedDataset(tokenized)[0]
-    item = {"vertices": torch.from_numpy(mesh.vertices.astype(np.int64)), "faces": torch.from_numpy(mesh.faces.astype(np.int64)),
-            "adjacency": torch.from_numpy(mesh.adjacency.astype(np.int64)), "index": 0}
-    batch = collate_meshes([item])
+    batch = collate_meshes([mesh_item(mesh.vertices, mesh.faces, mesh.adjacency)])
     codes = run.sequences(batch)[0].tolist()
     assert len(codes) == 6 * len(mesh.faces)
     v, f = tokens_to_mesh(run, codes + [run.gpt.config.end_token])
