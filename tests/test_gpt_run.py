@@ -117,3 +117,37 @@ def test_sampler_decodes_codes_like_the_autoencoder(gpt, tokenized):
     c, m = run.autoencoder.encode(batch)
     rv, rf = soup_to_mesh(run.autoencoder.decode_codes(c, m)["coordinates"][0].numpy(), 128)
     assert np.array_equal(v, rv) and np.array_equal(f, rf)
+
+
+def test_long_sequences_train_as_windows(autoencoder, tokenized):
+    """A mesh longer than the context trains on one window of it, at its absolute positions."""
+    import dataclasses
+
+    from meshgpt_model.autoencoder import MeshAutoencoder
+    from meshgpt_model.data import collate_meshes, mesh_item
+    from meshgpt_model.gpt import GPTConfig
+
+    ae = MeshAutoencoder.load(autoencoder / "checkpoint")
+    config = dataclasses.replace(GPTConfig.preset("tiny").with_autoencoder(ae.config), context_length=61)
+    run = MeshGPTRun(ae, config).train()
+    mesh = max(TokenizedDataset(tokenized), key=lambda m: len(m.faces))
+    assert 6 * len(mesh.faces) + 1 > 2 * config.context_length
+    assert run.window_stride() == 30  # half the context, whole faces
+    batch = collate_meshes([mesh_item(mesh.vertices, mesh.faces, mesh.adjacency)])
+    seen = set()
+    calls = []
+    original = run.gpt.forward
+
+    def spy(tokens, targets=None, start_position=0, **kw):
+        calls.append((tokens.shape[1], int(start_position[0])))
+        return original(tokens, targets, start_position=start_position, **kw)
+
+    run.gpt.forward = spy
+    torch.manual_seed(0)
+    for _ in range(8):
+        loss = run(batch)["loss"]
+        assert torch.isfinite(loss) and loss.requires_grad
+    for length, start in calls:
+        assert length == config.context_length and start % 6 == 0
+        seen.add(start)
+    assert len(seen) > 1  # different windows are drawn
