@@ -97,13 +97,20 @@ def cli_command(src, out, config) -> list[str]:
     ]
 
 
+def shards_listed(out) -> int:
+    try:
+        return len(json.loads((out / "index.json").read_text())["shards"])
+    except (OSError, ValueError, KeyError):
+        return 0  # not written yet (it is replaced atomically, so never half-written)
+
+
 def test_kill_9_then_rerun_equals_uninterrupted(decimated, sample_tree, small_config, tmp_path):
     out = tmp_path / "killed"
     cmd = cli_command(sample_tree, out, small_config)
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    # wait until the run is part-way: the first shard is written, not everything
+    # wait until the run is part-way: the index lists its first shard, not everything
     deadline = time.time() + 120
-    while time.time() < deadline and not list((out / "shards").glob("shard-*.zarr")):
+    while time.time() < deadline and not shards_listed(out):
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)  # the parent and its workers, as on a lost machine
     proc.wait()
