@@ -68,6 +68,10 @@ class Shard:
         self._group = group
         self.ids: list[str] = list(self.attrs["model_ids"])
 
+    def read(self, name: str) -> np.ndarray:
+        """One array of the shard, read whole (for callers that need only a few)."""
+        return self._group[name][...]
+
     @cached_property
     def arrays(self) -> dict[str, np.ndarray]:
         """Every array of the shard, read whole on first use."""

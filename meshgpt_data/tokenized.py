@@ -66,14 +66,13 @@ class TokenizedDataset:
         for s, entry in enumerate(self.index["shards"]):
             shard = Shard(self.path / entry["path"], TOKENIZED_FORMAT_NAME)
             self._shards.append(shard)
-            group = shard._group
-            offsets = group["model_mesh_offsets"][...]
+            offsets = shard.read("model_mesh_offsets")
             ids += shard.attrs["model_ids"]
             categories += shard.attrs["model_categories"]
-            splits.append(group["model_split"][...])
+            splits.append(shard.read("model_split"))
             first.append(offsets[:-1] + n_meshes)
             count.append(np.diff(offsets))
-            kinds.append(group["mesh_variant"][...])
+            kinds.append(shard.read("mesh_variant"))
             mesh_shard.append(np.full(offsets[-1], s, np.int32))
             mesh_local.append(np.arange(offsets[-1], dtype=np.int64))
             n_meshes += int(offsets[-1])

@@ -147,8 +147,4 @@ def run_isolated(
     future = _ISOLATED_POOL.schedule(
         worker_fn, args=(entry, source_root, config), timeout=config.timeout
     )
-    try:
-        future.result()
-    except BaseException:
-        pass
-    return outcome(entry, future, config.timeout)
+    return outcome(entry, future, config.timeout)  # waits for the future
