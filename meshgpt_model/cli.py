@@ -1,5 +1,7 @@
-"""The ``meshgpt-model`` command line. Training, sampling and evaluation land here next; for now it
-reports what the model side would run on."""
+"""The ``meshgpt-model`` command line: train, sample, complete, evaluate, render, plot.
+
+Each command parses its options, calls one library function and reports; heavy imports (torch,
+bpy) happen inside the commands so that ``--help`` is instant."""
 
 from __future__ import annotations
 
@@ -199,6 +201,102 @@ def evaluate_autoencoder_cmd(
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(json.dumps(result) if as_json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+
+
+SamplesOpt = Annotated[Path, typer.Option("--samples", help="Folder of generated meshes (OBJ/PLY/OFF/STL/GLB, searched recursively; a first-level subfolder names the category).")]
+CategoryOpt = Annotated[Optional[list[str]], typer.Option("--category", help="Only these reference categories (names or synset ids; repeatable).")]
+PointsOpt = Annotated[int, typer.Option(min=16, help="Points sampled uniformly on each surface (paper: 2048).")]
+UpAxisOpt = Annotated[str, typer.Option(help="Vertical axis of the sample files: z (this project's samples, canonical frame) or y (ShapeNet-style).")]
+MetricSeedOpt = Annotated[int, typer.Option(help="Seed of the surface sampling (each shape's points follow from it and the shape's key).")]
+MetricDeviceOpt = Annotated[str, typer.Option(help="Where the Chamfer distances run: auto (CUDA when available), cpu, cuda or cuda:N.")]
+
+
+def _split_arg(split: str) -> str | None:
+    if split not in ("train", "test", "pretrain", "all"):
+        _fail("--split must be train, test, pretrain or all")
+    return None if split == "all" else split
+
+
+@evaluate_app.command("generation")
+def evaluate_generation_cmd(
+    samples: SamplesOpt,
+    reference: Annotated[Path, typer.Option(exists=True, file_okay=False, help="A tokenized dataset (meshgpt-data tokenize).")],
+    split: Annotated[str, typer.Option(help="Reference split: train, test (the paper), pretrain or all.")] = "test",
+    category: CategoryOpt = None,
+    points: PointsOpt = 2048,
+    normalization: Annotated[str, typer.Option(help="longest-side (bounding box centred, longest side 1: the data's frame), per-axis ([0,1]^3 per axis) or none; applied to both sets alike.")] = "longest-side",
+    up_axis: UpAxisOpt = "z",
+    seed: MetricSeedOpt = 0,
+    device: MetricDeviceOpt = "auto",
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object (overall figures at the top, per category under 'categories').")] = False,
+    table: Annotated[Optional[Path], typer.Option(help="Also write the rows as a markdown table in the layout of the paper's Table 1.")] = None,
+    method: Annotated[str, typer.Option(help="Method name for the table's Method column.")] = "MeshGPT",
+) -> None:
+    """MMD (x10^3), COV (%), 1-NNA (%) and mean |V|, |F| of generated meshes (paper Table 1).
+
+    Chamfer distance (mean squared nearest-point distance, both directions summed) on 2048 points
+    per surface; every generated x reference, generated x generated and reference x reference pair
+    is computed once in torch (tiled to bound memory) and sliced per category. Meshes that cannot
+    be sampled (no faces, zero area, unreadable) are listed under invalid_samples and left out.
+    """
+    from .shape_metrics import NORMALIZATIONS, evaluate_generation, markdown_table
+
+    if normalization not in NORMALIZATIONS:
+        _fail(f"--normalization must be one of {', '.join(NORMALIZATIONS)}")
+    try:
+        report = evaluate_generation(samples, reference, _split_arg(split), category, points, normalization,
+                                     up_axis, seed, device)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+    if table is not None:
+        table.parent.mkdir(parents=True, exist_ok=True)
+        table.write_text(markdown_table(report, method))
+    result = report.to_dict()
+    if as_json:
+        typer.echo(json.dumps(result))
+    else:
+        typer.echo(markdown_table(report, method), nl=False)
+    if report.invalid_samples:
+        typer.echo(f"{len(report.invalid_samples)} generated meshes could not be sampled (see invalid_samples in --json)", err=True)
+
+
+@evaluate_app.command("novelty")
+def evaluate_novelty_cmd(
+    samples: SamplesOpt,
+    train: Annotated[Path, typer.Option(exists=True, file_okay=False, help="The tokenized dataset the model was trained on.")],
+    out: Annotated[Path, typer.Option(help="Folder for novelty.json, novelty_hist.png and strips/.")],
+    k: Annotated[int, typer.Option(min=1, help="Nearest training shapes per sample (paper: 3).")] = 3,
+    split: Annotated[str, typer.Option(help="Training split to search: train (default), pretrain, test or all.")] = "train",
+    category: CategoryOpt = None,
+    points: PointsOpt = 2048,
+    up_axis: UpAxisOpt = "z",
+    seed: MetricSeedOpt = 0,
+    device: MetricDeviceOpt = "auto",
+    strips: Annotated[bool, typer.Option(help="Render a PNG strip per sample: the sample beside its neighbours (Blender).")] = True,
+    strip_size: Annotated[int, typer.Option(min=32, help="Pixels per cell of a strip.")] = 256,
+    as_json: Annotated[bool, typer.Option("--json", help="Print novelty.json's summary as JSON.")] = False,
+) -> None:
+    """Shape novelty (paper Sec. 4.3): each sample's nearest training shapes by Chamfer distance.
+
+    Both sets are normalised into [0,1]^3 per axis, as the paper does to discount the scale
+    augmentation of generated shapes. Low distances mean retrieved-looking shapes, high ones novel.
+    """
+    from .shape_metrics import novelty
+
+    try:
+        result = novelty(samples, train, out, k, _split_arg(split), category, points, up_axis, seed, device,
+                         strips=strips, strip_size=strip_size)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+    summary = {"samples": len(result["samples"]), "nearest_chamfer": result["nearest_chamfer"],
+               "invalid_samples": len(result["invalid_samples"]), "out": str(out)}
+    if as_json:
+        typer.echo(json.dumps(summary))
+    else:
+        s = result["nearest_chamfer"]
+        typer.echo(f"{summary['samples']} samples; nearest-shape Chamfer median {s['p50']:.5f} "
+                   f"(5%: {s['p5']:.5f}, 95%: {s['p95']:.5f}); wrote {out}/novelty.json, novelty_hist.png"
+                   + (", strips/" if strips else ""))
 
 
 @app.command()

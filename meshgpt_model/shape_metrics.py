@@ -1,0 +1,570 @@
+"""The paper's shape metrics (Table 1; appendix "Metrics"): MMD, COV and 1-NNA with Chamfer distance.
+
+Definitions (``S_g`` generated, ``S_r`` reference, ``D`` the Chamfer distance)::
+
+    MMD(S_g, S_r)   = 1/|S_r| sum_{Y in S_r} min_{X in S_g} D(X, Y)          (reported x 10^3)
+    COV(S_g, S_r)   = |{argmin_{Y in S_r} D(X, Y) : X in S_g}| / |S_r|       (percent)
+    1-NNA(S_g, S_r) = (sum_X 1[N_X in S_g] + sum_Y 1[N_Y in S_r]) / (|S_g| + |S_r|)   (percent)
+
+where ``N_X`` is the nearest shape to ``X`` in ``S_g u S_r`` other than ``X`` itself. A shape's
+nearest neighbour counts as its own set only when it is *strictly* closer than the nearest shape of
+the other set (ties go to the other set, so a set compared with a copy of itself scores 0 %, the
+memorisation extreme; 50 % is the ideal).
+
+Chamfer distance, as in the point-cloud generation work the paper follows (PointFlow, LION,
+HyperDiffusion): the mean squared distance from each point to the nearest point of the other cloud,
+summed over both directions::
+
+    D(X, Y) = 1/|X| sum_x min_y |x - y|^2 + 1/|Y| sum_y min_x |x - y|^2
+
+Point clouds: 2048 points drawn uniformly by area on each mesh's surface (trimesh), with a seed
+derived from the global seed and the mesh's content (its vertex and face arrays), so a shape
+always gets the same points whatever its file name, whatever else is in the set and in whatever
+order; two bit-identical meshes get identical clouds (a set against itself scores MMD 0 exactly).
+Two samplings of the *same* surface with different seeds are not at distance 0: at 2048 points the
+Chamfer distance between them is a noise floor (about 0.4 x 10^-3 on the bundled sample shapes).
+
+Normalisation (both sets alike, before sampling):
+
+* ``"longest-side"`` (default for MMD/COV/1-NNA): bounding box centred at the origin, longest side
+  scaled to 1: the paper's data normalisation, the frame the training meshes and samples live in.
+  Aspect ratios are kept, so a squashed generation is penalised.
+* ``"per-axis"`` (shape novelty, paper Sec. 4.3): every axis scaled to [0, 1] independently ("centred
+  within [0,1]^3 and scaled to the extremes of this cube"), which discounts the per-axis scale
+  augmentation of generated shapes.
+* ``"none"``: the coordinates as read.
+
+Computation: all pairs in torch, on the CPU or CUDA. Squared distances come from one small matmul
+of augmented coordinates (``[x, |x|^2, 1] . [-2y, 1, |y|^2]``); the ``(P, P)`` distance matrix of a
+pair is never held whole on the CPU: rows are processed in tiles sized to stay in cache, and on
+CUDA many pairs are processed at once within a memory budget. Row and column minima are exact
+whatever the tiling; the means are accumulated in float64, so the figures do not depend on the
+tile sizes or the device beyond float32 rounding of the individual squared distances.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+#: Points per shape (paper appendix).
+NUM_POINTS = 2048
+NORMALIZATIONS = ("longest-side", "per-axis", "none")
+#: Label for samples whose category cannot be told from their path.
+UNASSIGNED = "unassigned"
+
+
+# --------------------------------------------------------------------------- point clouds
+
+
+def normalize_vertices(vertices: np.ndarray, mode: str = "longest-side") -> np.ndarray:
+    """Normalise a shape (see the module docstring).
+
+    vertices : (V, 3) float. Returns (V, 3) float64. Raises ValueError for a shape of zero extent
+    (``longest-side``) or of zero extent along any axis (``per-axis``: a flat shape cannot be
+    stretched to the cube; it is moved to [0,1] along the other axes and left flat).
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if mode == "none":
+        return v.copy()
+    if len(v) == 0 or not np.isfinite(v).all():
+        raise ValueError("vertices empty or not finite")
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    extent = hi - lo
+    if mode == "longest-side":
+        if extent.max() <= 0:
+            raise ValueError("the shape has zero extent")
+        return (v - (lo + hi) / 2) / extent.max()
+    if mode == "per-axis":
+        if extent.max() <= 0:
+            raise ValueError("the shape has zero extent")
+        scale = np.where(extent > 0, extent, 1.0)
+        return (v - lo) / scale
+    raise ValueError(f"unknown normalisation {mode!r}; choose from {NORMALIZATIONS}")
+
+
+def shape_seed(vertices: np.ndarray, faces: np.ndarray, seed: int = 0) -> int:
+    """A 63-bit seed for one shape from the global seed and the mesh's arrays (stable across runs).
+
+    vertices : (V, 3) float (hashed as float64); faces : (F, 3) int (hashed as int64).
+    """
+    h = hashlib.sha256(int(seed).to_bytes(8, "little", signed=True))
+    h.update(np.ascontiguousarray(vertices, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(faces, dtype=np.int64).tobytes())
+    return int.from_bytes(h.digest()[:8], "little") >> 1
+
+
+def surface_points(vertices: np.ndarray, faces: np.ndarray, count: int = NUM_POINTS, seed: int = 0) -> np.ndarray:
+    """``count`` points uniform by area on the surface of a triangle mesh.
+
+    vertices : (V, 3) float; faces : (F, 3) int. Returns (count, 3) float32. Raises ValueError
+    when the mesh has no faces, indices out of range or zero surface area.
+    """
+    import trimesh
+
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(f) == 0:
+        raise ValueError("the mesh has no faces")
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError("a face index is outside the vertices")
+    mesh = trimesh.Trimesh(v, f, process=False, validate=False)
+    if not np.isfinite(mesh.area) or mesh.area <= 0:
+        raise ValueError("the mesh has zero surface area")
+    points, _ = trimesh.sample.sample_surface(mesh, int(count), seed=np.random.default_rng(seed))
+    return np.asarray(points, dtype=np.float32)
+
+
+@dataclass
+class PointSet:
+    """Point clouds of one set of shapes, with what the metrics report about them.
+
+    keys : one per valid shape (file path relative to the samples folder, or model id).
+    categories : one per valid shape. points : (N, P, 3) float32. vertices, faces : (N,) int64
+    sizes as read (coincident vertices counted once). invalid : ``{"key", "reason"}`` per shape
+    that could not be sampled (no faces, zero area, unreadable file, ...), left out of the metrics.
+    """
+
+    keys: list[str]
+    categories: list[str]
+    points: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    invalid: list[dict] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def subset(self, mask: np.ndarray) -> "PointSet":
+        idx = np.flatnonzero(mask)
+        return PointSet([self.keys[i] for i in idx], [self.categories[i] for i in idx], self.points[idx],
+                        self.vertices[idx], self.faces[idx], [])
+
+
+#: A loader yields ``(key, category, vertices, faces)`` or ``(key, category, error message)``.
+ShapeItem = tuple
+
+
+def build_point_set(items, count: int = NUM_POINTS, normalization: str = "longest-side", seed: int = 0,
+                    progress: bool = True, label: str = "points") -> PointSet:
+    """Sample every shape of ``items`` (see :data:`ShapeItem`) into a :class:`PointSet`."""
+    if normalization not in NORMALIZATIONS:
+        raise ValueError(f"unknown normalisation {normalization!r}; choose from {NORMALIZATIONS}")
+    items = list(items)
+    keys, cats, clouds, nv, nf, invalid = [], [], [], [], [], []
+    with _progress(progress) as bar:
+        task = bar.add_task(label, total=len(items))
+        for item in items:
+            key, category = item[0], item[1]
+            if len(item) == 3:
+                invalid.append({"key": key, "reason": str(item[2])})
+            else:
+                vertices, faces = item[2], item[3]
+                try:
+                    v = normalize_vertices(vertices, normalization)
+                    clouds.append(surface_points(v, faces, count, shape_seed(vertices, faces, seed)))
+                except ValueError as e:
+                    invalid.append({"key": key, "reason": str(e)})
+                else:
+                    keys.append(key)
+                    cats.append(category)
+                    nv.append(len(np.unique(np.asarray(vertices).reshape(-1, 3), axis=0)))
+                    nf.append(len(faces))
+            bar.advance(task)
+    points = np.stack(clouds) if clouds else np.zeros((0, count, 3), np.float32)
+    return PointSet(keys, cats, points, np.asarray(nv, np.int64), np.asarray(nf, np.int64), invalid)
+
+
+# --------------------------------------------------------------------------- loaders
+
+
+def sample_items(folder: str | Path, up_axis: str = "z", default_category: str = UNASSIGNED):
+    """Generated meshes under ``folder`` (OBJ/PLY/OFF/STL/GLB, searched recursively, sorted).
+
+    A mesh's category is the name of its first folder under ``folder``; meshes directly in
+    ``folder`` get ``default_category``. ``up_axis``: the files' vertical axis (``z`` for this
+    project's samples, which are in the canonical frame; ``y`` for ShapeNet-style files).
+    Yields :data:`ShapeItem`; files that cannot be read yield an error item instead of raising.
+    """
+    from meshgpt_data.geometry import GeometryError, UP_AXIS_PERMUTATIONS
+    from meshgpt_data.reading import MESH_SUFFIXES, read_mesh
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"samples folder {folder} does not exist")
+    if up_axis not in UP_AXIS_PERMUTATIONS:
+        raise ValueError(f"up axis must be one of {sorted(UP_AXIS_PERMUTATIONS)}")
+    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    if not files:
+        raise ValueError(f"no mesh files (.obj .ply .off .stl .glb) under {folder}")
+    perm = UP_AXIS_PERMUTATIONS[up_axis]
+    for path in files:
+        rel = path.relative_to(folder)
+        key = rel.as_posix()
+        category = rel.parts[0] if len(rel.parts) > 1 else default_category
+        try:
+            v, f = read_mesh(path)
+        except GeometryError as e:
+            yield key, category, f"{e.reason}: {e}"
+            continue
+        yield key, category, v[:, list(perm)], f
+
+
+def dataset_items(path: str | Path, split: str | None = None, category: Sequence[str] | None = None):
+    """The selected (un-augmented) meshes of a tokenized dataset, dequantized to bin centres.
+
+    ``split``: train, test, pretrain or None (all); ``category``: names or synset ids, or None.
+    Yields :data:`ShapeItem` ``(model id, category, vertices, faces)``. Raises ValueError when the
+    selection is empty.
+    """
+    from meshgpt_data.quantize import dequantize
+    from meshgpt_data.tokenized import TokenizedDataset
+
+    ds = TokenizedDataset(path, split=split, category=list(category) if category else None)
+    if len(ds) == 0:
+        raise ValueError(f"no meshes in {path} for split={split or 'all'} category={list(category or []) or 'all'}")
+    for mesh in ds:
+        yield mesh.id, mesh.category, dequantize(mesh.vertices, ds.levels), mesh.faces
+
+
+# --------------------------------------------------------------------------- Chamfer
+
+
+def _default_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def _augmented(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``lhs (N, P, 5)`` and ``rhs (N, 5, P)`` with ``lhs[i] @ rhs[j]`` = squared distances."""
+    sq = (points * points).sum(-1, keepdim=True)  # (N, P, 1)
+    ones = torch.ones_like(sq)
+    lhs = torch.cat([points, sq, ones], -1)
+    rhs = torch.cat([-2 * points, ones, sq], -1).transpose(1, 2).contiguous()
+    return lhs, rhs
+
+
+def _tiles(device: torch.device, n_points: int, tile_bytes: int | None) -> tuple[int, int]:
+    """``(references per chunk, query rows per tile)`` for one ``(refs, rows, P)`` float32 block."""
+    if tile_bytes is None:
+        # CPU: ~4 MB blocks stay in cache; CUDA: large blocks keep the GPU busy
+        tile_bytes = 4 << 20 if device.type == "cpu" else 1 << 30
+    per_row = 4 * n_points
+    rows = max(1, min(n_points, tile_bytes // (per_row * 16)))
+    refs = max(1, tile_bytes // (per_row * rows))
+    return refs, rows
+
+
+def chamfer_matrix(a: np.ndarray, b: np.ndarray | None = None, device: str = "cpu", tile_bytes: int | None = None,
+                   progress: bool = True, label: str = "chamfer") -> np.ndarray:
+    """Chamfer distances of every cloud of ``a`` to every cloud of ``b`` (or of ``a`` to ``a``).
+
+    a : (N, P, 3) float, b : (M, Q, 3) float or None. Returns (N, M) float64 (or (N, N) with a
+    zero diagonal, each unordered pair computed once, when ``b`` is None). ``tile_bytes`` bounds the
+    working block (default: 4 MB on CPU, 1 GB on CUDA); results do not depend on it beyond float
+    rounding. Both sets are shifted by one common offset first (distances unchanged) so the
+    float32 expansion ``|x|^2 + |y|^2 - 2 x.y`` works near the origin, where it is most precise.
+    """
+    dev = _default_device(device)
+    symmetric = b is None
+    a = np.asarray(a, dtype=np.float64)
+    b = a if symmetric else np.asarray(b, dtype=np.float64)
+    n, m = len(a), len(b)
+    out = np.zeros((n, m), dtype=np.float64)
+    if n == 0 or m == 0:
+        return out
+    centre = np.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)]).mean(axis=0)
+    ta = torch.as_tensor(a - centre, dtype=torch.float32, device=dev)
+    tb = ta if symmetric else torch.as_tensor(b - centre, dtype=torch.float32, device=dev)
+    lhs_a, _ = _augmented(ta)
+    _, rhs_b = _augmented(tb)
+    p, q = ta.shape[1], tb.shape[1]
+    refs, rows = _tiles(dev, q, tile_bytes)
+    total = n * (n - 1) // 2 if symmetric else n * m
+    with torch.inference_mode(), _progress(progress) as bar:
+        task = bar.add_task(label, total=total)
+        for i in range(n):
+            start = i + 1 if symmetric else 0
+            for j0 in range(start, m, refs):
+                j1 = min(m, j0 + refs)
+                rhs = rhs_b[j0:j1]  # (R, 5, Q)
+                row_sum = torch.zeros(j1 - j0, dtype=torch.float64, device=dev)
+                col_min = None
+                for r0 in range(0, p, rows):
+                    d = torch.matmul(lhs_a[i, r0:r0 + rows], rhs)  # (R, rows, Q) squared distances
+                    row_sum += d.amin(2).clamp_min_(0).sum(1, dtype=torch.float64)
+                    c = d.amin(1)  # (R, Q)
+                    col_min = c if col_min is None else torch.minimum(col_min, c)
+                cd = row_sum / p + col_min.clamp_min_(0).sum(1, dtype=torch.float64) / q
+                out[i, j0:j1] = cd.cpu().numpy()
+                bar.advance(task, j1 - j0)
+    if symmetric:
+        out = np.triu(out, 1)
+        out = out + out.T
+    return out
+
+
+def chamfer_reference(x: np.ndarray, y: np.ndarray) -> float:
+    """The Chamfer distance of two clouds by brute force in float64 (for tests and checks).
+
+    x : (P, 3), y : (Q, 3) float.
+    """
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    d = ((x[:, None, :] - y[None, :, :]) ** 2).sum(-1)
+    return float(d.min(1).mean() + d.min(0).mean())
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def metrics_from_distances(d_gr: np.ndarray, d_gg: np.ndarray, d_rr: np.ndarray) -> dict:
+    """MMD (raw, not scaled), COV (fraction) and 1-NNA (fraction) from Chamfer matrices.
+
+    d_gr : (N, M) generated x reference; d_gg : (N, N); d_rr : (M, M) (diagonals ignored).
+    """
+    n, m = d_gr.shape
+    if n == 0 or m == 0:
+        raise ValueError("both sets need at least one shape")
+    mmd = float(d_gr.min(axis=0).mean())
+    cov = len(np.unique(d_gr.argmin(axis=1))) / m
+    inf = np.inf
+
+    def own_nearest(d_own: np.ndarray) -> np.ndarray:
+        if len(d_own) < 2:
+            return np.full(len(d_own), inf)
+        d = d_own.astype(np.float64, copy=True)
+        np.fill_diagonal(d, inf)
+        return d.min(axis=1)
+
+    g_own, r_own = own_nearest(d_gg), own_nearest(d_rr)
+    g_right = g_own < d_gr.min(axis=1)  # strictly closer to its own set
+    r_right = r_own < d_gr.min(axis=0)
+    nna = (int(g_right.sum()) + int(r_right.sum())) / (n + m)
+    return {"mmd": mmd, "cov": cov, "1nna": nna}
+
+
+@dataclass
+class GenerationReport:
+    """What ``evaluate generation`` reports (figures in the paper's units)."""
+
+    overall: dict
+    categories: dict[str, dict]
+    settings: dict
+    invalid_samples: list[dict]
+    unmatched_categories: list[str]
+
+    def to_dict(self) -> dict:
+        return {**self.overall, "categories": self.categories, "settings": self.settings,
+                "invalid_samples": self.invalid_samples, "unmatched_categories": self.unmatched_categories}
+
+
+def _row(metrics: dict, gen: PointSet, ref: PointSet) -> dict:
+    return {
+        "mmd": metrics["mmd"] * 1e3,  # x 10^3, as in the paper
+        "cov": metrics["cov"] * 100,
+        "1nna": metrics["1nna"] * 100,
+        "mean_vertices": float(gen.vertices.mean()),
+        "mean_faces": float(gen.faces.mean()),
+        "generated": len(gen),
+        "reference": len(ref),
+    }
+
+
+def evaluate_sets(gen: PointSet, ref: PointSet, device: str = "cpu", tile_bytes: int | None = None,
+                  progress: bool = True) -> tuple[dict, dict[str, dict], list[str]]:
+    """Overall and per-category rows for two point sets; Chamfer matrices computed once, sliced.
+
+    Returns ``(overall, categories, unmatched)``; ``unmatched`` lists sample categories with no
+    reference shapes (they count in the overall row only).
+    """
+    if len(gen) == 0:
+        raise ValueError("no generated mesh could be sampled (see invalid_samples)")
+    if len(ref) == 0:
+        raise ValueError("no reference mesh could be sampled")
+    d_gr = chamfer_matrix(gen.points, ref.points, device, tile_bytes, progress, "chamfer gen x ref")
+    d_gg = chamfer_matrix(gen.points, None, device, tile_bytes, progress, "chamfer gen x gen")
+    d_rr = chamfer_matrix(ref.points, None, device, tile_bytes, progress, "chamfer ref x ref")
+    overall = _row(metrics_from_distances(d_gr, d_gg, d_rr), gen, ref)
+    gen_cats = np.asarray(gen.categories, dtype=object)
+    ref_cats = np.asarray(ref.categories, dtype=object)
+    categories, unmatched = {}, []
+    for cat in sorted(set(gen.categories)):
+        g = gen_cats == cat
+        r = ref_cats == cat
+        if not r.any():
+            unmatched.append(cat)
+            continue
+        sub = metrics_from_distances(d_gr[np.ix_(g, r)], d_gg[np.ix_(g, g)], d_rr[np.ix_(r, r)])
+        categories[cat] = _row(sub, gen.subset(g), ref.subset(r))
+    return overall, categories, unmatched
+
+
+def evaluate_generation(samples: str | Path, reference: str | Path, split: str | None = "test",
+                        category: Sequence[str] | None = None, points: int = NUM_POINTS,
+                        normalization: str = "longest-side", up_axis: str = "z", seed: int = 0,
+                        device: str = "cpu", tile_bytes: int | None = None, progress: bool = True) -> GenerationReport:
+    """MMD, COV, 1-NNA and compactness of a folder of generated meshes against a tokenized dataset.
+
+    Samples in a subfolder take its name as their category (e.g. ``samples/chair/*.obj``); samples
+    directly in ``samples`` take the reference's category when the selection has exactly one,
+    else ``unassigned`` (overall row only). See the module docstring for definitions.
+    """
+    ref_items = list(dataset_items(reference, split, category))
+    ref_categories = sorted({item[1] for item in ref_items})
+    default = ref_categories[0] if len(ref_categories) == 1 else UNASSIGNED
+    # a subfolder named by synset id counts as that category's name
+    synsets = {item[0].split("/", 1)[0]: item[1] for item in ref_items if "/" in item[0]}
+    gen_items = [(k, synsets.get(c, c), *rest) for k, c, *rest in sample_items(samples, up_axis, default)]
+    gen = build_point_set(gen_items, points, normalization, seed, progress, "sampling generated")
+    ref = build_point_set(ref_items, points, normalization, seed, progress, "sampling reference")
+    overall, categories, unmatched = evaluate_sets(gen, ref, device, tile_bytes, progress)
+    settings = {
+        "samples": str(samples), "reference": str(reference), "split": split or "all",
+        "category": list(category) if category else None, "points": points, "normalization": normalization,
+        "up_axis": up_axis, "seed": seed, "device": str(_default_device(device)),
+        "distance": "chamfer (mean squared nearest-neighbour distance, both directions summed)",
+        "units": {"mmd": "x 1e3", "cov": "%", "1nna": "%"},
+    }
+    return GenerationReport(overall, categories, settings, gen.invalid, unmatched)
+
+
+def markdown_table(report: GenerationReport, method: str = "MeshGPT") -> str:
+    """The report as rows in the layout of the paper's Table 1 (FID/KID come from ``evaluate fid``)."""
+    lines = [
+        "| Class | Method | COV ↑ | MMD ↓ | 1-NNA | FID ↓ | KID ↓ | \\|V\\| | \\|F\\| |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+
+    def line(name: str, row: dict) -> str:
+        return (f"| {name} | {method} | {row['cov']:.2f} | {row['mmd']:.2f} | {row['1nna']:.2f} | – | – | "
+                f"{row['mean_vertices']:.0f} | {row['mean_faces']:.0f} |")
+
+    for cat, row in report.categories.items():
+        lines.append(line(cat.capitalize(), row))
+    if len(report.categories) != 1:
+        lines.append(line("All", report.overall))
+    s = report.settings
+    lines += [
+        "",
+        f"MMD x 10^3, Chamfer distance on {s['points']} surface points, normalisation {s['normalization']}, "
+        f"reference split {s['split']}, seed {s['seed']}; {report.overall['generated']} generated vs "
+        f"{report.overall['reference']} reference shapes"
+        + (f"; {len(report.invalid_samples)} generated meshes could not be sampled and are left out" if report.invalid_samples else "")
+        + ". FID/KID: `meshgpt-model evaluate fid`.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- novelty
+
+
+def novelty(samples: str | Path, train: str | Path, out: str | Path, k: int = 3, split: str | None = "train",
+            category: Sequence[str] | None = None, points: int = NUM_POINTS, up_axis: str = "z", seed: int = 0,
+            device: str = "cpu", tile_bytes: int | None = None, strips: bool = True, strip_size: int = 256,
+            progress: bool = True) -> dict:
+    """Shape novelty (paper Sec. 4.3): each sample's ``k`` nearest training shapes by Chamfer distance.
+
+    Both sets are normalised per axis into [0,1]^3. Writes ``out/novelty.json`` (settings, per sample
+    its nearest shapes and distances, percentiles of the nearest distance), ``out/novelty_hist.png``
+    (histogram of nearest distances) and, unless ``strips`` is False, ``out/strips/<sample>.png``:
+    the sample beside its neighbours (rendered by Blender, shapes shown at their own aspect).
+    Returns the JSON object.
+    """
+    out = Path(out)
+    ref_items = list(dataset_items(train, split, category))
+    gen_items = list(sample_items(samples, up_axis))
+    gen = build_point_set(gen_items, points, "per-axis", seed, progress, "sampling generated")
+    ref = build_point_set(ref_items, points, "per-axis", seed, progress, "sampling train")
+    if len(gen) == 0:
+        raise ValueError("no generated mesh could be sampled")
+    if len(ref) == 0:
+        raise ValueError("no training mesh could be sampled")
+    k = min(k, len(ref))
+    d = chamfer_matrix(gen.points, ref.points, device, tile_bytes, progress, "chamfer gen x train")
+    order = np.argsort(d, axis=1, kind="stable")[:, :k]
+    records = []
+    for i, key in enumerate(gen.keys):
+        records.append({
+            "sample": key,
+            "nearest": [{"id": ref.keys[j], "category": ref.categories[j], "chamfer": float(d[i, j])} for j in order[i]],
+        })
+    nearest = d[np.arange(len(gen)), order[:, 0]]
+    summary = {f"p{q}": float(np.percentile(nearest, q)) for q in (5, 25, 50, 75, 95)}
+    summary.update(mean=float(nearest.mean()), min=float(nearest.min()), max=float(nearest.max()))
+    result = {
+        "settings": {"samples": str(samples), "train": str(train), "split": split or "all",
+                     "category": list(category) if category else None, "k": k, "points": points,
+                     "normalization": "per-axis [0,1]^3", "up_axis": up_axis, "seed": seed,
+                     "distance": "chamfer (mean squared nearest-neighbour distance, both directions summed)"},
+        "nearest_chamfer": summary,
+        "samples": records,
+        "invalid_samples": gen.invalid,
+        "invalid_train": ref.invalid,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    _plot_histogram(nearest, summary, out / "novelty_hist.png", len(ref))
+    if strips:
+        shapes = {item[0]: item for item in gen_items if len(item) == 4}
+        train_shapes = {item[0]: item for item in ref_items if len(item) == 4}
+        _write_strips(records, shapes, train_shapes, out / "strips", strip_size, progress)
+    tmp = out / "novelty.json.tmp"
+    tmp.write_text(json.dumps(result, indent=1))
+    tmp.replace(out / "novelty.json")
+    return result
+
+
+def _plot_histogram(nearest: np.ndarray, summary: dict, path: Path, n_train: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
+    bins = max(10, min(50, int(math.sqrt(len(nearest))) * 2))
+    ax.hist(nearest, bins=bins, color="#4a78b5", edgecolor="white")
+    ax.axvline(summary["p50"], color="#c0392b", linestyle="--", label=f"median {summary['p50']:.4f}")
+    ax.set_xlabel("Chamfer distance to the nearest training shape ([0,1]³)")
+    ax.set_ylabel("generated shapes")
+    ax.set_title(f"Shape novelty: {len(nearest)} samples vs {n_train} training shapes")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _write_strips(records, shapes, train_shapes, folder: Path, size: int, progress: bool) -> None:
+    from meshgpt_data.geometry import to_canonical_frame
+    from meshgpt_data.render import render_grid
+
+    with _progress(progress) as bar:
+        task = bar.add_task("novelty strips", total=len(records))
+        for rec in records:
+            _, _, v, f = shapes[rec["sample"]]
+            row = [(to_canonical_frame(v, "z"), f, "sample")]
+            for rank, nb in enumerate(rec["nearest"], 1):
+                _, _, tv, tf = train_shapes[nb["id"]]
+                row.append((to_canonical_frame(tv, "z"), tf, f"#{rank} CD {nb['chamfer']:.4f}"))
+            titles = [Path(rec["sample"]).name] + [nb["id"].split("/")[-1][:12] for nb in rec["nearest"]]
+            target = folder / Path(rec["sample"]).with_suffix(".png")
+            render_grid([row], target, cell_size=size, titles=titles)
+            bar.advance(task)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _progress(enabled: bool):
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True), disable=not enabled)
