@@ -299,6 +299,37 @@ def evaluate_novelty_cmd(
                    + (", strips/" if strips else ""))
 
 
+@evaluate_app.command("fid")
+def evaluate_fid_cmd(
+    generated: Annotated[Path, typer.Option(exists=True, file_okay=False, help="Renders of the generated meshes (PNG/JPEG, searched recursively; meshgpt-model render).")],
+    reference: Annotated[Path, typer.Option(exists=True, file_okay=False, help="Renders of the reference meshes, made with the same settings.")],
+    features: Annotated[Path, typer.Option(help="Inception-v3 FID weights you supply (pytorch-fid's pt_inception-2015-12-05-6726825d.pth, or the same tensors as .safetensors). Nothing is downloaded.")],
+    batch_size: Annotated[int, typer.Option(min=1, help="Images per forward pass.")] = 32,
+    device: MetricDeviceOpt = "auto",
+    kid_subsets: Annotated[int, typer.Option(min=1, help="KID: random subsets averaged.")] = 100,
+    kid_subset_size: Annotated[int, typer.Option(min=2, help="KID: images per subset (capped by the smaller set).")] = 1000,
+    seed: Annotated[int, typer.Option(help="KID subset draws.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """FID and KID between two folders of renders (paper Table 1), over Inception-v3 pool3 features.
+
+    Images are composited over white, resized to 299x299 (bilinear) and scaled to [-1, 1] as
+    pytorch-fid does. FID in float64 from the features' means and covariances; KID: unbiased MMD^2
+    with the cubic polynomial kernel, mean and std over subsets.
+    """
+    from .fid import evaluate_fid
+
+    try:
+        result = evaluate_fid(generated, reference, features, batch_size, device, kid_subsets, kid_subset_size, seed)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+    if as_json:
+        typer.echo(json.dumps(result))
+    else:
+        typer.echo(f"FID {result['fid']:.3f}  KID {result['kid']:.5f} ± {result['kid_std']:.5f}  "
+                   f"({result['generated_images']} generated vs {result['reference_images']} reference images)")
+
+
 @app.command()
 def reconstruct(
     run: RunArg,
