@@ -370,6 +370,44 @@ def encode(
 
 
 @app.command()
+def render(
+    source: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A folder of meshes (OBJ/PLY/OFF/STL/GLB, recursive) or a tokenized dataset.")],
+    out: Annotated[Path, typer.Option(help="Folder for <name>/view_0.png .. view_7.png, render_manifest.json, render_failures.jsonl.")],
+    size: Annotated[int, typer.Option(min=16, help="Pixels per square view.")] = 256,
+    engine: Annotated[str, typer.Option(help="cycles (metallic Principled BSDF, path traced on the CPU; the paper's look) or workbench (fast matcap approximation, needs EGL).")] = "cycles",
+    samples: Annotated[int, typer.Option(min=1, help="Cycles samples per pixel (fixed seed, no denoiser).")] = 64,
+    split: Annotated[str, typer.Option(help="For a dataset: train, test, pretrain or all.")] = "test",
+    category: CategoryOpt = None,
+    up_axis: UpAxisOpt = "z",
+    overwrite: Annotated[bool, typer.Option(help="Render every mesh again (default: meshes whose 8 views exist are skipped, so a run resumes).")] = False,
+) -> None:
+    """Render 8 fixed views of every mesh with Blender headless and a metallic material (paper
+    Sec. 4.1), for `evaluate fid`.
+
+    Views at azimuths 0, 45, ..., 315 degrees, 30 degrees above the horizon, each mesh normalised
+    (bounding box centred, longest side 1); deterministic PNGs on white. Meshes that cannot be
+    rendered are listed in render_failures.jsonl and the run goes on. Render the generated and the
+    reference meshes with the same settings.
+    """
+    import meshgpt_data.views as views  # bpy first in this process
+
+    if engine not in ("cycles", "workbench"):
+        _fail("--engine must be cycles or workbench")
+    try:
+        if (source / "index.json").exists():
+            items = views.mesh_items_from_dataset(source, _split_arg(split), category)
+        else:
+            items = views.mesh_items_from_folder(source, up_axis)
+        if not items:
+            _fail(f"no meshes to render in {source}")
+        manifest = views.render_folder(items, out, size=size, engine=engine, samples=samples, overwrite=overwrite)
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
+        _fail(str(e))
+    counts = manifest["counts"]
+    typer.echo(f"rendered into {out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()), err=True)
+
+
+@app.command()
 def plot(
     run: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A training run directory.")],
     out: Annotated[Optional[Path], typer.Option(help="PNG to write (default RUN/curves.png).")] = None,
