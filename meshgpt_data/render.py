@@ -194,20 +194,37 @@ def render_engine(engine: str = "auto") -> str:
 
 
 @contextlib.contextmanager
-def _stdout_to_stderr() -> Iterator[None]:
-    """Point file descriptor 1 at stderr for the duration (Blender prints from C onto fd 1)."""
+def _redirect_stdout(target_fd: int) -> Iterator[None]:
+    """Point file descriptor 1 at ``target_fd`` for the duration (Blender prints from C onto fd 1)."""
     libc = ctypes.CDLL(None)
     sys.stdout.flush()
     libc.fflush(None)
     saved = os.dup(1)
     try:
-        os.dup2(2, 1)
+        os.dup2(target_fd, 1)
         yield
     finally:
-        libc.fflush(None)  # C stdio buffers what Blender printed; flush it while fd 1 is stderr
+        libc.fflush(None)  # C stdio buffers what Blender printed; flush it while fd 1 is redirected
         sys.stdout.flush()
         os.dup2(saved, 1)
         os.close(saved)
+
+
+def _stdout_to_stderr():
+    """Blender's messages on fd 1 go to stderr (stdout stays machine-readable)."""
+    return _redirect_stdout(2)
+
+
+@contextlib.contextmanager
+def _render_quietly() -> Iterator[None]:
+    """Drop what a render prints on fd 1: Cycles writes ~20 progress lines per image ("Fra:1
+    Mem:... Sample 12/64", "Saved: ..."), which would bury the progress bar. Failures still raise."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        with _redirect_stdout(devnull):
+            yield
+    finally:
+        os.close(devnull)
 
 
 def _camera_basis() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -373,7 +390,7 @@ class _Scene:
             mod.material_offset = 1
             self.scene.collection.objects.link(obj)
             self.scene.render.filepath = target
-            with _stdout_to_stderr():
+            with _render_quietly():
                 bpy.ops.render.render(write_still=True, scene=self.scene.name)
             with Image.open(target) as image:
                 return np.asarray(image.convert("RGBA")).copy()

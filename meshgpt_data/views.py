@@ -106,6 +106,7 @@ from .render import (
     CYCLES,
     WORKBENCH,
     _probe_workbench,
+    _render_quietly,
     _stdout_to_stderr,
     render_engine,
 )
@@ -496,7 +497,7 @@ class ViewRenderer:
                 # turning the mesh by -azimuth = moving the camera (and its lights) to +azimuth
                 obj.rotation_euler = (0.0, 0.0, -math.radians(azimuth))
                 self.scene.render.filepath = target
-                with _stdout_to_stderr():
+                with _render_quietly():
                     bpy.ops.render.render(write_still=True, scene=self.scene.name)
                 images.append(_on_white(target, self.size))
             return images
