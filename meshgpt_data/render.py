@@ -245,6 +245,28 @@ def _ortho_scale() -> float:
     return float(extent * FRAME_MARGIN)
 
 
+def configure_output(scene, engine: str, size: int) -> None:
+    """Engine, a square ``size`` x ``size`` transparent RGBA 8-bit PNG, no stamp or freestyle, and
+    the plain sRGB view transform (no filmic/AgX look), so pixel values are reproducible."""
+    r = scene.render
+    r.engine = engine
+    r.resolution_x = r.resolution_y = size
+    r.resolution_percentage = 100
+    r.film_transparent = True
+    r.use_file_extension = True
+    r.image_settings.file_format = "PNG"
+    r.image_settings.color_mode = "RGBA"
+    r.image_settings.color_depth = "8"
+    r.use_stamp = False
+    r.use_freestyle = False
+    view = scene.view_settings
+    view.view_transform = "Standard"
+    view.look = "None"
+    view.exposure = 0.0
+    view.gamma = 1.0
+    scene.display_settings.display_device = "sRGB"
+
+
 class _Scene:
     """A private bpy scene with the fixed camera, light and settings; removes all it made."""
 
@@ -264,22 +286,7 @@ class _Scene:
 
     def _setup(self) -> None:
         scene = self.scene
-        r = scene.render
-        r.engine = self.engine
-        r.resolution_x = r.resolution_y = self.size
-        r.resolution_percentage = 100
-        r.film_transparent = True
-        r.use_file_extension = True
-        r.image_settings.file_format = "PNG"
-        r.image_settings.color_mode = "RGBA"
-        r.image_settings.color_depth = "8"
-        r.use_stamp = False
-        r.use_freestyle = False
-        scene.view_settings.view_transform = "Standard"
-        scene.view_settings.look = "None"
-        scene.view_settings.exposure = 0.0
-        scene.view_settings.gamma = 1.0
-        scene.display_settings.display_device = "sRGB"
+        configure_output(scene, self.engine, self.size)
 
         cam_data = self._keep(bpy.data.cameras, bpy.data.cameras.new("meshgpt_camera"))
         cam_data.type = "ORTHO"

@@ -108,6 +108,7 @@ from .render import (
     _probe_workbench,
     _render_quietly,
     _stdout_to_stderr,
+    configure_output,
     render_engine,
 )
 
@@ -320,25 +321,9 @@ class ViewRenderer:
         return block
 
     def _setup(self) -> None:
-        r = self.scene.render
-        r.engine = self.engine
-        r.resolution_x = r.resolution_y = self.size
-        r.resolution_percentage = 100
-        r.film_transparent = True
-        r.use_file_extension = True
-        r.image_settings.file_format = "PNG"
-        r.image_settings.color_mode = "RGBA"
-        r.image_settings.color_depth = "8"
-        r.use_stamp = False
-        r.use_freestyle = False
+        configure_output(self.scene, self.engine, self.size)
         # keep Cycles' scene data between renders: between views only a transform moves (3x faster)
-        r.use_persistent_data = True
-        view = self.scene.view_settings
-        view.view_transform = "Standard"
-        view.look = "None"
-        view.exposure = 0.0
-        view.gamma = 1.0
-        self.scene.display_settings.display_device = "sRGB"
+        self.scene.render.use_persistent_data = True
 
         cam_data = self._keep(bpy.data.cameras, bpy.data.cameras.new("meshgpt_views_camera"))
         cam_data.type = "PERSP"

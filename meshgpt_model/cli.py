@@ -207,7 +207,7 @@ SamplesOpt = Annotated[Path, typer.Option("--samples", help="Folder of generated
 CategoryOpt = Annotated[Optional[list[str]], typer.Option("--category", help="Only these reference categories (names or synset ids; repeatable).")]
 PointsOpt = Annotated[int, typer.Option(min=16, help="Points sampled uniformly on each surface (paper: 2048).")]
 UpAxisOpt = Annotated[str, typer.Option(help="Vertical axis of the sample files: z (this project's samples, canonical frame) or y (ShapeNet-style).")]
-MetricSeedOpt = Annotated[int, typer.Option(help="Seed of the surface sampling (each shape's points follow from it and the shape's key).")]
+MetricSeedOpt = Annotated[int, typer.Option(help="Seed of the surface sampling (each shape's points follow from it and the shape's content).")]
 MetricDeviceOpt = Annotated[str, typer.Option(help="Where the Chamfer distances run: auto (CUDA when available), cpu, cuda or cuda:N.")]
 
 
