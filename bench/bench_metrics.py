@@ -9,6 +9,9 @@ timed: surface sampling of both sets, then the three Chamfer matrices (gen x ref
 ref x ref: N^2 + N(N-1) pairs) and the metrics. The time per pair from the largest measured size
 gives the extrapolation to the target (the pair count grows quadratically; sampling linearly).
 Peak resident memory of the process is reported (ru_maxrss), with what the pass added.
+
+``--inception-images K`` also times the FID feature pass: K renders-like 256 px PNGs through the
+Inception-v3 (randomly initialised: the cost is the same as with the real weights).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=2048)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--inception-images", type=int, default=0, help="also time Inception features on this many images")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -82,6 +86,32 @@ def main() -> None:
           f"({est / 60:.1f} min) on this device (from N={n}: {1e3 * tc / pairs:.3f} ms/pair, "
           f"{1e3 * ts / (2 * n):.2f} ms/shape sampling); point clouds take "
           f"{2 * args.target * args.points * 3 * 4 / 2**20:.0f} MB")
+
+    if args.inception_images:
+        inception_rate(args.inception_images, args.device)
+
+
+def inception_rate(count: int, device: str) -> None:
+    from PIL import Image
+
+    from meshgpt_model.fid import image_features, random_inception
+
+    rng = np.random.default_rng(0)
+    model = random_inception(0).to(device)
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = []
+        for i in range(count):
+            img = np.full((256, 256, 3), 255, np.uint8)
+            y, x = rng.integers(0, 128, 2)
+            img[y:y + 100, x:x + 100] = rng.integers(0, 255, 3)
+            paths.append(Path(tmp) / f"{i}.png")
+            Image.fromarray(img).save(paths[-1])
+        image_features(paths[:2], model, 2, device, progress=False)  # warm-up
+        t = time.perf_counter()
+        image_features(paths, model, 32, device, progress=False)
+        dt = time.perf_counter() - t
+    print(f"inception features: {count} images of 256 px in {dt:.1f} s = {count / dt:.1f} images/s "
+          f"({device}, batch 32); 8 views x 1000 meshes x 2 sets -> {16000 / (count / dt) / 60:.1f} min")
 
 
 if __name__ == "__main__":

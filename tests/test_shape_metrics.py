@@ -295,3 +295,18 @@ def test_cli_evaluate_generation_errors(tokenized, tmp_path):
     r = CliRunner().invoke(app, ["evaluate", "generation", "--samples", str(tmp_path / "s"),
                                  "--reference", str(tokenized), "--category", "sofa"])
     assert r.exit_code == 2 and "no meshes" in r.output
+
+
+def test_cli_evaluate_novelty_json_without_strips(tokenized, tmp_path):
+    export_split(tokenized, tmp_path / "gen", "test")
+    r = CliRunner().invoke(app, ["evaluate", "novelty", "--samples", str(tmp_path / "gen"), "--train", str(tokenized),
+                                 "--out", str(tmp_path / "nov"), "--k", "2", "--no-strips", "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout)
+    saved = json.loads((tmp_path / "nov" / "novelty.json").read_text())
+    assert summary["samples"] == len(saved["samples"]) == len(TokenizedDataset(tokenized, split="test"))
+    assert summary["nearest_chamfer"] == saved["nearest_chamfer"]
+    assert all(len(rec["nearest"]) == 2 for rec in saved["samples"])
+    assert not (tmp_path / "nov" / "strips").exists()
+    # test shapes are not in the train split: their nearest training shape is at a real distance
+    assert saved["nearest_chamfer"]["min"] > 1e-4
