@@ -44,6 +44,7 @@ tile sizes or the device beyond float32 rounding of the individual squared dista
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -289,7 +290,7 @@ def chamfer_matrix(a: np.ndarray, b: np.ndarray | None = None, device: str = "cp
     p, q = ta.shape[1], tb.shape[1]
     refs, rows = _tiles(dev, q, tile_bytes)
     total = n * (n - 1) // 2 if symmetric else n * m
-    with torch.inference_mode(), _progress(progress) as bar:
+    with torch.inference_mode(), _full_fp32_matmul(), _progress(progress) as bar:
         task = bar.add_task(label, total=total)
         for i in range(n):
             start = i + 1 if symmetric else 0
@@ -310,6 +311,19 @@ def chamfer_matrix(a: np.ndarray, b: np.ndarray | None = None, device: str = "cp
         out = np.triu(out, 1)
         out = out + out.T
     return out
+
+
+@contextlib.contextmanager
+def _full_fp32_matmul():
+    """Full float32 matmuls for the duration: TF32 (10-bit mantissa; on when a process set
+    ``torch.set_float32_matmul_precision("high")``) would wreck the ``|x|^2 + |y|^2 - 2 x.y``
+    expansion, whose terms are ~1000x the small squared distances that matter."""
+    previous = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision("highest")
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(previous)
 
 
 def chamfer_reference(x: np.ndarray, y: np.ndarray) -> float:

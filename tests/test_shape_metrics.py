@@ -62,6 +62,18 @@ def test_chamfer_figures_do_not_depend_on_tile_size_at_2048_points():
     np.testing.assert_allclose(small, big, rtol=1e-6)
 
 
+def test_chamfer_keeps_full_float32_even_if_the_process_asked_for_tf32():
+    a, b = clouds(2, 300, 15, scale=0.1), clouds(2, 300, 16, scale=0.1)
+    want = sm.chamfer_matrix(a, b, progress=False)
+    previous = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision("high")
+    try:
+        np.testing.assert_array_equal(sm.chamfer_matrix(a, b, progress=False), want)
+        assert torch.get_float32_matmul_precision() == "high"  # restored afterwards
+    finally:
+        torch.set_float32_matmul_precision(previous)
+
+
 @CUDA
 @pytest.mark.gpu
 def test_chamfer_cuda_matches_cpu():
