@@ -243,7 +243,7 @@ def normalise_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
         Re-indexed.
 
     Raises :class:`~meshgpt_data.geometry.GeometryError` for no faces, NaN/inf coordinates, an
-    index out of range or a mesh of zero extent.
+    index out of range, a mesh of zero extent or zero surface area.
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces)
@@ -255,7 +255,14 @@ def normalise_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     validate(vertices, faces)
     # unreferenced vertices (possibly far away, or NaN) must not set the bounding box
     vertices, faces = remove_unreferenced_vertices(vertices, faces)
-    return to_canonical_frame(vertices, "z"), faces
+    vertices = to_canonical_frame(vertices, "z")
+    # collinear triangles survive Blender's validate() and render as nothing: 8 white images
+    # would enter FID as if they were a mesh
+    corners = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1).sum()
+    if not area > 1e-12:
+        raise GeometryError("invalid_geometry", "the mesh has zero surface area")
+    return vertices, faces
 
 
 # --------------------------------------------------------------------------- scene

@@ -243,14 +243,15 @@ def evaluate_generation_cmd(
 
     if normalization not in NORMALIZATIONS:
         _fail(f"--normalization must be one of {', '.join(NORMALIZATIONS)}")
+    split_name = _split_arg(split)
     try:
-        report = evaluate_generation(samples, reference, _split_arg(split), category, points, normalization,
+        report = evaluate_generation(samples, reference, split_name, category, points, normalization,
                                      up_axis, seed, device)
-    except (FileNotFoundError, ValueError) as e:
+        if table is not None:
+            table.parent.mkdir(parents=True, exist_ok=True)
+            table.write_text(markdown_table(report, method))
+    except (OSError, ValueError, RuntimeError) as e:  # RuntimeError: FormatError (not a dataset)
         _fail(str(e))
-    if table is not None:
-        table.parent.mkdir(parents=True, exist_ok=True)
-        table.write_text(markdown_table(report, method))
     result = report.to_dict()
     if as_json:
         typer.echo(json.dumps(result))
@@ -283,10 +284,11 @@ def evaluate_novelty_cmd(
     """
     from .shape_metrics import novelty
 
+    split_name = _split_arg(split)
     try:
-        result = novelty(samples, train, out, k, _split_arg(split), category, points, up_axis, seed, device,
+        result = novelty(samples, train, out, k, split_name, category, points, up_axis, seed, device,
                          strips=strips, strip_size=strip_size)
-    except (FileNotFoundError, ValueError) as e:
+    except (OSError, ValueError, RuntimeError) as e:
         _fail(str(e))
     summary = {"samples": len(result["samples"]), "nearest_chamfer": result["nearest_chamfer"],
                "invalid_samples": len(result["invalid_samples"]), "out": str(out)}
@@ -313,15 +315,15 @@ def evaluate_fid_cmd(
 ) -> None:
     """FID and KID between two folders of renders (paper Table 1), over Inception-v3 pool3 features.
 
-    Images are composited over white, resized to 299x299 (bilinear) and scaled to [-1, 1] as
-    pytorch-fid does. FID in float64 from the features' means and covariances; KID: unbiased MMD^2
+    Images are resized to 299x299 (bilinear) and scaled to [-1, 1] as pytorch-fid does; RGBA
+    images are composited over white (pytorch-fid drops alpha; this project's renders are RGB). FID in float64 from the features' means and covariances; KID: unbiased MMD^2
     with the cubic polynomial kernel, mean and std over subsets.
     """
     from .fid import evaluate_fid
 
     try:
         result = evaluate_fid(generated, reference, features, batch_size, device, kid_subsets, kid_subset_size, seed)
-    except (FileNotFoundError, ValueError) as e:
+    except (OSError, ValueError, RuntimeError) as e:  # RuntimeError: --device cuda without CUDA
         _fail(str(e))
     if as_json:
         typer.echo(json.dumps(result))
@@ -393,15 +395,19 @@ def render(
 
     if engine not in ("cycles", "workbench"):
         _fail("--engine must be cycles or workbench")
+    split_name = _split_arg(split)
     try:
         if (source / "index.json").exists():
-            items = views.mesh_items_from_dataset(source, _split_arg(split), category)
+            items = views.mesh_items_from_dataset(source, split_name, category)
         else:
             items = views.mesh_items_from_folder(source, up_axis)
-        if not items:
-            _fail(f"no meshes to render in {source}")
+    except (OSError, ValueError, RuntimeError) as e:
+        _fail(str(e))
+    if not items:
+        _fail(f"no meshes to render in {source}")
+    try:
         manifest = views.render_folder(items, out, size=size, engine=engine, samples=samples, overwrite=overwrite)
-    except (FileNotFoundError, ValueError, RuntimeError) as e:
+    except (OSError, ValueError, RuntimeError) as e:
         _fail(str(e))
     counts = manifest["counts"]
     typer.echo(f"rendered into {out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()), err=True)

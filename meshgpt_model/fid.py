@@ -290,10 +290,16 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     if suffix == ".safetensors":
         from safetensors.torch import load_file
 
-        return load_file(str(path), device="cpu")
+        try:
+            return load_file(str(path), device="cpu")
+        except Exception as e:  # SafetensorError, OSError: a truncated or foreign file
+            raise ValueError(f"{path} is not a readable safetensors file ({type(e).__name__}: {e})") from e
     if suffix in (".pt", ".pth"):
         # weights_only: a weights file never gets to run code when loaded.
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # truncated zip, pickle with code, not a torch file at all
+            raise ValueError(f"{path} is not a readable torch weights file ({type(e).__name__}: {e})") from e
         if isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict):
             obj = obj["state_dict"]
         if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):

@@ -20,7 +20,9 @@ summed over both directions::
 Point clouds: 2048 points drawn uniformly by area on each mesh's surface (trimesh), with a seed
 derived from the global seed and the mesh's content (its vertex and face arrays), so a shape
 always gets the same points whatever its file name, whatever else is in the set and in whatever
-order; two bit-identical meshes get identical clouds (a set against itself scores MMD 0 exactly).
+order; two bit-identical meshes get identical clouds (a set against itself scores MMD 0, up to
+float32 rounding of about 1e-8, and COV 100 %). Vertices no face uses are dropped first: they
+must not set the bounding box or count in |V|.
 Two samplings of the *same* surface with different seeds are not at distance 0: at 2048 points the
 Chamfer distance between them is a noise floor (about 0.4 x 10^-3 on the bundled sample shapes).
 
@@ -35,7 +37,8 @@ Normalisation (both sets alike, before sampling):
 * ``"none"``: the coordinates as read.
 
 Computation: all pairs in torch, on the CPU or CUDA. Squared distances come from one small matmul
-of augmented coordinates (``[x, |x|^2, 1] . [-2y, 1, |y|^2]``); the ``(P, P)`` distance matrix of a
+of augmented coordinates (``[x, |x|^2, 1] . [-2y, 1, |y|^2]``, both clouds shifted by the query
+cloud's centre, so precision does not depend on where the shapes are); the ``(P, P)`` distance matrix of a
 pair is never held whole on the CPU: rows are processed in tiles sized to stay in cache, and on
 CUDA many pairs are processed at once within a memory budget. Row and column minima are exact
 whatever the tiling; the means are accumulated in float64, so the figures do not depend on the
@@ -70,7 +73,7 @@ def normalize_vertices(vertices: np.ndarray, mode: str = "longest-side") -> np.n
 
     vertices : (V, 3) float. Returns (V, 3) float64. Raises ValueError for a shape of zero extent
     (``longest-side``) or of zero extent along any axis (``per-axis``: a flat shape cannot be
-    stretched to the cube; it is moved to [0,1] along the other axes and left flat).
+    stretched to the cube; it is moved to [0,1] along the other axes and left flat at 0.5).
     """
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if mode == "none":
@@ -87,7 +90,7 @@ def normalize_vertices(vertices: np.ndarray, mode: str = "longest-side") -> np.n
         if extent.max() <= 0:
             raise ValueError("the shape has zero extent")
         scale = np.where(extent > 0, extent, 1.0)
-        return (v - lo) / scale
+        return (v - lo) / scale + np.where(extent > 0, 0.0, 0.5)  # a flat axis sits at the centre
     raise ValueError(f"unknown normalisation {mode!r}; choose from {NORMALIZATIONS}")
 
 
@@ -149,6 +152,25 @@ class PointSet:
                         self.vertices[idx], self.faces[idx], [])
 
 
+def _referenced(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    """``(V', 3) float64`` vertices that faces use and ``(F, 3) int64`` faces re-indexed; ValueError
+    for arrays of the wrong shape, no faces or indices out of range."""
+    from meshgpt_data.geometry import remove_unreferenced_vertices
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"vertices must be (V, 3) and faces (F, 3), got {v.shape} and {f.shape}")
+    if len(f) == 0:
+        raise ValueError("the mesh has no faces")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be integers, not {f.dtype}")
+    f = f.astype(np.int64)
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError("a face index is outside the vertices")
+    return remove_unreferenced_vertices(v, f)
+
+
 #: A loader yields ``(key, category, vertices, faces)`` or ``(key, category, error message)``.
 ShapeItem = tuple
 
@@ -167,8 +189,8 @@ def build_point_set(items, count: int = NUM_POINTS, normalization: str = "longes
             if len(item) == 3:
                 invalid.append({"key": key, "reason": str(item[2])})
             else:
-                vertices, faces = item[2], item[3]
                 try:
+                    vertices, faces = _referenced(item[2], item[3])
                     v = normalize_vertices(vertices, normalization)
                     clouds.append(surface_points(v, faces, count, shape_seed(vertices, faces, seed)))
                 except ValueError as e:
@@ -176,7 +198,7 @@ def build_point_set(items, count: int = NUM_POINTS, normalization: str = "longes
                 else:
                     keys.append(key)
                     cats.append(category)
-                    nv.append(len(np.unique(np.asarray(vertices).reshape(-1, 3), axis=0)))
+                    nv.append(len(np.unique(vertices, axis=0)))
                     nf.append(len(faces))
             bar.advance(task)
     points = np.stack(clouds) if clouds else np.zeros((0, count, 3), np.float32)
@@ -212,8 +234,12 @@ def sample_items(folder: str | Path, up_axis: str = "z", default_category: str =
         category = rel.parts[0] if len(rel.parts) > 1 else default_category
         try:
             v, f = read_mesh(path)
+            v, f = _referenced(v, f)
         except GeometryError as e:
             yield key, category, f"{e.reason}: {e}"
+            continue
+        except Exception as e:  # a loader's odd failure for one file must not end the run
+            yield key, category, f"unreadable: {type(e).__name__}: {e}"
             continue
         yield key, category, v[:, list(perm)], f
 
@@ -238,10 +264,22 @@ def dataset_items(path: str | Path, split: str | None = None, category: Sequence
 # --------------------------------------------------------------------------- Chamfer
 
 
-def _default_device(device: str) -> torch.device:
+def _default_device(device: str | torch.device) -> torch.device:
+    """``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:N``; ValueError otherwise or when
+    CUDA is asked for and absent (checked before any work is done)."""
+    if isinstance(device, torch.device):
+        return device
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
+    try:
+        dev = torch.device(device)
+    except RuntimeError as e:
+        raise ValueError(f"unknown device {device!r}: use auto, cpu, cuda or cuda:N") from e
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} asked for, but torch sees no CUDA device")
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"unsupported device {device!r}: use auto, cpu, cuda or cuda:N")
+    return dev
 
 
 def _augmented(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -271,8 +309,9 @@ def chamfer_matrix(a: np.ndarray, b: np.ndarray | None = None, device: str = "cp
     a : (N, P, 3) float, b : (M, Q, 3) float or None. Returns (N, M) float64 (or (N, N) with a
     zero diagonal, each unordered pair computed once, when ``b`` is None). ``tile_bytes`` bounds the
     working block (default: 4 MB on CPU, 1 GB on CUDA); results do not depend on it beyond float
-    rounding. Both sets are shifted by one common offset first (distances unchanged) so the
-    float32 expansion ``|x|^2 + |y|^2 - 2 x.y`` works near the origin, where it is most precise.
+    rounding. For each query cloud both clouds are shifted (in float64) by the query's centre
+    (distances unchanged), so the float32 expansion ``|x|^2 + |y|^2 - 2 x.y`` works near the
+    origin, where it is most precise, wherever the shapes lie.
     """
     dev = _default_device(device)
     symmetric = b is None
@@ -282,25 +321,26 @@ def chamfer_matrix(a: np.ndarray, b: np.ndarray | None = None, device: str = "cp
     out = np.zeros((n, m), dtype=np.float64)
     if n == 0 or m == 0:
         return out
-    centre = np.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)]).mean(axis=0)
-    ta = torch.as_tensor(a - centre, dtype=torch.float32, device=dev)
-    tb = ta if symmetric else torch.as_tensor(b - centre, dtype=torch.float32, device=dev)
-    lhs_a, _ = _augmented(ta)
-    _, rhs_b = _augmented(tb)
-    p, q = ta.shape[1], tb.shape[1]
+    # the shift is exact in float64; float32 then only holds coordinates relative to the query
+    ta64 = torch.as_tensor(a, dtype=torch.float64, device=dev)
+    tb64 = ta64 if symmetric else torch.as_tensor(b, dtype=torch.float64, device=dev)
+    p, q = ta64.shape[1], tb64.shape[1]
     refs, rows = _tiles(dev, q, tile_bytes)
     total = n * (n - 1) // 2 if symmetric else n * m
     with torch.inference_mode(), _full_fp32_matmul(), _progress(progress) as bar:
         task = bar.add_task(label, total=total)
         for i in range(n):
             start = i + 1 if symmetric else 0
+            centre = ta64[i].mean(0)
+            lhs, _ = _augmented((ta64[i] - centre).float()[None])
+            lhs = lhs[0]  # (P, 5)
             for j0 in range(start, m, refs):
                 j1 = min(m, j0 + refs)
-                rhs = rhs_b[j0:j1]  # (R, 5, Q)
+                _, rhs = _augmented((tb64[j0:j1] - centre).float())  # (R, 5, Q)
                 row_sum = torch.zeros(j1 - j0, dtype=torch.float64, device=dev)
                 col_min = None
                 for r0 in range(0, p, rows):
-                    d = torch.matmul(lhs_a[i, r0:r0 + rows], rhs)  # (R, rows, Q) squared distances
+                    d = torch.matmul(lhs[r0:r0 + rows], rhs)  # (R, rows, Q) squared distances
                     row_sum += d.amin(2).clamp_min_(0).sum(1, dtype=torch.float64)
                     c = d.amin(1)  # (R, Q)
                     col_min = c if col_min is None else torch.minimum(col_min, c)
@@ -432,6 +472,7 @@ def evaluate_generation(samples: str | Path, reference: str | Path, split: str |
     directly in ``samples`` take the reference's category when the selection has exactly one,
     else ``unassigned`` (overall row only). See the module docstring for definitions.
     """
+    _default_device(device)  # a bad device fails now, not after sampling every shape
     ref_items = list(dataset_items(reference, split, category))
     ref_categories = sorted({item[1] for item in ref_items})
     default = ref_categories[0] if len(ref_categories) == 1 else UNASSIGNED
@@ -464,8 +505,9 @@ def markdown_table(report: GenerationReport, method: str = "MeshGPT") -> str:
 
     for cat, row in report.categories.items():
         lines.append(line(cat.capitalize(), row))
-    if len(report.categories) != 1:
-        lines.append(line("All", report.overall))
+    only = next(iter(report.categories.values())) if len(report.categories) == 1 else None
+    if only is None or (only["generated"], only["reference"]) != (report.overall["generated"], report.overall["reference"]):
+        lines.append(line("All", report.overall))  # unless it repeats the one category's row
     s = report.settings
     lines += [
         "",
@@ -489,11 +531,13 @@ def novelty(samples: str | Path, train: str | Path, out: str | Path, k: int = 3,
 
     Both sets are normalised per axis into [0,1]^3. Writes ``out/novelty.json`` (settings, per sample
     its nearest shapes and distances, percentiles of the nearest distance), ``out/novelty_hist.png``
-    (histogram of nearest distances) and, unless ``strips`` is False, ``out/strips/<sample>.png``:
+    (histogram of nearest distances) and, unless ``strips`` is False, ``out/strips/<sample path>.png``
+    (e.g. ``strips/chair/s1.obj.png``):
     the sample beside its neighbours (rendered by Blender, shapes shown at their own aspect).
     Returns the JSON object.
     """
     out = Path(out)
+    _default_device(device)
     ref_items = list(dataset_items(train, split, category))
     gen_items = list(sample_items(samples, up_axis))
     gen = build_point_set(gen_items, points, "per-axis", seed, progress, "sampling generated")
@@ -525,14 +569,15 @@ def novelty(samples: str | Path, train: str | Path, out: str | Path, k: int = 3,
         "invalid_train": ref.invalid,
     }
     out.mkdir(parents=True, exist_ok=True)
+    # the distances first: a rendering failure must not throw them away
+    tmp = out / "novelty.json.tmp"
+    tmp.write_text(json.dumps(result, indent=1))
+    tmp.replace(out / "novelty.json")
     _plot_histogram(nearest, summary, out / "novelty_hist.png", len(ref))
     if strips:
         shapes = {item[0]: item for item in gen_items if len(item) == 4}
         train_shapes = {item[0]: item for item in ref_items if len(item) == 4}
         _write_strips(records, shapes, train_shapes, out / "strips", strip_size, progress)
-    tmp = out / "novelty.json.tmp"
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(out / "novelty.json")
     return result
 
 
@@ -568,7 +613,7 @@ def _write_strips(records, shapes, train_shapes, folder: Path, size: int, progre
                 _, _, tv, tf = train_shapes[nb["id"]]
                 row.append((to_canonical_frame(tv, "z"), tf, f"#{rank} CD {nb['chamfer']:.4f}"))
             titles = [Path(rec["sample"]).name] + [nb["id"].split("/")[-1][:12] for nb in rec["nearest"]]
-            target = folder / Path(rec["sample"]).with_suffix(".png")
+            target = folder / (rec["sample"] + ".png")  # a.obj and a.ply must not share a strip
             render_grid([row], target, cell_size=size, titles=titles)
             bar.advance(task)
 

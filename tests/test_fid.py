@@ -414,3 +414,15 @@ def test_cli_evaluate_fid_missing_weights_says_nothing_is_downloaded(folders, tm
                                  "--features", str(tmp_path / "nope.pth")])
     assert r.exit_code == 2
     assert "download" in r.output and "nope.pth" in r.output
+
+
+def test_damaged_weights_files_are_named(tmp_path, net):
+    pth = tmp_path / "cut.pth"
+    torch.save(_state(net), pth)
+    pth.write_bytes(pth.read_bytes()[:1000])
+    with pytest.raises(ValueError, match="cut.pth"):
+        load_inception(pth)
+    st = tmp_path / "bad.safetensors"
+    st.write_bytes(b"\x01\x00")
+    with pytest.raises(ValueError, match="bad.safetensors"):
+        load_inception(st)

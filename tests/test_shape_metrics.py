@@ -277,7 +277,7 @@ def test_novelty_writes_neighbours_histogram_and_strips(tokenized, tmp_path):
         assert len(d) == 3 and d == sorted(d)
         # a training shape is its own nearest neighbour
         assert rec["nearest"][0]["id"].split("/")[-1] == Path(rec["sample"]).stem
-        assert (tmp_path / "nov" / "strips" / Path(rec["sample"]).with_suffix(".png")).exists()
+        assert (tmp_path / "nov" / "strips" / (rec["sample"] + ".png")).exists()
     assert json.loads((tmp_path / "nov" / "novelty.json").read_text()) == result
     assert (tmp_path / "nov" / "novelty_hist.png").stat().st_size > 1000
     assert result["settings"]["normalization"].startswith("per-axis")
@@ -322,3 +322,62 @@ def test_cli_evaluate_novelty_json_without_strips(tokenized, tmp_path):
     assert not (tmp_path / "nov" / "strips").exists()
     # test shapes are not in the train split: their nearest training shape is at a real distance
     assert saved["nearest_chamfer"]["min"] > 1e-4
+
+
+# --------------------------------------------------------------------------- review regressions
+
+
+def test_far_apart_shapes_keep_precision():
+    """Each query is centred on itself: shapes 1000 units from the origin (normalisation none)."""
+    near, far = clouds(2, 300, 17, scale=0.05), clouds(2, 300, 18, offset=1000.0, scale=0.05)
+    both = np.concatenate([near, far + np.float32(0.01)])
+    got = sm.chamfer_matrix(both, None, progress=False)
+    want = np.array([[sm.chamfer_reference(x, y) if i != j else 0 for j, y in enumerate(both)]
+                     for i, x in enumerate(both)])
+    np.testing.assert_allclose(got, want, rtol=1e-4)
+
+
+def test_unreferenced_vertices_do_not_set_the_box_or_count(tmp_path):
+    v, f = box([0, 0, 0], [1, 2, 3])
+    stray = np.vstack([v, [[1e6, 1e6, 1e6]], [[np.nan, 0, 0]]])
+    clean = sm.build_point_set([("a", "x", v, f)], 256, progress=False)
+    dirty = sm.build_point_set([("a", "x", stray, f)], 256, progress=False)
+    np.testing.assert_array_equal(clean.points, dirty.points)
+    assert dirty.vertices.tolist() == [8] and dirty.invalid == []
+
+
+def test_odd_files_are_recorded(tmp_path):
+    (tmp_path / "two_coords.obj").write_text("v 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    write_obj(tmp_path / "ok.obj", *box([0, 0, 0], [1, 1, 1]))
+    items = list(sm.sample_items(tmp_path))
+    assert [len(item) for item in items] == [4, 3]  # ok.obj sampled, two_coords.obj an error item
+    assert items[1][0] == "two_coords.obj"
+
+
+def test_cli_errors_are_messages_not_tracebacks(tokenized, tmp_path):
+    export_split(tokenized, tmp_path / "s", "test")
+    runner = CliRunner()
+    base = ["evaluate", "generation", "--samples", str(tmp_path / "s")]
+    r = runner.invoke(app, base + ["--reference", str(tmp_path / "s")])  # not a dataset
+    assert r.exit_code == 2 and "error:" in r.output and r.exception.__class__ is SystemExit
+    r = runner.invoke(app, base + ["--reference", str(tokenized), "--device", "tpu"])
+    assert r.exit_code == 2 and "device" in r.output
+    if not torch.cuda.is_available():
+        r = runner.invoke(app, base + ["--reference", str(tokenized), "--device", "cuda"])
+        assert r.exit_code == 2 and "CUDA" in r.output
+    (tmp_path / "file").write_text("")
+    r = runner.invoke(app, base + ["--reference", str(tokenized), "--table", str(tmp_path / "file" / "t.md")])
+    assert r.exit_code == 2 and "error:" in r.output
+    r = runner.invoke(app, ["evaluate", "novelty", "--samples", str(tmp_path / "s"), "--train", str(tmp_path),
+                            "--out", str(tmp_path / "n")])
+    assert r.exit_code == 2 and "error:" in r.output
+
+
+def test_strips_of_same_named_files_do_not_collide(tokenized, tmp_path):
+    v, f = box([0, 0, 0], [1, 2, 3])
+    write_obj(tmp_path / "gen" / "a.obj", v, f)
+    import trimesh
+
+    trimesh.Trimesh(*box([0, 0, 0], [3, 1, 1]), process=False).export(tmp_path / "gen" / "a.ply")
+    sm.novelty(tmp_path / "gen", tokenized, tmp_path / "nov", k=1, strip_size=32, progress=False)
+    assert sorted(p.name for p in (tmp_path / "nov" / "strips").iterdir()) == ["a.obj.png", "a.ply.png"]

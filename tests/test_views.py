@@ -375,3 +375,24 @@ def test_cli_render_dataset_and_folder(tokenized, tmp_path):
     assert [f["name"] for f in failures] == ["broken"]
     r = CliRunner().invoke(app, ["render", str(src), "--out", str(tmp_path / "gen"), "--engine", "eevee"])
     assert r.exit_code == 2 and "--engine" in r.output
+
+
+def test_zero_area_mesh_is_a_failure_not_white_images(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "line.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n")
+    manifest = render_folder(mesh_items_from_folder(src), tmp_path / "out", size=SIZE, samples=SAMPLES, progress=False)
+    assert manifest["counts"]["failed"] == 1 and manifest["counts"]["rendered"] == 0
+    failure = json.loads((tmp_path / "out" / FAILURES_NAME).read_text())
+    assert "zero surface area" in failure["detail"]
+
+
+def test_cli_render_empty_folder_one_clear_error(tmp_path):
+    from typer.testing import CliRunner
+
+    from meshgpt_model.cli import app
+
+    (tmp_path / "empty").mkdir()
+    r = CliRunner().invoke(app, ["render", str(tmp_path / "empty"), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2
+    assert r.output.count("error:") == 1 and "no meshes" in r.output
