@@ -26,6 +26,15 @@ import numpy as np
 import torch
 
 
+def scaled_items(shapes, n: int, tag: str, rng: np.random.Generator) -> list:
+    """``n`` metric items cycling through ``shapes``, each scaled per axis by U(0.8, 1.2)."""
+    out = []
+    for i in range(n):
+        v, f = shapes[i % len(shapes)]
+        out.append((f"{tag}{i}", "x", v * rng.uniform(0.8, 1.2, size=3), f))
+    return out
+
+
 def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -58,14 +67,7 @@ def main() -> None:
     for n in args.sizes:
         rng = np.random.default_rng(n)
 
-        def items(tag: str):
-            out = []
-            for i in range(n):
-                v, f = shapes[i % len(shapes)]
-                out.append((f"{tag}{i}", "x", v * rng.uniform(0.8, 1.2, size=3), f))
-            return out
-
-        gen_items, ref_items = items("g"), items("r")
+        gen_items, ref_items = scaled_items(shapes, n, "g", rng), scaled_items(shapes, n, "r", rng)
         t0 = time.perf_counter()
         gen = sm.build_point_set(gen_items, args.points, progress=False)
         ref = sm.build_point_set(ref_items, args.points, progress=False)

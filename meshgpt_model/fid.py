@@ -521,7 +521,13 @@ def image_features(paths: Sequence[str | Path], model: InceptionV3Features, batc
         ``(N, 2048)`` float64, row ``i`` for ``paths[i]``.
     """
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeRemainingColumn,
+    )
 
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, not {batch_size}")

@@ -51,7 +51,7 @@ import contextlib
 import hashlib
 import json
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -146,7 +146,7 @@ class PointSet:
     def __len__(self) -> int:
         return len(self.keys)
 
-    def subset(self, mask: np.ndarray) -> "PointSet":
+    def subset(self, mask: np.ndarray) -> PointSet:
         idx = np.flatnonzero(mask)
         return PointSet([self.keys[i] for i in idx], [self.categories[i] for i in idx], self.points[idx],
                         self.vertices[idx], self.faces[idx], [])
@@ -216,7 +216,7 @@ def sample_items(folder: str | Path, up_axis: str = "z", default_category: str =
     project's samples, which are in the canonical frame; ``y`` for ShapeNet-style files).
     Yields :data:`ShapeItem`; files that cannot be read yield an error item instead of raising.
     """
-    from meshgpt_data.geometry import GeometryError, UP_AXIS_PERMUTATIONS
+    from meshgpt_data.geometry import UP_AXIS_PERMUTATIONS, GeometryError
     from meshgpt_data.reading import MESH_SUFFIXES, read_mesh
 
     folder = Path(folder)
@@ -238,7 +238,7 @@ def sample_items(folder: str | Path, up_axis: str = "z", default_category: str =
         except GeometryError as e:
             yield key, category, f"{e.reason}: {e}"
             continue
-        except Exception as e:  # a loader's odd failure for one file must not end the run
+        except Exception as e:  # noqa: BLE001  (a loader's odd failure for one file must not end the run)
             yield key, category, f"unreadable: {type(e).__name__}: {e}"
             continue
         yield key, category, v[:, list(perm)], f
@@ -623,7 +623,14 @@ def _write_strips(records, shapes, train_shapes, folder: Path, size: int, progre
 
 def _progress(enabled: bool):
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True), disable=not enabled)

@@ -7,8 +7,8 @@ runs images through the network uses a random-init Inception: those check plumbi
 
 from __future__ import annotations
 
-import json
 import hashlib
+import json
 import re
 from pathlib import Path
 
