@@ -21,6 +21,14 @@ MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb")
 logging.getLogger("trimesh").setLevel(logging.ERROR)
 
 
+def mesh_files(root: str | Path) -> list[Path]:
+    """The mesh files (:data:`MESH_SUFFIXES`, any case) under ``root``, recursively, sorted by
+    their path relative to ``root``."""
+    root = Path(root)
+    files = (p for p in root.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file())
+    return sorted(files, key=lambda p: p.relative_to(root).as_posix())
+
+
 def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read the triangles of a mesh file.
 

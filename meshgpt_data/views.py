@@ -861,7 +861,7 @@ def mesh_items_from_folder(folder: str | os.PathLike, up_axis: str = "z") -> lis
     (not yet normalised: rendering does that) and ``faces (F, 3) int64``.
     """
     from .geometry import UP_AXIS_PERMUTATIONS
-    from .reading import MESH_SUFFIXES, read_mesh
+    from .reading import mesh_files, read_mesh
 
     if up_axis not in UP_AXIS_PERMUTATIONS:
         raise ValueError(f"up_axis must be one of x, y, z, not {up_axis!r}")
@@ -869,10 +869,7 @@ def mesh_items_from_folder(folder: str | os.PathLike, up_axis: str = "z") -> lis
     root = Path(folder)
     if not root.is_dir():
         raise FileNotFoundError(f"{root} is not a folder")
-    files = sorted(
-        (p for p in root.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file()),
-        key=lambda p: p.relative_to(root).as_posix(),
-    )
+    files = mesh_files(root)
 
     def loader(path: Path) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
         def load() -> tuple[np.ndarray, np.ndarray]:

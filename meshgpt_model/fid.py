@@ -367,7 +367,7 @@ def load_inception(weights: str | Path, device: str | torch.device = "cpu") -> I
     # strict=False only so that absent num_batches_tracked buffers are fine (they keep 0 and are
     # unused in eval mode); every other key was checked above.
     model.load_state_dict({k: v for k, v in state.items() if not _is_nbt(k)}, strict=False)
-    return model.to(_device(device)).eval().requires_grad_(False)
+    return model.to(resolve_device(device)).eval().requires_grad_(False)
 
 
 def random_inception(seed: int = 0) -> InceptionV3Features:
@@ -410,10 +410,6 @@ def random_inception(seed: int = 0) -> InceptionV3Features:
         bn.momentum = 0.1
         bn.num_batches_tracked.zero_()  # as a fresh module; unused in eval mode anyway
     return model.eval().requires_grad_(False)
-
-
-def _device(device: str | torch.device) -> torch.device:
-    return device if isinstance(device, torch.device) else resolve_device(device)
 
 
 # -- images ---------------------------------------------------------------------------------------
@@ -531,7 +527,7 @@ def image_features(paths: Sequence[str | Path], model: InceptionV3Features, batc
 
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, not {batch_size}")
-    dev = _device(device)
+    dev = resolve_device(device)
     model = model.to(dev).eval()
     out = np.empty((len(paths), FEATURE_DIM), np.float64)
     bar = Progress(TextColumn(f"[bold]{description}"), BarColumn(), MofNCompleteColumn(),
@@ -726,7 +722,7 @@ def evaluate_fid(generated: str | Path, reference: str | Path, weights: str | Pa
         passed); ``weights_sha256`` (hex digest of the file, None when ``model`` was passed).
     """
     gen_paths, ref_paths = image_paths(generated), image_paths(reference)
-    dev = _device(device)
+    dev = resolve_device(device)
     if model is None:
         if weights is None:
             raise ValueError("evaluate_fid needs the Inception weights file (or a model)")

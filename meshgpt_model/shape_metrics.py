@@ -58,6 +58,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .training import resolve_device
+
 #: Points per shape (paper appendix).
 NUM_POINTS = 2048
 NORMALIZATIONS = ("longest-side", "per-axis", "none")
@@ -217,14 +219,14 @@ def sample_items(folder: str | Path, up_axis: str = "z", default_category: str =
     Yields :data:`ShapeItem`; files that cannot be read yield an error item instead of raising.
     """
     from meshgpt_data.geometry import UP_AXIS_PERMUTATIONS, GeometryError
-    from meshgpt_data.reading import MESH_SUFFIXES, read_mesh
+    from meshgpt_data.reading import mesh_files, read_mesh
 
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"samples folder {folder} does not exist")
     if up_axis not in UP_AXIS_PERMUTATIONS:
         raise ValueError(f"up axis must be one of {sorted(UP_AXIS_PERMUTATIONS)}")
-    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    files = mesh_files(folder)
     if not files:
         raise ValueError(f"no mesh files (.obj .ply .off .stl .glb) under {folder}")
     perm = UP_AXIS_PERMUTATIONS[up_axis]
@@ -264,31 +266,17 @@ def dataset_items(path: str | Path, split: str | None = None, category: Sequence
 # --------------------------------------------------------------------------- Chamfer
 
 
-def _default_device(device: str | torch.device) -> torch.device:
-    """``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:N``; ValueError otherwise or when
-    CUDA is asked for and absent (checked before any work is done)."""
-    if isinstance(device, torch.device):
-        return device
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except RuntimeError as e:
-        raise ValueError(f"unknown device {device!r}: use auto, cpu, cuda or cuda:N") from e
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} asked for, but torch sees no CUDA device")
-    if dev.type not in ("cpu", "cuda"):
-        raise ValueError(f"unsupported device {device!r}: use auto, cpu, cuda or cuda:N")
-    return dev
-
-
-def _augmented(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``lhs (N, P, 5)`` and ``rhs (N, 5, P)`` with ``lhs[i] @ rhs[j]`` = squared distances."""
+def _query_side(points: torch.Tensor) -> torch.Tensor:
+    """``(N, P, 5)`` rows ``[x, |x|^2, 1]``; with :func:`_reference_side`, ``lhs[i] @ rhs[j]`` gives
+    squared distances."""
     sq = (points * points).sum(-1, keepdim=True)  # (N, P, 1)
-    ones = torch.ones_like(sq)
-    lhs = torch.cat([points, sq, ones], -1)
-    rhs = torch.cat([-2 * points, ones, sq], -1).transpose(1, 2).contiguous()
-    return lhs, rhs
+    return torch.cat([points, sq, torch.ones_like(sq)], -1)
+
+
+def _reference_side(points: torch.Tensor) -> torch.Tensor:
+    """``(N, 5, P)`` columns ``[-2y, 1, |y|^2]``."""
+    sq = (points * points).sum(-1, keepdim=True)
+    return torch.cat([-2 * points, torch.ones_like(sq), sq], -1).transpose(1, 2).contiguous()
 
 
 def _tiles(device: torch.device, n_points: int, tile_bytes: int | None) -> tuple[int, int]:
@@ -313,7 +301,7 @@ def chamfer_matrix(a: np.ndarray, b: np.ndarray | None = None, device: str = "cp
     (distances unchanged), so the float32 expansion ``|x|^2 + |y|^2 - 2 x.y`` works near the
     origin, where it is most precise, wherever the shapes lie.
     """
-    dev = _default_device(device)
+    dev = resolve_device(device)
     symmetric = b is None
     a = np.asarray(a, dtype=np.float64)
     b = a if symmetric else np.asarray(b, dtype=np.float64)
@@ -332,11 +320,10 @@ def chamfer_matrix(a: np.ndarray, b: np.ndarray | None = None, device: str = "cp
         for i in range(n):
             start = i + 1 if symmetric else 0
             centre = ta64[i].mean(0)
-            lhs, _ = _augmented((ta64[i] - centre).float()[None])
-            lhs = lhs[0]  # (P, 5)
+            lhs = _query_side((ta64[i] - centre).float()[None])[0]  # (P, 5)
             for j0 in range(start, m, refs):
                 j1 = min(m, j0 + refs)
-                _, rhs = _augmented((tb64[j0:j1] - centre).float())  # (R, 5, Q)
+                rhs = _reference_side((tb64[j0:j1] - centre).float())  # (R, 5, Q)
                 row_sum = torch.zeros(j1 - j0, dtype=torch.float64, device=dev)
                 col_min = None
                 for r0 in range(0, p, rows):
@@ -472,7 +459,7 @@ def evaluate_generation(samples: str | Path, reference: str | Path, split: str |
     directly in ``samples`` take the reference's category when the selection has exactly one,
     else ``unassigned`` (overall row only). See the module docstring for definitions.
     """
-    _default_device(device)  # a bad device fails now, not after sampling every shape
+    resolve_device(device)  # a bad device fails now, not after sampling every shape
     ref_items = list(dataset_items(reference, split, category))
     ref_categories = sorted({item[1] for item in ref_items})
     default = ref_categories[0] if len(ref_categories) == 1 else UNASSIGNED
@@ -485,7 +472,7 @@ def evaluate_generation(samples: str | Path, reference: str | Path, split: str |
     settings = {
         "samples": str(samples), "reference": str(reference), "split": split or "all",
         "category": list(category) if category else None, "points": points, "normalization": normalization,
-        "up_axis": up_axis, "seed": seed, "device": str(_default_device(device)),
+        "up_axis": up_axis, "seed": seed, "device": str(resolve_device(device)),
         "distance": "chamfer (mean squared nearest-neighbour distance, both directions summed)",
         "units": {"mmd": "x 1e3", "cov": "%", "1nna": "%"},
     }
@@ -537,7 +524,7 @@ def novelty(samples: str | Path, train: str | Path, out: str | Path, k: int = 3,
     Returns the JSON object.
     """
     out = Path(out)
-    _default_device(device)
+    resolve_device(device)
     ref_items = list(dataset_items(train, split, category))
     gen_items = list(sample_items(samples, up_axis))
     gen = build_point_set(gen_items, points, "per-axis", seed, progress, "sampling generated")

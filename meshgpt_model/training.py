@@ -68,12 +68,23 @@ class TrainConfig:
         return cls(**d)
 
 
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
+def resolve_device(name: str | torch.device) -> torch.device:
+    """``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:N`` (or a ``torch.device``).
+
+    ValueError for a string torch cannot parse; RuntimeError when CUDA is asked for and absent.
+    """
+    if isinstance(name, torch.device):
+        dev = name
+    elif name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError("--device cuda asked for, but torch sees no CUDA device")
-    return torch.device(name)
+    else:
+        try:
+            dev = torch.device(name)
+        except RuntimeError as e:
+            raise ValueError(f"unknown device {name!r}: use auto, cpu, cuda or cuda:N") from e
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"device {str(name)!r} asked for, but torch sees no CUDA device")
+    return dev
 
 
 # -- distributed ----------------------------------------------------------------------------------
