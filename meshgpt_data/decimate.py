@@ -190,7 +190,16 @@ def decimate_tree(
     """
     t_start = time.perf_counter()
     source, out = Path(source), Path(out)
-    run = _Run(source, out, config, overwrite)
+    from .ray_backend import connect, disconnect
+
+    # a cluster that refuses this driver fails the run before anything is written
+    joined_ray = connect(ray_address) if ray_address else False
+    try:
+        run = _Run(source, out, config, overwrite)
+    except BaseException:
+        if joined_ray:
+            disconnect()
+        raise
     try:
         written = run.written_shards()
         results: dict[int, dict[int, ModelResult]] = {}
@@ -251,6 +260,8 @@ def decimate_tree(
         run.finish()
     finally:
         run.close()
+        if joined_ray:
+            disconnect()
 
     from .dataset import Shard
 

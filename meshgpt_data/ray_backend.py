@@ -20,6 +20,20 @@ from .worker import WorkerFn, run_isolated, windowed
 MAX_RETRIES = 3
 
 
+class _NeverRaised(Exception):
+    """Stands in for ``ray.exceptions.AuthenticationError`` on Ray releases without it."""
+
+
+def token_help(address: str | None) -> str:
+    """One line telling a ``--ray`` user how to give this driver the cluster's token."""
+    return (
+        f"the Ray cluster at {address!r} refused this driver's authentication: copy the token that "
+        "`ray get-auth-token` prints on the head node into ~/.ray/auth_token here, or point "
+        "RAY_AUTH_TOKEN_PATH at a file holding it (or set RAY_AUTH_TOKEN); if the cluster runs "
+        "with RAY_AUTH_MODE=disabled, set RAY_AUTH_MODE=disabled here too (README: Ray clusters)"
+    )
+
+
 def _task(entry: ModelEntry, source_root: str, config: DecimateConfig, worker_fn: WorkerFn):
     return run_isolated(entry, source_root, config, worker_fn)
 
@@ -45,19 +59,11 @@ def run_on_ray(
     on_probe: Callable[[dict], None] = lambda versions: None,
     max_in_flight: int | None = None,
 ) -> None:
+    import ray
+
     from .decimate import DecimateError
 
-    try:
-        import ray
-    except ImportError as e:  # pragma: no cover - depends on the install
-        raise DecimateError("--ray needs Ray: pip install 'meshgpt[ray]'") from e
-
-    started_here = not ray.is_initialized()
-    if started_here:
-        try:
-            ray.init(address=address, log_to_driver=False, configure_logging=False)
-        except (ConnectionError, RuntimeError, ValueError) as e:
-            raise DecimateError(f"cannot connect to the Ray cluster at {address!r}: {e}") from e
+    started_here = connect(address)
     try:
         remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False)(_task)
         try:
@@ -84,3 +90,35 @@ def run_on_ray(
     finally:
         if started_here:
             ray.shutdown()
+
+
+def connect(address: str | None) -> bool:
+    """Join the Ray cluster at ``address`` unless this process already has; True if it joined.
+
+    Raises :class:`~meshgpt_data.decimate.DecimateError` with a one-line reason when Ray is
+    missing or the cluster cannot be reached or refuses the driver's authentication.
+    """
+    from .decimate import DecimateError
+
+    try:
+        import ray
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise DecimateError("--ray needs Ray: pip install 'meshgpt[ray]'") from e
+    if ray.is_initialized():
+        return False
+    # Ray >= 2.52 knows token authentication (on by default from 2.61); older Ray has no
+    # AuthenticationError, and the except clause then names a class nothing raises.
+    auth_error = getattr(ray.exceptions, "AuthenticationError", _NeverRaised)
+    try:
+        ray.init(address=address, log_to_driver=False, configure_logging=False)
+    except auth_error as e:
+        raise DecimateError(token_help(address)) from e
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        raise DecimateError(f"cannot connect to the Ray cluster at {address!r}: {e}") from e
+    return True
+
+
+def disconnect() -> None:
+    import ray
+
+    ray.shutdown()

@@ -1,6 +1,7 @@
 """The --ray path against a Ray head that this test starts on loopback."""
 
 import os
+import secrets
 import socket
 import subprocess
 import sys
@@ -22,24 +23,48 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def ray_command(*args: str) -> list[str]:
+    """The ``ray`` CLI of the Ray this interpreter imports (also one on PYTHONPATH)."""
+    return [sys.executable, "-m", "ray.scripts.scripts", *args]
+
+
 @pytest.fixture(scope="module")
 def ray_head(tmp_path_factory):
-    ray_bin = Path(sys.executable).parent / "ray"
+    """A one-node Ray cluster on loopback, with token authentication on.
+
+    Authentication is set up the way Ray documents for clusters started by hand and does in its
+    own test clusters: the mode set explicitly (``RAY_AUTH_MODE=token``, never left to the
+    release's default) and a freshly generated token in a file that ``RAY_AUTH_TOKEN_PATH`` names,
+    here in the test's temporary directory (nothing is written to ``~/.ray``). We keep
+    authentication on rather than off so that the path every Ray >= 2.61 cluster takes, a driver
+    presenting the cluster's token, is what the tests exercise. Ray before 2.52 knows no token
+    authentication and ignores both variables, so the same fixture serves older Ray.
+    """
     port = free_port()
     temp = tmp_path_factory.mktemp("ray")
-    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
+    token = temp / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    auth = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token)}
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", **auth)
+    env.pop("RAY_AUTH_TOKEN", None)
     # the workers must import tests/faults.py, like the spawned local workers do
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(TESTS), env.get("PYTHONPATH")]))
-    start = [
-        str(ray_bin), "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}",
+    start = ray_command(
+        "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}",
         "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats",
         f"--temp-dir={temp}",
-    ]
-    subprocess.run(start, check=True, env=env, capture_output=True, timeout=180)
-    try:
-        yield f"127.0.0.1:{port}"
-    finally:
-        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
+    )
+    done = subprocess.run(start, env=env, capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, f"ray start failed:\n{done.stdout}\n{done.stderr}"
+    # this process is the driver: it needs the same mode and token as the cluster
+    with pytest.MonkeyPatch.context() as mp:
+        for key, value in auth.items():
+            mp.setenv(key, value)
+        mp.delenv("RAY_AUTH_TOKEN", raising=False)
+        try:
+            yield f"127.0.0.1:{port}"
+        finally:
+            subprocess.run(ray_command("stop", "--force"), env=env, capture_output=True, timeout=120)
 
 
 def test_ray_gives_the_local_dataset(ray_head, decimated, sample_tree, small_config, tmp_path):
@@ -58,3 +83,21 @@ def test_ray_crash_and_timeout(ray_head, sample_tree, tmp_path):
     assert reasons["03001627/crash0000"] == "crashed"
     assert reasons["03001627/hang00000"] == "timeout"
     assert summary.discovered == 2 and summary.kept == 0
+
+
+def test_ray_without_token_is_one_line_error(ray_head, sample_tree, tmp_path):
+    """A driver without the cluster's token: one line saying how to provide it, exit non-zero."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH_TOKEN")}
+    env.update(HOME=str(tmp_path / "home"), RAY_USAGE_STATS_ENABLED="0")  # no ~/.ray/auth_token
+    if "AuthenticationError" not in dir(ray.exceptions):
+        pytest.skip(f"Ray {ray.__version__} has no token authentication")
+    cli = [sys.executable, "-m", "meshgpt_data.cli", "decimate", str(sample_tree),
+           "--out", str(tmp_path / "out"), "--ray", ray_head, "--no-progress"]
+    done = subprocess.run(cli, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2, done.stderr
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, done.stderr
+    assert lines[0].startswith("error: ") and "Traceback" not in done.stderr
+    for hint in ("ray get-auth-token", "~/.ray/auth_token", "RAY_AUTH_TOKEN_PATH"):
+        assert hint in lines[0]
+    assert not (tmp_path / "out" / "index.json").exists()
