@@ -380,5 +380,27 @@ def bench(
     console.print(f"end to end with 1 worker / bare sweep = [bold]{report['end_to_end_1_worker_over_sweep']}[/]")
 
 
+@app.command()
+def browse(
+    source: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A decimated or tokenized dataset, or a folder of mesh files (e.g. meshgpt-model sample output).")],
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Port to listen on (0: any free port).")] = 8765,
+    host: Annotated[str, typer.Option(help="Address to bind; the default serves this machine only.")] = "127.0.0.1",
+    up_axis: Annotated[str, typer.Option(help="For a folder of meshes: the files' vertical axis (x, y or z).")] = "z",
+) -> None:
+    """A local web app listing the models with filters and paging; a model page shows the
+    original, decimated and quantized meshes side by side in interactive 3D (three.js, bundled:
+    works offline), with their figures and rejections. Meshes are read straight from the shards."""
+    from .browse import create_app, open_source, serve
+    from .format import FormatError
+
+    try:
+        opened = open_source(source, up_axis=up_axis)
+    except (FormatError, OSError, ValueError) as e:
+        _fail(str(e))
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        err.print(f"[yellow]warning:[/] serving on {host}: other machines can reach this viewer")
+    serve(create_app(opened), host=host, port=port, announce=lambda url: err.print(f"browse {len(opened.catalog)} models at {url} (Ctrl-C to stop)"))
+
+
 if __name__ == "__main__":  # pragma: no cover
     app()

@@ -44,6 +44,9 @@ train_app = typer.Typer(help="Train a model.", no_args_is_help=True)
 evaluate_app = typer.Typer(help="Evaluate a trained model.", no_args_is_help=True)
 app.add_typer(train_app, name="train")
 app.add_typer(evaluate_app, name="evaluate")
+from .study.cli import study_app  # noqa: E402  (light: torch and Flask load inside the commands)
+
+app.add_typer(study_app, name="study")
 
 DataOpt = Annotated[Path, typer.Option("--data", exists=True, file_okay=False, help="A tokenized dataset (meshgpt-data tokenize).")]
 RunArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A training run directory (or its checkpoint/).")]
