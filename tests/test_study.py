@@ -137,7 +137,7 @@ def test_a_participant_session_and_every_rule(methods, tmp_path):
         assert client.post("/vote", data={**form, "pair": "x1"}).status_code == 404
         assert client.post("/vote", data={**form, "shape": "middle"}).status_code == 400
         assert client.post("/vote", data={**form, "extra": "1"}).status_code == 400
-        for later in {"1", "2", "3"} - set(shown):  # pairs not shown yet cannot be voted on
+        for later in {"1", "2", "3"} - set(shown) - {form["pair"]}:  # pairs not shown yet: refused
             assert client.post("/vote", data={**form, "pair": later}).status_code == 409
         assert study_report(study)["votes"] == 2 * k
         shown.append(form["pair"])
