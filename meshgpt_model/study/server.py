@@ -16,6 +16,7 @@ import hmac
 import re
 import secrets
 import sqlite3
+import threading
 import time
 from pathlib import Path
 
@@ -58,6 +59,10 @@ def create_study_app(study: str | Path, per_participant: int | None = None) -> F
         PERMANENT_SESSION_LIFETIME=30 * 24 * 3600,
     )
     install_error_pages(app)
+
+    # SQLite lets one writer in at a time; waiting on a lock here instead of in SQLite's busy
+    # handler (which sleeps in growing steps) keeps the slowest votes fast under load
+    write_lock = threading.Lock()
 
     def db() -> sqlite3.Connection:
         return connect(study)
@@ -142,25 +147,26 @@ def create_study_app(study: str | Path, per_participant: int | None = None) -> F
             abort(400, "unexpected form fields")
         con = db()
         try:
-            con.execute("BEGIN IMMEDIATE")  # one writer: the current-pair check and the insert agree
-            who = participant(con, create=False)
-            if who is None:
-                con.execute("ROLLBACK")
-                abort(403, "no participant for this browser: start at the first page")
-            nxt, _ = progress(con, *who)
-            if nxt != pair["id"]:
-                con.execute("ROLLBACK")
-                abort(409, "this pair is not the one to answer now (already answered, or not yet shown)")
-            now = time.time()
-            try:
-                con.executemany(
-                    "INSERT INTO votes (participant, pair, question, choice, side, created) VALUES (?, ?, ?, ?, ?, ?)",
-                    [(who[0], pair["id"], q, c, s, now) for q, (c, s) in choices.items()],
-                )
-            except sqlite3.IntegrityError:
-                con.execute("ROLLBACK")
-                abort(409, "this vote was already stored")
-            con.execute("COMMIT")
+            with write_lock:
+                con.execute("BEGIN IMMEDIATE")  # the current-pair check and the insert agree
+                who = participant(con, create=False)
+                if who is None:
+                    con.execute("ROLLBACK")
+                    abort(403, "no participant for this browser: start at the first page")
+                nxt, _ = progress(con, *who)
+                if nxt != pair["id"]:
+                    con.execute("ROLLBACK")
+                    abort(409, "this pair is not the one to answer now (already answered, or not yet shown)")
+                now = time.time()
+                try:
+                    con.executemany(
+                        "INSERT INTO votes (participant, pair, question, choice, side, created) VALUES (?, ?, ?, ?, ?, ?)",
+                        [(who[0], pair["id"], q, c, s, now) for q, (c, s) in choices.items()],
+                    )
+                except sqlite3.IntegrityError:
+                    con.execute("ROLLBACK")
+                    abort(409, "this vote was already stored")
+                con.execute("COMMIT")
         finally:
             con.close()
         return redirect(url_for("pair_page"), 303)
