@@ -259,3 +259,23 @@ def test_study_cli(methods, tmp_path):
     not_a_study.write_text("hello")
     result = runner.invoke(model_cli, ["study", "report", str(not_a_study)])
     assert result.exit_code == 2 and "not a study" in result.output
+
+
+def test_create_with_the_projects_renderer(methods, tmp_path):
+    from PIL import Image
+
+    study = new_study(methods, tmp_path, pairs=1, render="cycles", render_size=16, render_samples=1)
+    con = sqlite3.connect(study)
+    assets = [r[0] for r in con.execute("SELECT asset FROM meshes")]
+    con.close()
+    folder = tmp_path / "s.sqlite.files"
+    for asset in assets:
+        sheet = np.asarray(Image.open(folder / f"{asset}.png").convert("L"))
+        assert sheet.shape == (32, 64) and sheet.min() < 200  # 4 x 2 views of 16 px, a mesh drawn
+    client = create_study_app(study).test_client()
+    client.get("/")
+    page = client.get("/pair").get_data(as_text=True)
+    sheets = re.findall(r'<img src="/asset/([0-9a-f]{16}\.png)"', page)
+    assert sorted(sheets) == sorted(f"{a}.png" for a in assets)
+    assert client.get(f"/asset/{sheets[0]}").status_code == 200
+    assert client.get("/asset/renders").status_code == 404

@@ -199,15 +199,15 @@ def create_study(
 
     folder = assets_folder(out)
     folder.mkdir(parents=True, exist_ok=True)
-    token_rng = np.random.default_rng([seed, 1])
     used: dict[tuple[str, int], int] = {}
     mesh_rows: list[tuple] = []
     for method, picks in (("a", a_pick), ("b", b_pick)):
         for k in sorted(set(int(p) for p in picks)):
             used[(method, k)] = len(mesh_rows) + 1
             mesh_rows.append((method, k))
-    # asset names are random hex (seeded): they reveal neither method nor file name
-    tokens = [f"{int(x):016x}" for x in token_rng.integers(0, 2**63, len(mesh_rows), dtype=np.int64)]
+    # asset names are random (not from the seed, which a participant might guess): they reveal
+    # neither the method nor the file name
+    tokens = [secrets.token_hex(8) for _ in mesh_rows]
     con = connect(out, create=True)
     try:
         con.executescript(SCHEMA)
