@@ -131,6 +131,12 @@ def test_model_page_and_meshes_come_from_the_shards(tokenized_client, tokenized)
     assert np.array_equal(f, variants[1].faces)
     page = client.get(f"/model/{row}?variant=1").get_data(as_text=True)
     assert page.count("augmentation") >= 2
+    # the rejection list covers both stages: the decimate stage's rejections are there too
+    text = client.get("/rejections").get_data(as_text=True)
+    decimate_rejections = DecimatedDataset(ds.index["source"]).rejections
+    assert f"Rejected models: {len(ds.rejections) + len(decimate_rejections)}" in text
+    for r in decimate_rejections:
+        assert r["id"] in text
 
 
 def test_decimated_model_page(decimated):

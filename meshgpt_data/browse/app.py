@@ -117,7 +117,7 @@ def create_app(source: Source, title: str = "meshgpt browse") -> Flask:
         return render_template(
             "model.html", title=title, kind=source.kind, model=catalog.row(row), variant=variant,
             views=views, variants=source.variant_rows(row),
-            rejections=[r for r in source.rejections if r.get("id") == catalog.ids[row]],
+            rejections=source.model_rejections(row),
         )
 
     @app.get("/mesh/<int:row>/<kind>.bin")

@@ -142,6 +142,13 @@ class Source:
         """Per stored variant of a model: ``angle``, ``hausdorff``, ``faces``, ``vertices``."""
         return []
 
+    def model_rejections(self, row: int) -> list[dict]:
+        """What was left out of a kept model (e.g. augmentation variants dropped by tokenize)."""
+        return [
+            {"stage": "tokenize", "reason": d.get("reason", "?"), "detail": f"augmentation variant at {d.get('angle', '?')}° dropped"}
+            for d in getattr(self, "dropped", {}).get(self.catalog.ids[row], [])
+        ]
+
 
 def _original(source_root: Path | None, relative: str | None, up_axis: str) -> MeshView | None:
     """The cleaned original, read again from the source tree (not stored in the shards); None
@@ -206,7 +213,7 @@ class DecimatedSource(Source):
         self._vv = cat(self._variant_vertices, np.int64)
         self._va = cat(self._variant_angle, np.float64)
         self._vh = cat(self._variant_haus, np.float64)
-        self.rejections = self.dataset.rejections
+        self.rejections = [{**r, "stage": "decimate"} for r in self.dataset.rejections]
 
     def variant_rows(self, row: int) -> list[dict]:
         lo = int(self._first_all[row])
@@ -255,8 +262,8 @@ class TokenizedSource(Source):
             list(ds.model_ids), list(ds.model_categories), [fmt.SPLITS[c] for c in ds.model_split],
             self._mf[first], self._mv[first], self._ma[first], self._mh[first], ds._model_count.astype(np.int64),
         )
-        self.rejections = ds.rejections
-        # the originals: through the decimated dataset this was made from, if it is still there
+        # the originals and the decimate stage's rejections: through the decimated dataset this
+        # was made from, if it is still there
         self._decimated = None
         try:
             from ..dataset import DecimatedDataset
@@ -264,6 +271,12 @@ class TokenizedSource(Source):
             self._decimated = DecimatedDataset(Path(ds.index["source"]))
         except Exception:  # noqa: BLE001  (moved or deleted: no originals shown)
             self._decimated = None
+        earlier = self._decimated.rejections if self._decimated is not None else []
+        self.dropped: dict[str, list[dict]] = {}
+        for shard in ds._shards:
+            for d in shard.attrs.get("dropped_variants", []):
+                self.dropped.setdefault(d["id"], []).append(d)
+        self.rejections = [{**r, "stage": "tokenize"} for r in ds.rejections] + [{**r, "stage": "decimate"} for r in earlier]
 
     def variant_rows(self, row: int) -> list[dict]:
         lo = int(self.dataset._model_first[row])
@@ -330,7 +343,7 @@ class FolderSource(Source):
                     counts = (len(f), len(v))
                 except Exception as e:  # noqa: BLE001  (listed as a rejection with its reason)
                     reason = getattr(e, "reason", "unreadable")
-                    self.rejections.append({"id": rel, "category": "", "reason": reason, "detail": str(getattr(e, "detail", e))})
+                    self.rejections.append({"id": rel, "category": "", "reason": reason, "detail": str(getattr(e, "detail", e)), "stage": "read"})
                     continue
             kept.append(p)
             ids.append(rel)
