@@ -279,3 +279,21 @@ def test_create_with_the_projects_renderer(methods, tmp_path):
     assert sorted(sheets) == sorted(f"{a}.png" for a in assets)
     assert client.get(f"/asset/{sheets[0]}").status_code == 200
     assert client.get("/asset/renders").status_code == 404
+
+
+def test_reference_shapes_on_the_first_page(methods, tmp_path):
+    reference = write_method(tmp_path / "truth", [trimesh.creation.cone(0.4, 1.0 + 0.1 * i) for i in range(5)])
+    plain = new_study(methods, tmp_path, "plain.sqlite", pairs=3, seed=7)
+    study = new_study(methods, tmp_path, "ref.sqlite", pairs=3, seed=7, reference=reference, reference_count=2)
+    assert pairs_of(study) == pairs_of(plain)  # references do not change the draw of the pairs
+    client = create_study_app(study).test_client()
+    page = client.get("/").get_data(as_text=True)
+    shown = re.findall(r'data-mesh="/asset/([0-9a-f]{16}\.bin)"', page)
+    assert len(shown) == 2 and "truth" not in page
+    cone_faces = {len(trimesh.creation.cone(0.4, 1.0).faces)}
+    for asset in shown:
+        v, f = decode_mesh(client.get(f"/asset/{asset}").data)
+        assert len(f) in cone_faces
+    report = study_report(study)
+    assert report["pairs"] == 3 and report["votes"] == 0
+    assert "data-mesh" not in create_study_app(plain).test_client().get("/").get_data(as_text=True)

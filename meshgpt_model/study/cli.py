@@ -31,18 +31,22 @@ def create_cmd(
     render_size: Annotated[int, typer.Option(min=16, help="Pixels per rendered view.")] = 128,
     render_samples: Annotated[int, typer.Option(min=1, help="Cycles samples per pixel.")] = 32,
     up_axis: Annotated[str, typer.Option(help="The files' vertical axis (x, y or z; samples are z-up).")] = "z",
+    reference: Annotated[Optional[Path], typer.Option(exists=True, file_okay=False, help="Folder of real shapes (e.g. exported ground truth) shown on the first page, as the paper did.")] = None,
+    reference_count: Annotated[int, typer.Option(min=1, help="How many reference shapes to show.")] = 4,
 ) -> None:
     """Pair meshes of two methods at random (left/right and order random per pair) for a study."""
     from .store import StudyError, create_study
 
     try:
         summary = create_study(a, b, out, pairs=pairs, seed=seed, a_name=a_name, b_name=b_name, questions=questions,
-                               render=render, render_size=render_size, render_samples=render_samples, up_axis=up_axis)
+                               render=render, render_size=render_size, render_samples=render_samples, up_axis=up_axis,
+                               reference=reference, reference_count=reference_count)
     except (StudyError, OSError) as e:
         _fail(str(e))
     for s in summary["skipped"]:
         typer.echo(f"skipped {s['method'].upper()} {s['name']}: {s['reason']} ({s['detail']})", err=True)
-    typer.echo(f"wrote {out}: {summary['pairs']} pairs of {summary['meshes']} meshes", err=True)
+    refs = f", {summary['references']} reference shapes" if summary["references"] else ""
+    typer.echo(f"wrote {out}: {summary['pairs']} pairs of {summary['meshes'] - summary['references']} meshes{refs}", err=True)
 
 
 @study_app.command("serve")

@@ -43,6 +43,7 @@ def create_study_app(study: str | Path, per_participant: int | None = None) -> F
         for row in con.execute("SELECT id, a_mesh, b_mesh, a_left, questions FROM pairs ORDER BY id")
     }
     assets = {row[0]: row[1] for row in con.execute("SELECT id, asset FROM meshes")}
+    references = [row[0] for row in con.execute("SELECT asset FROM meshes WHERE method = 'r' ORDER BY id")]
     con.close()
     if not pairs:
         raise ValueError(f"{study} holds no pairs")
@@ -103,7 +104,7 @@ def create_study_app(study: str | Path, per_participant: int | None = None) -> F
             con.close()
         if nxt is None:
             return redirect(url_for("thanks"), 303)
-        return render_template("start.html", total=shown, done=done, questions=QUESTIONS)
+        return render_template("start.html", total=shown, done=done, questions=QUESTIONS, references=references)
 
     @app.get("/pair")
     def pair_page():

@@ -1,7 +1,7 @@
 """A preference study in one SQLite file: its pairs, participants and votes, and the report.
 
 Layout (``SCHEMA``): ``meta`` (key -> JSON value: methods, questions, seed, the asset folder, the
-cookie-signing secret), ``meshes`` (one row per mesh used, its method ``a``/``b``, its file name
+cookie-signing secret), ``meshes`` (one row per mesh used, its method ``a``/``b`` or ``r`` for a reference shape, its file name
 relative to the method's folder and an opaque ``asset`` name), ``pairs`` (the two meshes, which
 one is on the left, the questions asked), ``participants`` and ``votes``. A vote row names the
 participant, the pair, the question, the preferred method and the side it was shown on;
@@ -34,7 +34,7 @@ QUESTIONS: dict[str, str] = {
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS meshes (
-    id INTEGER PRIMARY KEY, method TEXT NOT NULL CHECK (method IN ('a', 'b')), name TEXT NOT NULL,
+    id INTEGER PRIMARY KEY, method TEXT NOT NULL CHECK (method IN ('a', 'b', 'r')), name TEXT NOT NULL,
     asset TEXT NOT NULL UNIQUE, faces INTEGER NOT NULL, vertices INTEGER NOT NULL);
 CREATE TABLE IF NOT EXISTS pairs (
     id INTEGER PRIMARY KEY, a_mesh INTEGER NOT NULL REFERENCES meshes(id),
@@ -128,6 +128,8 @@ def create_study(
     render_size: int = 128,
     render_samples: int = 32,
     up_axis: str = "z",
+    reference: str | Path | None = None,
+    reference_count: int = 4,
 ) -> dict:
     """Write a study: ``pairs`` random (A mesh, B mesh) pairs from two sample folders.
 
@@ -144,6 +146,9 @@ def create_study(
         ``"workbench"`` (8 fixed views rendered by :mod:`meshgpt_data.views`, the project's
         renderer, shown as one sheet beside the 3D viewer).
     up_axis : the files' vertical axis.
+    reference : a folder of real shapes (e.g. exported ground-truth meshes); ``reference_count``
+        of them, drawn at random, are shown on the first page "to get an idea of the real
+        distribution", as the paper's study did.
 
     Returns a summary (pairs, meshes, skipped files with reasons). Unreadable or invalid mesh
     files are skipped and listed with their reason; fewer than one usable mesh per side raises
@@ -183,6 +188,17 @@ def create_study(
             raise StudyError(f"no readable mesh under {folder} ({len(files)} files skipped)")
         loaded[method] = meshes
     n_pairs = pairs or min(len(loaded["a"]), len(loaded["b"]))
+    loaded["r"] = []
+    if reference is not None:
+        # its own random stream: adding references leaves the pairs as they were
+        files = _list_folder(Path(reference))
+        for i in np.random.default_rng([seed, 2]).permutation(len(files)):
+            if len(loaded["r"]) == reference_count:
+                break
+            try:
+                loaded["r"].append(_Mesh("r", files[i][0], *_load(files[i][1], permutation)))
+            except Exception as e:  # noqa: BLE001  (recorded, as for the methods' files)
+                skipped.append({"method": "r", "name": files[i][0], "reason": getattr(e, "reason", "unreadable"), "detail": str(getattr(e, "detail", e))})
 
     def draw(count: int, n: int) -> np.ndarray:
         reps = -(-n // count)
@@ -201,7 +217,7 @@ def create_study(
     folder.mkdir(parents=True, exist_ok=True)
     used: dict[tuple[str, int], int] = {}
     mesh_rows: list[tuple] = []
-    for method, picks in (("a", a_pick), ("b", b_pick)):
+    for method, picks in (("a", a_pick), ("b", b_pick), ("r", np.arange(len(loaded["r"])))):
         for k in sorted(set(int(p) for p in picks)):
             used[(method, k)] = len(mesh_rows) + 1
             mesh_rows.append((method, k))
@@ -243,7 +259,7 @@ def create_study(
     con.close()
     if render != "viewer":
         _render_sheets(folder, [(tokens[j], loaded[m][k]) for j, (m, k) in enumerate(mesh_rows)], render, render_size, render_samples)
-    return {"study": str(out), "pairs": n_pairs, "meshes": len(mesh_rows), "skipped": skipped, "render": render}
+    return {"study": str(out), "pairs": n_pairs, "meshes": len(mesh_rows), "references": len(loaded["r"]), "skipped": skipped, "render": render}
 
 
 def _render_sheets(folder: Path, items: list[tuple[str, _Mesh]], engine: str, size: int, samples: int) -> None:
