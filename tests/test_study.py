@@ -176,14 +176,18 @@ def test_per_participant_limit_and_separate_participants(methods, tmp_path):
     assert report["participants"] == 3 and report["votes"] == 12
 
 
-SERVER = """
-import sys
-from meshgpt_model.study.server import create_study_app
-from werkzeug.serving import make_server
-server = make_server("127.0.0.1", 0, create_study_app(sys.argv[1]), threaded=True)
-print(server.server_port, flush=True)
-server.serve_forever()
-"""
+def start_server(study: Path) -> tuple[subprocess.Popen, str]:
+    """``meshgpt-model study serve`` in its own process on a free port; returns it and its URL."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-m", "meshgpt_model.cli", "study", "serve", str(study), "--port", "0"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env, text=True)
+    line = ""
+    while "http://" not in line:
+        line = proc.stderr.readline()
+        if not line and proc.poll() is not None:
+            raise RuntimeError("the server did not start")
+    threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True).start()  # drain its log
+    return proc, re.search(r"(http://127\.0\.0\.1:\d+)", line).group(1)
 
 
 def run_participant(base: str, votes: int | None = None, timeout: float = 20.0) -> int:
@@ -207,11 +211,8 @@ def run_participant(base: str, votes: int | None = None, timeout: float = 20.0) 
 def test_votes_survive_a_server_kill_and_concurrent_participants(methods, tmp_path):
     pytest.importorskip("requests")
     study = new_study(methods, tmp_path, pairs=6, seed=5)
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-c", SERVER, str(study)], stdout=subprocess.PIPE, env=env, text=True)
+    proc, base = start_server(study)
     try:
-        port = int(proc.stdout.readline())
-        base = f"http://127.0.0.1:{port}"
         assert run_participant(base, votes=2) == 2
         # 8 participants at once, each to the end
         results = []
