@@ -180,8 +180,10 @@ class DecimatedSource(Source):
         n_variants = 0
         from ..dataset import Shard
 
+        self.rejections = []
         for s in range(len(self.dataset.shard_entries)):
             shard = Shard(self.dataset._shard_path(s))
+            self.rejections += [{**r, "stage": "decimate"} for r in shard.attrs["rejections"]]
             mvo = shard.read("model_variant_offsets")
             vfo = shard.read("variant_face_offsets")
             vvo = shard.read("variant_vertex_offsets")
@@ -213,7 +215,6 @@ class DecimatedSource(Source):
         self._vv = cat(self._variant_vertices, np.int64)
         self._va = cat(self._variant_angle, np.float64)
         self._vh = cat(self._variant_haus, np.float64)
-        self.rejections = [{**r, "stage": "decimate"} for r in self.dataset.rejections]
 
     def variant_rows(self, row: int) -> list[dict]:
         lo = int(self._first_all[row])
