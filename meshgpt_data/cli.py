@@ -399,7 +399,10 @@ def browse(
         _fail(str(e))
     if host not in ("127.0.0.1", "localhost", "::1"):
         err.print(f"[yellow]warning:[/] serving on {host}: other machines can reach this viewer")
-    serve(create_app(opened), host=host, port=port, announce=lambda url: err.print(f"browse {len(opened.catalog)} models at {url} (Ctrl-C to stop)"))
+    try:
+        serve(create_app(opened), host=host, port=port, announce=lambda url: err.print(f"browse {len(opened.catalog)} models at {url} (Ctrl-C to stop)"))
+    except OSError as e:  # port taken, address not on this machine
+        _fail(f"cannot listen on {host}:{port}: {e.strerror or e}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -188,3 +188,14 @@ def test_browse_cli(tokenized, tmp_path, monkeypatch):
     (bad / "index.json").write_text('{"format": "meshgpt-decimated", "version": 99}')
     result = CliRunner().invoke(data_cli, ["browse", str(bad)])
     assert result.exit_code == 2 and "version 99" in result.output and "Traceback" not in result.output
+
+
+def test_browse_cli_port_taken(tokenized):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        result = CliRunner().invoke(data_cli, ["browse", str(tokenized), "--port", str(port)])
+    assert result.exit_code != 0 and "in use" in result.output and "Traceback" not in result.output

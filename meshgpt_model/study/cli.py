@@ -68,7 +68,10 @@ def serve_cmd(
         _fail(str(e))
     if host not in ("127.0.0.1", "localhost", "::1"):
         typer.echo(f"warning: serving on {host}: other machines can reach this study", err=True)
-    serve(app, host=host, port=port, announce=lambda url: typer.echo(f"study at {url} (Ctrl-C to stop)", err=True))
+    try:
+        serve(app, host=host, port=port, announce=lambda url: typer.echo(f"study at {url} (Ctrl-C to stop)", err=True))
+    except OSError as e:  # port taken, address not on this machine
+        _fail(f"cannot listen on {host}:{port}: {e.strerror or e}")
 
 
 @study_app.command("report")
