@@ -32,7 +32,7 @@ from safetensors.torch import load_model, save_model
 from torch import nn
 
 from meshgpt_model.decoder import ResNetDecoder
-from meshgpt_model.encoder import FaceGraphEncoder, batch_face_graph
+from meshgpt_model.encoder import FACE_GRAPHS, FaceGraphEncoder, batch_face_graph, batch_vertex_face_graph
 from meshgpt_model.features import dequantize, face_feature_dim, face_features
 from meshgpt_model.quantizer import VertexResidualQuantizer
 
@@ -59,8 +59,12 @@ class AutoencoderConfig:
     - ``codebook_size`` 16384: appendix "Architecture".
     - ``ema_decay`` 0.99, ``sample_temperature`` 0.1: paper (EMA updates, stochastic sampling
       after RQ-VAE) with the official values.
-    - ``commitment_weight`` 0.1: the project's reference value (the paper adds L_commit unweighted,
-      the official config weights it 1.0).
+    - ``commitment_weight`` 1.0 and ``commitment_reduction`` ``"sum"``: paper (the appendix adds
+      L_commit, summed over the RQ levels, to the loss unweighted); the authors' code takes the
+      mean over levels (``"mean"``, weight 1.0); earlier versions of this code used 0.1 x sum.
+    - ``face_graph`` ``"edge"``: which faces the encoder's graph connects, faces sharing an edge
+      (the paper: "neighboring faces") or ``"vertex"``, faces sharing a vertex (the authors' code,
+      trimesh ``face_neighborhood``; an 80-face icosphere has 120 edge pairs, 450 vertex pairs).
     - ``decoder_blocks`` (3, 4, 6, 3): ResNet-34 (Sec. 3.1); ``decoder_widths`` (512, 384, 384, 320):
       official.
     - ``smoothing_kernel`` (2, 10, 200, 10, 2): official; the paper says only "a smoothening
@@ -81,7 +85,9 @@ class AutoencoderConfig:
     kmeans_init: bool = True
     kmeans_iters: int = 10
     dead_code_threshold: float = 0.1
-    commitment_weight: float = 0.1
+    commitment_weight: float = 1.0
+    commitment_reduction: str = "sum"
+    face_graph: str = "edge"
     decoder_widths: tuple[int, ...] = (512, 384, 384, 320)
     decoder_blocks: tuple[int, ...] = (3, 4, 6, 3)
     smoothing_kernel: tuple[float, ...] = (2.0, 10.0, 200.0, 10.0, 2.0)
@@ -99,6 +105,10 @@ class AutoencoderConfig:
             raise ValueError("decoder_widths and decoder_blocks need one entry per stage")
         if len(self.smoothing_kernel) % 2 != 1 or min(self.smoothing_kernel) < 0:
             raise ValueError("smoothing_kernel must have an odd number of non-negative weights")
+        if self.commitment_reduction not in ("sum", "mean"):
+            raise ValueError(f"commitment_reduction must be 'sum' or 'mean', not {self.commitment_reduction!r}")
+        if self.face_graph not in FACE_GRAPHS:
+            raise ValueError(f"face_graph must be one of {FACE_GRAPHS}, not {self.face_graph!r}")
         if not 0.0 <= self.dead_code_threshold < 1.0:
             raise ValueError("dead_code_threshold is a fraction of the mean code use, in [0, 1)")
 
@@ -196,6 +206,7 @@ class MeshAutoencoder(nn.Module):
             kmeans_init=config.kmeans_init,
             kmeans_iters=config.kmeans_iters,
             dead_code_threshold=config.dead_code_threshold,
+            commitment_reduction=config.commitment_reduction,
         )
         self.decoder = ResNetDecoder(
             3 * config.code_dim, config.decoder_widths, config.decoder_blocks, config.levels
@@ -236,7 +247,10 @@ class MeshAutoencoder(nn.Module):
         coords = face_coordinates(batch["vertices"], batch["faces"], mask)[mask]  # (N, 9)
         triangles = dequantize(coords, self.config.levels).reshape(-1, 3, 3)  # (N, 3, 3)
         x = face_features(triangles, self.config.num_frequencies)  # (N, 196)
-        edge_index = batch_face_graph(mask, batch["adjacency"], batch["adjacency_counts"])  # (2, 2E)
+        if self.config.face_graph == "vertex":
+            edge_index = batch_vertex_face_graph(mask, batch["faces"])  # (2, 2E)
+        else:
+            edge_index = batch_face_graph(mask, batch["adjacency"], batch["adjacency_counts"])  # (2, 2E)
         return self.encoder(x, edge_index)  # (N, 576)
 
     def _quantize(self, batch: dict, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -310,10 +324,14 @@ class MeshAutoencoder(nn.Module):
     @torch.no_grad()
     def encode(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """The token stacks of a batch: ``codes (B, F, D)`` int64 (``-1`` on padded faces) and
-        ``face_mask (B, F)``. Call in eval mode: train mode samples codes and moves the codebook."""
+        ``face_mask (B, F)``. Call in eval mode: train mode samples codes and moves the codebook.
+        Runs in float32 even under an autocast context."""
         batch = self._prepare(batch)
         mask = batch["face_mask"]
-        _, codes, _ = self._quantize(batch, self._encode(batch))  # (N, 3, 2)
+        # Always fp32, whatever autocast the caller runs under (bf16 moves ~1 % of the codes):
+        # the GPT's training tokens, sampling prefixes and `encode` must be the same codes.
+        with torch.autocast(mask.device.type, enabled=False):
+            _, codes, _ = self._quantize(batch, self._encode(batch))  # (N, 3, 2)
         padded = codes.new_full((*mask.shape, self.config.codes_per_face), -1)  # (B, F, 6)
         padded[mask] = codes.reshape(codes.shape[0], -1)
         return padded, mask

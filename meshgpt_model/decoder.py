@@ -20,6 +20,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from meshgpt_model.encoder import one_row_batch_norm
+
 
 class MaskedBatchNorm1d(nn.BatchNorm1d):
     """BatchNorm over the real positions of a padded sequence batch; padded positions become 0.
@@ -30,7 +32,12 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         x = x.transpose(1, 2)  # (B, L, C)
         out = torch.zeros_like(x)
-        out[mask] = super().forward(x[mask]).to(out.dtype)  # stats (train) or running stats (eval) over (N, C)
+        real = x[mask]  # (N, C)
+        if self.training and real.shape[0] == 1:  # one face: no batch statistics (see encoder)
+            normed = one_row_batch_norm(self, real)
+        else:
+            normed = super().forward(real)  # stats (train) or running stats (eval) over (N, C)
+        out[mask] = normed.to(out.dtype)
         return out.transpose(1, 2)  # (B, C, L)
 
 

@@ -14,10 +14,16 @@ so no message crosses from one mesh to another and padding never enters the grap
 from __future__ import annotations
 
 import itertools
+import warnings
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch_geometric.nn import SAGEConv
+
+#: Face graphs the encoder can run on: faces sharing an edge (the paper's "neighboring faces", the
+#: dataset's stored adjacency) or faces sharing a vertex (the authors' code).
+FACE_GRAPHS = ("edge", "vertex")
 
 
 def batch_face_graph(
@@ -46,6 +52,76 @@ def batch_face_graph(
     return torch.cat([pairs.T, pairs.T.flip(0)], dim=1)  # (2, 2 E_total)
 
 
+def vertex_face_pairs(faces: torch.Tensor) -> torch.Tensor:
+    """Unordered pairs of faces that share at least one vertex (trimesh's ``face_neighborhood``).
+
+    Corners are sorted by vertex and every two corners of the same vertex make a pair, so the cost
+    is the sum of squared vertex valences, never faces x faces; faces sharing an edge meet at two
+    vertices and are kept once.
+
+    Shapes: faces ``(N, 3)`` int64 vertex ids -> ``(E, 2)`` int64 face index pairs, ``a < b``,
+    sorted.
+    """
+    n = faces.shape[0]
+    device = faces.device
+    vertex = faces.reshape(-1)  # (3N,)
+    face = torch.arange(n, device=device).repeat_interleave(3)  # (3N,)
+    vertex, order = torch.sort(vertex, stable=True)
+    face = face[order]
+    _, group_sizes = torch.unique_consecutive(vertex, return_counts=True)  # (G,)
+    group_end = torch.cumsum(group_sizes, 0).repeat_interleave(group_sizes)  # (3N,) one past each group
+    later = group_end - torch.arange(3 * n, device=device) - 1  # (3N,) corners after this one in its group
+    first = torch.arange(3 * n, device=device).repeat_interleave(later)  # (P,)
+    starts = torch.cumsum(later, 0) - later  # (3N,)
+    second = first + 1 + torch.arange(len(first), device=device) - starts.repeat_interleave(later)  # (P,)
+    a, b = face[first], face[second]
+    pairs = torch.stack([torch.minimum(a, b), torch.maximum(a, b)], 1)  # (P, 2)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]  # a face with a repeated vertex meets itself
+    key = torch.unique(pairs[:, 0] * n + pairs[:, 1])  # sorted, deduplicated
+    return torch.stack([key // max(n, 1), key % max(n, 1)], 1)
+
+
+def batch_vertex_face_graph(face_mask: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Like :func:`batch_face_graph`, with faces connected when they share a vertex.
+
+    Args:
+        face_mask: ``(B, F)`` bool, True on real faces (first in each row).
+        faces: ``(B, F, 3)`` int64 vertex indices per mesh, ``-1`` on padded faces.
+
+    Returns:
+        edge_index: ``(2, 2 E)`` int64 over packed face indices, both directions.
+    """
+    b, f = face_mask.shape
+    n_vertices = int(faces.max()) + 1 if faces.numel() else 1
+    row = torch.arange(b, device=faces.device)[:, None, None]
+    packed = (row * n_vertices + faces)[face_mask]  # (N, 3) vertex ids unique across the batch
+    pairs = vertex_face_pairs(packed)  # (E, 2), packed face indices (no pair crosses meshes)
+    return torch.cat([pairs.T, pairs.T.flip(0)], dim=1)
+
+
+class BatchNorm1dAnySize(nn.BatchNorm1d):
+    """BatchNorm1d that also takes a training batch of one row: batch statistics of one value
+    are undefined (torch raises "Expected more than 1 value per channel"), so such a batch is
+    normalised with the running statistics, which it leaves unchanged, and a warning says so.
+
+    Shapes: ``(N, C)`` -> ``(N, C)``.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training and x.shape[0] == 1:
+            return one_row_batch_norm(self, x)
+        return super().forward(x)
+
+
+def one_row_batch_norm(norm: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
+    """``norm`` applied to a one-row ``(1, C)`` training batch with its running statistics."""
+    warnings.warn(
+        "a training micro-batch holds a single face: batch norm uses its running statistics for it",
+        stacklevel=3,
+    )
+    return F.batch_norm(x, norm.running_mean, norm.running_var, norm.weight, norm.bias, False, 0.0, norm.eps)
+
+
 class FaceGraphEncoder(nn.Module):
     """A stack of SAGEConv layers (Hamilton et al., NeurIPS 2017) over the face graph.
 
@@ -69,7 +145,7 @@ class FaceGraphEncoder(nn.Module):
         dims = (in_dim, *widths)
         self.convs = nn.ModuleList(SAGEConv(a, b, aggr="mean") for a, b in itertools.pairwise(dims))
         # Nodes are only real faces, so a plain BatchNorm1d over (N, C) never sees padding.
-        self.norms = nn.ModuleList(nn.BatchNorm1d(w) for w in widths[:-1])
+        self.norms = nn.ModuleList(BatchNorm1dAnySize(w) for w in widths[:-1])
         self.out_dim = widths[-1]
 
     def forward(self, x: torch.Tensor, edge_index: torch.Tensor) -> torch.Tensor:

@@ -34,6 +34,8 @@ class VertexResidualQuantizer(nn.Module):
         kmeans_iters: k-means iterations for that initialisation.
         dead_code_threshold: a code whose moving-average use falls below this fraction of the
             mean use is re-seeded from the batch's residuals (0 disables it).
+        commitment_reduction: ``"sum"`` over the RQ levels (the paper's appendix) or ``"mean"``
+            (the authors' code).
 
     Shapes:
         corner_features: ``(N, 3, dim)``, corner_vertex_ids: ``(N, 3)`` int64 (unique across the
@@ -50,9 +52,13 @@ class VertexResidualQuantizer(nn.Module):
         kmeans_init: bool,
         kmeans_iters: int,
         dead_code_threshold: float,
+        commitment_reduction: str = "sum",
     ):
         super().__init__()
+        if commitment_reduction not in ("sum", "mean"):
+            raise ValueError(f"commitment_reduction must be 'sum' or 'mean', not {commitment_reduction!r}")
         self.dim, self.depth, self.codebook_size = dim, depth, codebook_size
+        self.commitment_reduction = commitment_reduction
         self.rvq = ResidualVQ(
             dim=dim,
             num_quantizers=depth,
@@ -89,20 +95,39 @@ class VertexResidualQuantizer(nn.Module):
         z = summed / counts[:, None].to(summed.dtype)  # (U, dim) mean over the corners at a vertex
 
         # The library wants (batch, sequence, dim); the packed vertices are one sequence.
-        # codes (1, U, depth); level_codes (depth, 1, U, dim), the code embedding at each level
-        _, codes, _, level_codes = self.rvq(z[None], return_all_codes=True)
-        partial_sums = level_codes[:, 0].cumsum(0)  # (depth, U, dim) z_hat^(d) = e(t^1) + ... + e(t^d)
+        # In train mode ResidualVQ (shared codebook) selects the codes of every level, then runs
+        # the EMA update and dead-code re-seeding on the codebook *before* returning; a lookup
+        # after the call would give vectors that were never selected (a re-seeded code becomes
+        # some residual of the batch). So z_hat and L_commit come from the codebook as it was at
+        # selection: initialised first (k-means, as the library's first level would do it), then
+        # snapshotted. Eval mode leaves the codebook alone and needs no copy.
+        codebook = self._codebook_at_selection(z)  # (K, dim)
+        _, codes, _ = self.rvq(z[None])  # codes (1, U, depth)
+        level_codes = codebook[codes[0].T]  # (depth, U, dim) e(t^d), the selected vectors
+        partial_sums = level_codes.cumsum(0)  # (depth, U, dim) z_hat^(d) = e(t^1) + ... + e(t^d)
         z_hat = partial_sums[-1]  # (U, dim)
 
-        # Appendix, "Fundamentals": L_commit = sum_d || z - sg[z_hat^(d)] ||^2 (mean over entries).
-        commit_loss = ((z[None] - partial_sums.detach()) ** 2).mean(dim=(1, 2)).sum()
-        # Straight-through: the decoder sees z_hat, the encoder gets the decoder's gradient as if
-        # z_hat were z (the library's per-level estimator would pass it `depth` times).
-        quantized = z + (z_hat - z).detach()  # (U, dim)
+        # Appendix, "Fundamentals": L_commit = sum_d || z - sg[z_hat^(d)] ||^2 (mean over entries);
+        # the authors' code takes the mean over levels instead (commitment_reduction="mean").
+        per_level = ((z.float()[None] - partial_sums) ** 2).mean(dim=(1, 2))  # (depth,)
+        commit_loss = per_level.sum() if self.commitment_reduction == "sum" else per_level.mean()
+        # Straight-through: the decoder sees exactly z_hat (z - sg[z] is 0, not a rounding of
+        # z + (z_hat - z)), the encoder gets the decoder's gradient as if z_hat were z (the
+        # library's per-level estimator would pass it `depth` times).
+        quantized = z_hat + (z - z.detach()).to(z_hat.dtype)  # (U, dim)
 
         quantized = quantized[corner_to_vertex].reshape(n_faces, 3, self.dim)  # (N, 3, dim)
         codes = codes[0][corner_to_vertex].reshape(n_faces, 3, self.depth)  # (N, 3, depth)
         return quantized, codes, commit_loss
+
+    def _codebook_at_selection(self, z: torch.Tensor) -> torch.Tensor:
+        """The codebook the coming ``rvq`` call selects from, ``(K, dim)`` float32, detached."""
+        if not self.training:
+            return self.codebook.detach()
+        shared = self.rvq.layers[0]._codebook
+        # The first level's input is z itself; the library would k-means it the same way.
+        shared.init_embed_(z.detach().float()[None])  # a no-op once initialised
+        return shared.embed[0].detach().clone()  # the EMA update writes into embed in place
 
     def lookup(self, codes: torch.Tensor) -> torch.Tensor:
         """Sum of the code embeddings at each corner, the decoder's input for given codes.

@@ -1,0 +1,169 @@
+"""Issue 13, the autoencoder side: the quantizer trains on the codes it chose, one-face
+micro-batches, fp32 encoding, the face graph (edge or vertex), the paper's commitment loss.
+
+Tiny preset, tiny meshes, CPU. Each test fails on the code before the fix it covers.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from meshgpt_data.quantize import face_adjacency, quantize_mesh
+from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
+from meshgpt_model.data import collate_meshes
+
+TINY = AutoencoderConfig.preset("tiny")
+
+
+def item(mesh: trimesh.Trimesh, index: int = 0) -> dict:
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    v = (v - (v.max(0) + v.min(0)) / 2) / (v.max(0) - v.min(0)).max()
+    q, f = quantize_mesh(v, mesh.faces)
+    return {
+        "vertices": torch.from_numpy(q.astype(np.int64)),
+        "faces": torch.from_numpy(f.astype(np.int64)),
+        "adjacency": torch.from_numpy(face_adjacency(f).astype(np.int64)),
+        "index": index,
+    }
+
+
+@pytest.fixture(scope="module")
+def batch():
+    meshes = [trimesh.creation.icosphere(subdivisions=2), trimesh.creation.box(extents=(1.0, 0.6, 0.8)),
+              trimesh.creation.cylinder(radius=0.3, height=1.0, sections=24)]
+    return collate_meshes([item(m, i) for i, m in enumerate(meshes)])
+
+
+def model_for(config: AutoencoderConfig = TINY, seed: int = 0) -> MeshAutoencoder:
+    torch.manual_seed(seed)
+    return MeshAutoencoder(config)
+
+
+# -- bug 1: z_hat and L_commit from the vectors that were selected ---------------------------------
+
+
+def test_decoder_sees_the_pre_update_vectors_of_the_returned_codes(batch):
+    # A high dead-code threshold makes the call re-seed codes as well as move them by EMA.
+    model = model_for(dataclasses.replace(TINY, dead_code_threshold=0.5)).train()
+    model(batch)  # k-means initialisation
+    seen = {}
+    model.decoder.register_forward_pre_hook(lambda m, args: seen.__setitem__("emb", args[0].detach().clone()))
+    model.quantizer.register_forward_pre_hook(lambda m, args: seen.__setitem__("corners", args[0].detach().clone()))
+    before = model.quantizer.codebook.detach().clone()  # (K, d)
+    out = model(batch)
+    after = model.quantizer.codebook.detach()
+    assert not torch.equal(before, after)  # the call did update the codebook
+    mask = batch["face_mask"]
+    codes = out["codes"][mask].view(-1, 3, TINY.rq_depth)  # (N, 3, 2)
+    n = codes.shape[0]
+    expected = (before[codes[..., 0]] + before[codes[..., 1]]).reshape(n, 3 * TINY.code_dim)
+    assert torch.equal(seen["emb"][mask], expected)  # exactly, not within rounding
+    # L_commit = sum over levels of mean || z - z_hat^(d) ||^2, z the mean corner feature per vertex.
+    corners = seen["corners"].double().numpy()  # (N, 3, d)
+    ids = (torch.arange(mask.shape[0])[:, None, None] * batch["vertices"].shape[1] + batch["faces"])[mask].numpy()
+    uniq, inv = np.unique(ids.reshape(-1), return_inverse=True)
+    z = np.zeros((len(uniq), TINY.code_dim))
+    np.add.at(z, inv, corners.reshape(-1, TINY.code_dim))
+    z /= np.bincount(inv)[:, None]
+    vertex_codes = np.zeros((len(uniq), TINY.rq_depth), dtype=np.int64)
+    vertex_codes[inv] = codes.reshape(-1, TINY.rq_depth).numpy()
+    e = before.double().numpy()
+    level1 = e[vertex_codes[:, 0]]
+    level2 = level1 + e[vertex_codes[:, 1]]
+    commit = ((z - level1) ** 2).mean() + ((z - level2) ** 2).mean()
+    assert float(out["commit_loss"].detach()) == pytest.approx(commit, rel=1e-4)
+
+
+def test_eval_mode_decodes_a_meshs_codes_like_decode_codes(batch):
+    model = model_for().train()
+    for _ in range(3):
+        model(batch)
+    model.eval()
+    out = model(batch)
+    again = model.decode_codes(out["codes"], batch["face_mask"])
+    assert torch.allclose(out["logits"], again["logits"], atol=1e-5)
+
+
+# -- bug 3: a micro-batch of one face ------------------------------------------------------------------
+
+
+def test_a_one_face_training_batch_trains_with_a_clear_warning():
+    one = {"vertices": torch.tensor([[0, 0, 0], [100, 0, 0], [0, 90, 10]]), "faces": torch.tensor([[0, 1, 2]]),
+           "adjacency": torch.zeros((0, 2), dtype=torch.long), "index": 0}
+    model = model_for().train()
+    with pytest.warns(UserWarning, match="single face"):
+        out = model(collate_meshes([one]))
+    out["loss"].backward()
+    assert torch.isfinite(out["loss"])
+    assert model.encoder.convs[0].lin_r.weight.grad.abs().sum() > 0
+    running = model.encoder.norms[0].running_mean.clone()
+    with pytest.warns(UserWarning):
+        model(collate_meshes([one]))
+    assert torch.equal(model.encoder.norms[0].running_mean, running)  # one face leaves the statistics alone
+
+
+# -- bug 5: codes are fp32 codes, even under autocast ----------------------------------------------
+
+
+def test_encode_under_bf16_autocast_gives_the_fp32_codes(batch):
+    model = model_for().train()
+    for _ in range(3):
+        model(batch)
+    model.eval()
+    codes, mask = model.encode(batch)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        codes_bf16, _ = model.encode(batch)
+    assert torch.equal(codes, codes_bf16)
+
+
+# -- departure 6: face graph by edge or by vertex -----------------------------------------------------
+
+
+def test_vertex_face_graph_matches_trimesh_face_neighborhood():
+    from meshgpt_model.encoder import batch_vertex_face_graph, vertex_face_pairs
+
+    sphere = trimesh.creation.icosphere(subdivisions=1)  # 80 faces
+    pairs = vertex_face_pairs(torch.from_numpy(sphere.faces.astype(np.int64)))
+    reference = np.unique(np.sort(trimesh.graph.face_neighborhood(sphere), 1), axis=0)
+    assert len(sphere.face_adjacency) == 120 and len(pairs) == 450
+    assert np.array_equal(pairs.numpy(), reference)
+    # Two padded meshes: each keeps its own pairs, the second shifted by the first's face count.
+    box = trimesh.creation.box()
+    b = collate_meshes([item(box), item(sphere)])
+    edge_index = batch_vertex_face_graph(b["face_mask"], b["faces"])
+    got = {tuple(e) for e in edge_index.T.tolist()}
+    want = set()
+    for offset, f in ((0, b["faces"][0][b["face_mask"][0]]), (12, b["faces"][1][b["face_mask"][1]])):
+        m = trimesh.Trimesh(np.zeros((int(f.max()) + 1, 3)), f.numpy(), process=False)
+        for x, y in trimesh.graph.face_neighborhood(m):
+            want.add((int(x) + offset, int(y) + offset))
+    assert got == want
+
+
+def test_face_graph_option_changes_the_encoder_graph(batch):
+    edge = model_for().eval()
+    vertex = model_for(dataclasses.replace(TINY, face_graph="vertex")).eval()
+    vertex.load_state_dict(edge.state_dict())
+    z_edge, z_vertex = edge.encode_faces(batch), vertex.encode_faces(batch)
+    assert z_edge.shape == z_vertex.shape and not torch.allclose(z_edge, z_vertex)
+    assert AutoencoderConfig.from_dict(vertex.config.to_dict()).face_graph == "vertex"
+    with pytest.raises(ValueError, match="face_graph"):
+        AutoencoderConfig(face_graph="corner")
+
+
+# -- departure 7: the paper's commitment loss ------------------------------------------------------
+
+
+def test_commitment_is_the_papers_sum_over_levels_weight_one(batch):
+    assert AutoencoderConfig().commitment_weight == 1.0 and AutoencoderConfig().commitment_reduction == "sum"
+    model = model_for().train()
+    model(batch)
+    model.eval()
+    out = model(batch)
+    assert torch.allclose(out["loss"], out["recon_loss"] + out["commit_loss"])
+    mean_model = model_for(dataclasses.replace(TINY, commitment_reduction="mean")).eval()
+    mean_model.load_state_dict(model.state_dict())
+    assert torch.allclose(mean_model(batch)["commit_loss"], out["commit_loss"] / TINY.rq_depth)
