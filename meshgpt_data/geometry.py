@@ -176,3 +176,44 @@ def mesh_digest(vertices: np.ndarray, faces: np.ndarray) -> bytes:
     h.update(np.ascontiguousarray(vertices).tobytes())
     h.update(np.ascontiguousarray(faces).tobytes())
     return h.digest()
+
+
+def merge_close_vertices(
+    vertices: np.ndarray, faces: np.ndarray, distance: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices closer than ``distance`` (absolute units), as MeshLab's "Merge Close
+    Vertices" does: in index order, each vertex not yet merged keeps its position and absorbs
+    every unmerged vertex within ``distance`` of it (not transitively, so a chain of close
+    vertices does not collapse into one). ``distance <= 0`` returns the input unchanged.
+
+    Distances are taken in blocks of all pairs, O(V^2) time and O(1024 V) memory: meant for
+    decoded meshes (at most a few thousand corners), not for raw scans.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+
+    Returns ``vertices : (V', 3)`` (the kept ones, in order) and ``faces : (F, 3)`` re-indexed;
+    faces may become degenerate (run :func:`clean_mesh` after).
+    """
+    v = np.asarray(vertices)
+    faces = np.asarray(faces, dtype=np.int64)
+    n = len(v)
+    if distance <= 0 or n == 0:
+        return v, faces
+    near: list[np.ndarray] = []
+    for start in range(0, n, 1024):
+        block = v[start : start + 1024].astype(np.float64)  # (b, 3)
+        d2 = ((block[:, None, :] - v[None, :, :]) ** 2).sum(-1)  # (b, V)
+        rows, cols = np.nonzero(d2 <= distance * distance)
+        near.extend(np.split(cols, np.searchsorted(rows, np.arange(1, len(block)))))
+    target = np.full(n, -1, dtype=np.int64)
+    for i in range(n):
+        if target[i] < 0:
+            group = near[i][target[near[i]] < 0]  # i itself included
+            target[group] = i
+    keep = np.flatnonzero(target == np.arange(n))
+    rank = np.full(n, -1, dtype=np.int64)
+    rank[keep] = np.arange(len(keep))
+    return v[keep], rank[target][faces]

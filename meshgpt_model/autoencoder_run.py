@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,7 +12,7 @@ import torch
 
 from meshgpt_data import format as fmt
 from meshgpt_data.export import obj_text
-from meshgpt_data.geometry import clean_mesh
+from meshgpt_data.geometry import clean_mesh, merge_close_vertices
 from meshgpt_data.quantize import dequantize
 from meshgpt_data.storage import DatasetDir, write_group
 from meshgpt_data.tokenized import TokenizedDataset
@@ -43,9 +44,13 @@ def train_autoencoder(
     augment: bool = True,
     resume: bool = False,
     progress: bool = True,
+    model_options: dict | None = None,
 ):
-    """Train (or, with ``resume``, continue) an autoencoder; returns the finished Trainer."""
-    model_config = AutoencoderConfig.preset(preset)
+    """Train (or, with ``resume``, continue) an autoencoder; returns the finished Trainer.
+
+    ``model_options``: :class:`AutoencoderConfig` fields that replace the preset's (e.g.
+    ``face_graph``, ``commitment_weight``, ``commitment_reduction``)."""
+    model_config = dataclasses.replace(AutoencoderConfig.preset(preset), **(model_options or {}))
     # Join the process group (under torchrun) before building the model: the quantizer decides at
     # construction whether to all-reduce its k-means and EMA codebook statistics across ranks.
     init_distributed(resolve_device(config.device))
@@ -55,6 +60,9 @@ def train_autoencoder(
     if len(dataset) == 0:
         raise ValueError(f"{data} has no meshes in the splits {splits}")
     meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": model_config.to_dict()}
+    saved = Path(out) / "checkpoint" / "config.json"
+    if resume and saved.is_file() and json.loads(saved.read_text()).get("config") != model_config.to_dict():
+        raise ValueError(f"--resume: {out} was trained with another model configuration (preset or model options)")
     trainer = Trainer(model, meta, dataset, collate_meshes, out, config, progress=progress)
     if resume and not trainer.resume():
         raise FileNotFoundError(f"--resume: {out} has no checkpoint to resume from")
@@ -113,21 +121,39 @@ def evaluate_autoencoder(
     return Evaluation(exact / faces, ce / (9 * faces), right / (9 * faces), len(dataset), int(faces))
 
 
-def soup_to_mesh(coordinates: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray]:
+#: Default of ``merge_distance``: close vertices of a decoded mesh merge within 1 % of its
+#: bounding-box diagonal (the authors' code, MeshLab; about two bins on a unit shape), which
+#: closes the cracks a one-bin miss on a shared vertex leaves (the paper merges close vertices).
+MERGE_DISTANCE = 0.01
+
+
+def soup_to_mesh(
+    coordinates: np.ndarray, levels: int, merge_distance: float = MERGE_DISTANCE
+) -> tuple[np.ndarray, np.ndarray]:
     """Decoded faces ``(F, 9)`` int bins -> welded mesh: vertices ``(V, 3)`` float (bin centres),
-    faces ``(F', 3)``; equal bins merge, degenerate and duplicate faces are dropped."""
+    faces ``(F', 3)``. Equal bins merge, then vertices closer than ``merge_distance`` x the
+    bounding-box diagonal (:func:`meshgpt_data.geometry.merge_close_vertices`; 0: equal bins
+    only), then degenerate and duplicate faces are dropped."""
+    if merge_distance < 0:
+        raise ValueError(f"merge_distance is a fraction of the bounding-box diagonal, >= 0, not {merge_distance}")
     corners = dequantize(coordinates.reshape(-1, 3).astype(np.int64), levels).astype(np.float64)
     faces = np.arange(len(corners)).reshape(-1, 3)
-    return clean_mesh(corners, faces, weld_tolerance=0.0, min_area=0.0)
+    vertices, faces = clean_mesh(corners, faces, weld_tolerance=0.0, min_area=0.0)
+    if merge_distance > 0 and len(vertices):
+        diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+        vertices, faces = merge_close_vertices(vertices, faces, merge_distance * diagonal)
+        vertices, faces = clean_mesh(vertices, faces, weld_tolerance=0.0, min_area=0.0)
+    return vertices, faces
 
 
 @torch.no_grad()
 def reconstruct(
     run: str | Path, data: str | Path, out: str | Path, split: str | None = "test",
-    limit: int = 0, batch_size: int = 16, device: str = "auto",
+    limit: int = 0, batch_size: int = 16, device: str = "auto", merge_distance: float = MERGE_DISTANCE,
 ) -> int:
     """Write ``out/<id>.orig.obj`` (the stored mesh) beside ``out/<id>.recon.obj`` (encoded and
-    decoded) for every mesh of a split, plus ``manifest.jsonl``; returns the mesh count."""
+    decoded, close vertices merged: :func:`soup_to_mesh`) for every mesh of a split, plus
+    ``manifest.jsonl``; returns the mesh count."""
     dev = resolve_device(device)
     model = MeshAutoencoder.load(checkpoint_of(run), dev)
     dataset = TokenizedDataset(data, split=split)
@@ -145,7 +171,7 @@ def reconstruct(
                     return n
                 mesh = dataset[i]
                 nf = int(batch["face_counts"][row])
-                v, f = soup_to_mesh(coords[row, :nf], levels)
+                v, f = soup_to_mesh(coords[row, :nf], levels, merge_distance)
                 base = out / mesh.id
                 base.parent.mkdir(parents=True, exist_ok=True)
                 Path(f"{base}.orig.obj").write_text(obj_text(dequantize(mesh.vertices, levels), mesh.faces, f"{mesh.id} stored"))

@@ -50,9 +50,34 @@ RunArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A tr
 DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when available), cpu, cuda or cuda:N.")]
 
 
+LrOpt = Annotated[Optional[float], typer.Option(help="Peak AdamW learning rate (default: the preset's; paper 1e-4).")]
+WarmupOpt = Annotated[Optional[int], typer.Option(min=0, help="Linear warm-up steps (default: the preset's; paper preset 2000, the authors' code).")]
+ScheduleOpt = Annotated[Optional[str], typer.Option(help="After warm-up: constant or cosine (to --min-lr at --max-steps). Default: the preset's (paper: cosine).")]
+MinLrOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Floor of the cosine decay (default: the preset's; paper preset 6e-5, the authors' code).")]
+WeightDecayOpt = Annotated[Optional[float], typer.Option(min=0.0, help="AdamW weight decay of weight matrices; biases, norms and embeddings get none (default: the preset's; paper preset 0.1).")]
+MergeOpt = Annotated[float, typer.Option(min=0.0, help="Merge decoded vertices closer than this fraction of the bounding-box diagonal (the authors' 0.01, about two bins; 0: weld equal bins only).")]
+
+
+def _train_config(model: str, preset: str, **options):
+    from .training import train_config
+
+    if options.get("schedule") not in (None, "constant", "cosine"):
+        _fail("--schedule must be constant or cosine")
+    try:
+        return train_config(model, preset, **options)
+    except ValueError as e:
+        _fail(str(e))
+
+
 def _fail(message: str) -> None:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(2)
+
+
+TemperatureOpt = Annotated[float, typer.Option(min=0.0, help="Sampling temperature (0 = greedy); with --beam, the scale of the beam sampling's Gumbel noise (0 = deterministic beam search).")]
+TopKOpt = Annotated[Optional[int], typer.Option(min=1, help="Sampling only (--beam 0): keep the k likeliest tokens (the authors: 200).")]
+TopPOpt = Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="Sampling only (--beam 0): nucleus mass (the authors: 0.95).")]
+BeamOpt = Annotated[int, typer.Option(min=0, help="Beam width of beam sampling (default 6: the paper samples with beam search, width 6 is the authors'); 0: plain sampling.")]
 
 
 @train_app.command("autoencoder")
@@ -63,8 +88,14 @@ def train_autoencoder_cmd(
     max_steps: Annotated[int, typer.Option(min=1, help="Optimizer steps.")] = 1000,
     batch_size: Annotated[int, typer.Option(min=1, help="Meshes per micro-batch per process.")] = 8,
     grad_accum: Annotated[int, typer.Option(min=1, help="Micro-batches per step (effective batch = batch-size x grad-accum x GPUs; paper: 64).")] = 8,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate (paper: 1e-4).")] = 1e-4,
-    warmup_steps: Annotated[int, typer.Option(min=0, help="Linear warm-up steps.")] = 0,
+    lr: LrOpt = None,
+    warmup_steps: WarmupOpt = None,
+    schedule: ScheduleOpt = None,
+    min_lr: MinLrOpt = None,
+    weight_decay: WeightDecayOpt = None,
+    face_graph: Annotated[Optional[str], typer.Option(help="Encoder graph: edge (faces sharing an edge; the paper, default) or vertex (faces sharing a vertex; the authors' code).")] = None,
+    commitment_weight: Annotated[Optional[float], typer.Option(min=0.0, help="Weight of L_commit in the loss (default 1.0, the paper's).")] = None,
+    commitment_reduction: Annotated[Optional[str], typer.Option(help="L_commit over the RQ levels: sum (the paper's appendix, default) or mean (the authors' code).")] = None,
     device: DeviceOpt = "auto",
     seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation (scale, shift, decimation variants).")] = True,
@@ -78,15 +109,22 @@ def train_autoencoder_cmd(
     under torchrun for DDP. Checkpoints (safetensors + JSON) land in OUT/checkpoint.
     """
     from .autoencoder_run import train_autoencoder
-    from .training import TrainConfig
 
     if preset not in ("tiny", "paper"):
         _fail("--preset must be tiny or paper")
-    config = TrainConfig(max_steps=max_steps, batch_size=batch_size, grad_accum=grad_accum, lr=lr,
-                         warmup_steps=warmup_steps, device=device, seed=seed,
-                         checkpoint_every=checkpoint_every, log_every=log_every)
+    if face_graph not in (None, "edge", "vertex"):
+        _fail("--face-graph must be edge or vertex")
+    if commitment_reduction not in (None, "sum", "mean"):
+        _fail("--commitment-reduction must be sum or mean")
+    config = _train_config("autoencoder", preset, max_steps=max_steps, batch_size=batch_size, grad_accum=grad_accum,
+                           lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,
+                           weight_decay=weight_decay, device=device, seed=seed,
+                           checkpoint_every=checkpoint_every, log_every=log_every)
+    model_options = {"face_graph": face_graph, "commitment_weight": commitment_weight,
+                     "commitment_reduction": commitment_reduction}
     try:
-        trainer = train_autoencoder(data, out, preset, config, augment=augment, resume=resume)
+        trainer = train_autoencoder(data, out, preset, config, augment=augment, resume=resume,
+                                    model_options={k: v for k, v in model_options.items() if v is not None})
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         _fail(str(e))
     if trainer.dist.main:
@@ -98,15 +136,18 @@ def train_gpt_cmd(
     data: DataOpt,
     autoencoder: Annotated[Path, typer.Option(exists=True, file_okay=False, help="A trained autoencoder run (frozen; its codes are the tokens).")],
     out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, curves.")],
-    preset: Annotated[str, typer.Option(help="'tiny' (CPU) or 'paper' (24 layers, 16 heads, 768 wide, context 4608).")] = "tiny",
+    preset: Annotated[str, typer.Option(help="'tiny' (CPU), 'paper' (24 layers, 16 heads, 768 wide, context 4608: at most 767 faces) or 'paper-800' (context 4802: the dataset's 800 faces).")] = "tiny",
     tokens: Annotated[str, typer.Option(help="'codes' (the paper) or 'coordinates' (the naive 9 tokens per face baseline).")] = "codes",
     category: Annotated[Optional[list[str]], typer.Option("--categories", help="Only these categories (fine-tuning; repeatable).")] = None,
     init_from: Annotated[Optional[Path], typer.Option(help="Start from this GPT run's weights (pretrain -> fine-tune).")] = None,
     max_steps: Annotated[int, typer.Option(min=1)] = 1000,
     batch_size: Annotated[int, typer.Option(min=1)] = 8,
     grad_accum: Annotated[int, typer.Option(min=1, help="Effective batch = batch-size x grad-accum x GPUs; paper: 64.")] = 8,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate (paper: 1e-4).")] = 1e-4,
-    warmup_steps: Annotated[int, typer.Option(min=0)] = 0,
+    lr: LrOpt = None,
+    warmup_steps: WarmupOpt = None,
+    schedule: ScheduleOpt = None,
+    min_lr: MinLrOpt = None,
+    weight_decay: WeightDecayOpt = None,
     device: DeviceOpt = "auto",
     seed: Annotated[int, typer.Option()] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation before encoding.")] = True,
@@ -120,13 +161,13 @@ def train_gpt_cmd(
     context (whole faces), one drawn per mesh and step.
     """
     from .gpt_run import train_gpt
-    from .training import TrainConfig
 
-    if preset not in ("tiny", "paper") or tokens not in ("codes", "coordinates"):
-        _fail("--preset must be tiny or paper, --tokens codes or coordinates")
-    config = TrainConfig(max_steps=max_steps, batch_size=batch_size, grad_accum=grad_accum, lr=lr,
-                         warmup_steps=warmup_steps, device=device, seed=seed,
-                         checkpoint_every=checkpoint_every, log_every=log_every)
+    if preset not in ("tiny", "paper", "paper-800") or tokens not in ("codes", "coordinates"):
+        _fail("--preset must be tiny, paper or paper-800, --tokens codes or coordinates")
+    config = _train_config("gpt", preset, max_steps=max_steps, batch_size=batch_size, grad_accum=grad_accum,
+                           lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,
+                           weight_decay=weight_decay, device=device, seed=seed,
+                           checkpoint_every=checkpoint_every, log_every=log_every)
     try:
         trainer = train_gpt(data, autoencoder, out, preset, config, tokens=tokens, categories=category,
                             init_from=init_from, augment=augment, resume=resume)
@@ -141,20 +182,24 @@ def sample(
     run: RunArg,
     out: Annotated[Path, typer.Option(help="Directory for sample-NNNN.obj and manifest.jsonl.")],
     num: Annotated[int, typer.Option(min=1, help="Meshes to generate.")] = 4,
-    temperature: Annotated[float, typer.Option(min=0.0, help="0 = greedy.")] = 1.0,
-    top_k: Annotated[Optional[int], typer.Option(min=1)] = None,
-    top_p: Annotated[Optional[float], typer.Option(min=0.0, max=1.0)] = None,
-    beam: Annotated[int, typer.Option(min=0, help="Beam width (0: sampling).")] = 0,
+    temperature: TemperatureOpt = 1.0,
+    top_k: TopKOpt = None,
+    top_p: TopPOpt = None,
+    beam: BeamOpt = 6,
     seed: Annotated[int, typer.Option(help="Same seed, same meshes.")] = 0,
-    batch_size: Annotated[int, typer.Option(min=1, help="Sequences generated together.")] = 8,
+    batch_size: Annotated[int, typer.Option(min=1, help="Sequences generated together (sampling; beams run one mesh at a time).")] = 8,
+    merge_distance: MergeOpt = 0.01,
     device: DeviceOpt = "auto",
 ) -> None:
-    """Generate meshes: sample codes with a KV cache until END (only at a face boundary) or the
-    context limit, decode them with the VQ decoder, merge vertices, write OBJ + manifest.jsonl."""
+    """Generate meshes: beam sampling of width 6 by default (the paper samples with beam search;
+    width 6 is the authors'), or --beam 0 for plain sampling (the authors' alternative: --top-k
+    200 --top-p 0.95); codes with a KV cache until END (only at a face boundary) or the context
+    limit, decoded by the VQ decoder, close vertices merged; writes OBJ + manifest.jsonl."""
     from .gpt_run import sample_meshes
 
     try:
-        records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size)
+        records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size,
+                                merge_distance=merge_distance)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"wrote {len(records)} meshes to {out}", err=True)
@@ -166,19 +211,23 @@ def complete(
     partial: Annotated[Path, typer.Option(exists=True, dir_okay=False, help="A partial mesh (OBJ/PLY/OFF/STL/GLB).")],
     out: Annotated[Path, typer.Option(help="Directory for completion-NNNN.obj and manifest.jsonl.")],
     num: Annotated[int, typer.Option(min=1)] = 4,
-    temperature: Annotated[float, typer.Option(min=0.0)] = 1.0,
-    top_k: Annotated[Optional[int], typer.Option(min=1)] = None,
-    top_p: Annotated[Optional[float], typer.Option(min=0.0, max=1.0)] = None,
+    temperature: TemperatureOpt = 1.0,
+    top_k: TopKOpt = None,
+    top_p: TopPOpt = None,
+    beam: BeamOpt = 6,
     up_axis: Annotated[str, typer.Option(help="Vertical axis of the partial mesh's file.")] = "y",
     seed: Annotated[int, typer.Option()] = 0,
+    merge_distance: MergeOpt = 0.01,
     device: DeviceOpt = "auto",
 ) -> None:
-    """Complete a partial mesh: normalise, order and encode it, use its codes as the prefix, sample."""
+    """Complete a partial mesh: normalise, order and encode it, use its codes as the prefix, then
+    beam-sample (default width 6) or sample (--beam 0) the rest; close vertices merged."""
     from .gpt_run import partial_prefix, sample_meshes
 
     try:
         prefix = partial_prefix(run, partial, up_axis=up_axis, device=device)
-        records = sample_meshes(run, out, num, temperature, top_k, top_p, 0, seed, device, prefix=prefix, stem="completion")
+        records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, prefix=prefix,
+                                stem="completion", merge_distance=merge_distance)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"wrote {len(records)} completions of {partial} ({len(prefix)} prefix tokens) to {out}", err=True)
@@ -339,13 +388,15 @@ def reconstruct(
     out: Annotated[Path, typer.Option(help="Directory for <id>.orig.obj and <id>.recon.obj.")],
     split: Annotated[str, typer.Option(help="train, test, pretrain or all.")] = "test",
     limit: Annotated[int, typer.Option(min=0, help="At most this many meshes (0: all).")] = 0,
+    merge_distance: MergeOpt = 0.01,
     device: DeviceOpt = "auto",
 ) -> None:
     """Encode and decode meshes; write the reconstruction (close vertices merged) beside the original."""
     from .autoencoder_run import reconstruct as run_reconstruct
 
     try:
-        n = run_reconstruct(run, data, out, None if split == "all" else split, limit, device=device)
+        n = run_reconstruct(run, data, out, None if split == "all" else split, limit, device=device,
+                            merge_distance=merge_distance)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"wrote {n} reconstructions to {out}", err=True)

@@ -150,7 +150,9 @@ class GPTConfig:
 
     @classmethod
     def preset(cls, name: str) -> GPTConfig:
-        """``"paper"``: the defaults above (codes of the paper's autoencoder). ``"tiny"``: a
+        """``"paper"``: the defaults above (codes of the paper's autoencoder); ``"paper-800"``:
+        the same with a context of 4802, so that training and generation reach the dataset's
+        800-face limit (the paper's 4608 stop at 767 faces). ``"tiny"``: a
         CPU-sized model for tests and smoke runs, sized for the autoencoder's ``"tiny"`` preset
         (codebook 256, code_dim 32)."""
         if name not in PRESETS:
@@ -185,6 +187,9 @@ class GPTConfig:
 
 PRESETS = {
     "paper": GPTConfig(),
+    # The paper's model with a context that holds the dataset's 800-face meshes whole: 6 x 800
+    # codes + START + END = 4802 positions (the paper's 4608 hold 767 faces).
+    "paper-800": GPTConfig(context_length=4802),
     "tiny": GPTConfig(
         vocab_size=257, code_dim=32, context_length=1536, n_layer=2, n_head=4, n_embd=128
     ),
@@ -306,11 +311,22 @@ class KVCache:
         self.length += t
 
     def reorder(self, index: torch.Tensor) -> None:
-        """Keep (and repeat) batch rows ``index``, for beam search."""
+        """Keep (and repeat) batch rows ``index``, for beam search.
+
+        Only the ``length`` filled columns are copied (the paper-size buffers hold 4608 columns
+        of 24 layers: copying all of them cost ~4 GB of traffic per beam step); the same number
+        of rows is rewritten in place, another number gets new buffers of the same capacity.
+        """
+        n = self.length
         for cache in (self.keys, self.values):
             for i, x in enumerate(cache):
-                if x is not None:
-                    cache[i] = x.index_select(0, index)
+                if x is None:
+                    continue
+                kept = x[:, :, :n].index_select(0, index)  # (A', nh, n, hs)
+                if len(index) != x.shape[0]:
+                    x = x.new_empty(len(index), *x.shape[1:])
+                    cache[i] = x
+                x[:, :, :n] = kept
 
 
 class CausalSelfAttention(nn.Module):
@@ -692,6 +708,8 @@ class GPT(nn.Module):
         max_new_tokens: int,
         prefix: Sequence[int] | None = None,
         num_return: int = 1,
+        temperature: float = 0.0,
+        generator: torch.Generator | None = None,
     ) -> list[tuple[list[int], float]]:
         """The likeliest sequences by total log-probability (beam search, the paper's sampling).
 
@@ -700,6 +718,13 @@ class GPT(nn.Module):
         END to the finished list, and stops when no unfinished beam can still beat the
         ``num_return``-th best finished one (log-probabilities only fall as a sequence grows).
 
+        ``temperature`` > 0 makes it *beam sampling* (the paper: "beam sampling"): the beams
+        kept at each step are the best by their log-probability plus ``temperature`` x Gumbel
+        noise accumulated along the beam (drawn from ``generator``), so that, like ancestral
+        sampling at width 1, each call with a fresh generator state explores another part of
+        the distribution; finished sequences are still ranked by their true log-probability.
+        ``temperature`` 0 is the plain deterministic beam search.
+
         Returns up to ``num_return`` ``(tokens, log_prob)`` best first: tokens as
         :meth:`generate` returns them (prefix, codes, END), log_prob of the tokens after the
         prefix. If ``max_new_tokens`` runs out, unfinished beams fill the list.
@@ -707,6 +732,8 @@ class GPT(nn.Module):
         c = self.config
         if width < 1 or num_return < 1 or num_return > width:
             raise ValueError("need 1 <= num_return <= width")
+        if temperature < 0:
+            raise ValueError("temperature must be >= 0")
         was_training = self.training
         self.eval()
         try:
@@ -721,17 +748,24 @@ class GPT(nn.Module):
             idx = torch.tensor([[c.start_token, *start]], dtype=torch.long, device=device)
             logits = self._run(idx, torch.arange(p0 + 1, device=device)[None], cache)[:, -1]  # (1, V)
             alive: list[list[int]] = [list(start)]
-            scores = torch.zeros(1, device=device)  # (A,)
+            scores = torch.zeros(1, device=device)  # (A,) true log-probabilities
+            noisy = torch.zeros(1, device=device)  # (A,) the selection scores (= scores at temperature 0)
             finished: list[tuple[list[int], float]] = []
             for step in range(steps):
                 pos = torch.full((len(alive),), p0 + step, dtype=torch.long, device=device)
                 logp = self.constrain_logits(logits, pos).float().log_softmax(-1)  # (A, V)
                 candidates = (scores[:, None] + logp).reshape(-1)  # (A * V,)
+                selection = (noisy[:, None] + logp).reshape(-1)  # (A * V,)
+                if temperature > 0:
+                    u = torch.rand(selection.shape, device=device, generator=generator)
+                    gumbel = -torch.log(-torch.log(u.clamp(1e-20, 1.0 - 1e-7)))
+                    selection = selection + temperature * gumbel
                 # At most one END per beam, so 2 * width candidates hold width unfinished ones.
-                best = torch.topk(candidates, min(2 * width, candidates.numel()))
-                origins, tokens, new_scores = [], [], []
-                for score, flat in zip(best.values.tolist(), best.indices.tolist()):
-                    if score == float("-inf"):
+                best = torch.topk(selection, min(2 * width, selection.numel()))
+                origins, tokens, new_scores, new_noisy = [], [], [], []
+                true_scores = candidates[best.indices].tolist()
+                for sel, flat, score in zip(best.values.tolist(), best.indices.tolist(), true_scores):
+                    if sel == float("-inf"):
                         break
                     beam, token = divmod(flat, c.vocab_size)
                     if token == c.end_token:
@@ -740,13 +774,15 @@ class GPT(nn.Module):
                         origins.append(beam)
                         tokens.append(token)
                         new_scores.append(score)
+                        new_noisy.append(sel)
                 finished = sorted(finished, key=lambda f: -f[1])[:width]
                 if not origins:  # every beam had to end (the face limit)
                     alive, scores = [], scores[:0]
                     break
                 alive = [alive[o] + [t] for o, t in zip(origins, tokens)]
                 scores = torch.tensor(new_scores, device=device)
-                if len(finished) >= num_return and new_scores[0] <= finished[num_return - 1][1]:
+                noisy = torch.tensor(new_noisy, device=device)
+                if len(finished) >= num_return and max(new_scores) <= finished[num_return - 1][1]:
                     break
                 if step == steps - 1:
                     break

@@ -17,7 +17,7 @@ from torch import nn
 from meshgpt_data.export import obj_text
 
 from .autoencoder import MeshAutoencoder
-from .autoencoder_run import checkpoint_of, soup_to_mesh
+from .autoencoder_run import MERGE_DISTANCE, checkpoint_of, soup_to_mesh
 from .data import MeshTokenDataset, collate_meshes, mesh_item
 from .gpt import GPT, GPTConfig, collate_examples, training_example, training_windows
 from .training import TrainConfig, Trainer, init_distributed, load_weights, resolve_device
@@ -130,6 +130,7 @@ def train_gpt(
         source = MeshGPTRun.load(init_from)
         if source.gpt.config.to_dict() != gpt_config.to_dict():
             raise ValueError(f"--init-from {init_from} has another GPT configuration")
+        check_same_autoencoder(source.autoencoder, ae, f"--init-from {init_from}", f"--autoencoder {autoencoder}")
         model.gpt.load_state_dict(source.gpt.state_dict())
     dataset = MeshTokenDataset(data, split=list(splits), category=categories, augment=augment, seed=config.seed)
     if len(dataset) == 0:
@@ -141,9 +142,24 @@ def train_gpt(
     return trainer
 
 
-def tokens_to_mesh(model: MeshGPTRun, tokens: list[int]) -> tuple[np.ndarray, np.ndarray]:
+def check_same_autoencoder(source: MeshAutoencoder, target: MeshAutoencoder, source_name: str, target_name: str) -> None:
+    """Refuse to carry a GPT over to another autoencoder: its inputs are the frozen codebook
+    and its outputs that autoencoder's codes, so both must be the same model (config and every
+    weight and buffer, the codebook included). ValueError naming what differs."""
+    if source.config.to_dict() != target.config.to_dict():
+        raise ValueError(f"{source_name} was trained on the codes of an autoencoder with another configuration than {target_name}")
+    a, b = source.state_dict(), target.state_dict()
+    differ = sorted(k for k in a if k not in b or a[k].shape != b[k].shape or not torch.equal(a[k].cpu(), b[k].cpu()))
+    if differ:
+        raise ValueError(
+            f"{source_name} was trained on the codes of another autoencoder than {target_name} "
+            f"({len(differ)} tensors differ, e.g. {differ[0]}); fine-tune with the autoencoder it was trained on"
+        )
+
+
+def tokens_to_mesh(model: MeshGPTRun, tokens: list[int], merge_distance: float = MERGE_DISTANCE) -> tuple[np.ndarray, np.ndarray]:
     """Decode one generated sequence (whole faces; END and anything after it dropped) into a
-    welded mesh."""
+    welded mesh, close vertices merged (:func:`~meshgpt_model.autoencoder_run.soup_to_mesh`)."""
     per_face = model.per_face
     end = model.gpt.config.end_token
     if end in tokens:
@@ -158,7 +174,12 @@ def tokens_to_mesh(model: MeshGPTRun, tokens: list[int]) -> tuple[np.ndarray, np
         coords = model.autoencoder.decode_codes(t.to(device), torch.ones(1, n, dtype=torch.bool, device=device))["coordinates"][0].cpu().numpy()
     else:
         coords = t[0].numpy()
-    return soup_to_mesh(coords, levels)
+    return soup_to_mesh(coords, levels, merge_distance)
+
+
+#: The CLI's default beam width: the paper samples with beam search ("beam sampling"), the
+#: authors' code with width 6.
+DEFAULT_BEAM = 6
 
 
 @torch.no_grad()
@@ -166,8 +187,19 @@ def sample_meshes(
     run: str | Path, out: str | Path, num: int = 4, temperature: float = 1.0, top_k: int | None = None,
     top_p: float | None = None, beam: int = 0, seed: int = 0, device: str = "auto", batch_size: int = 8,
     prefix: list[int] | None = None, stem: str = "sample", progress: bool = True,
+    merge_distance: float = MERGE_DISTANCE,
 ) -> list[dict]:
-    """Generate ``num`` meshes, write ``out/<stem>-<i>.obj`` and ``out/manifest.jsonl``."""
+    """Generate ``num`` meshes, write ``out/<stem>-<i>.obj`` and ``out/manifest.jsonl``.
+
+    ``beam`` 0 samples (``temperature``, ``top_k``, ``top_p``); ``beam`` W > 0 runs beam
+    sampling of width W per mesh (:meth:`GPT.beam_search` with ``temperature`` as the scale of
+    its Gumbel noise: one seed gives the same ``num`` meshes every time, different from one
+    another; ``temperature`` 0 is deterministic beam search, every mesh the same).
+    Decoded meshes have their close vertices merged (``merge_distance``, a fraction of the
+    bounding-box diagonal; 0: equal bins only).
+    """
+    if beam and (top_k is not None or top_p is not None):
+        raise ValueError("top-k/top-p apply to sampling; beam search (--beam > 0) does not use them (pass --beam 0)")
     dev = resolve_device(device)
     model = MeshGPTRun.load(run, dev)
     out = Path(out)
@@ -187,13 +219,14 @@ def sample_meshes(
             n = 1 if beam else min(batch_size, num - done)
             t = time.perf_counter()
             if beam:
-                seqs = [model.gpt.beam_search(beam, max_new, prefix=prefix)[0][0]]
+                seqs = [model.gpt.beam_search(beam, max_new, prefix=prefix, temperature=temperature,
+                                              generator=generator)[0][0]]
             else:
                 seqs = model.gpt.generate(n, max_new, temperature=temperature, top_k=top_k, top_p=top_p,
                                           prefix=prefix, generator=generator)
             seconds = (time.perf_counter() - t) / len(seqs)
             for seq in seqs:
-                v, f = tokens_to_mesh(model, list(seq))
+                v, f = tokens_to_mesh(model, list(seq), merge_distance)
                 path = out / f"{stem}-{done:04d}.obj"
                 path.write_text(obj_text(v, f, f"meshgpt sample {done} from {run}"))
                 seq = list(seq)

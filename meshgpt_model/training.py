@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import random
 import time
@@ -38,7 +39,18 @@ from torch import nn
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings; the paper: AdamW, lr 1e-4, batch 64."""
+    """Optimisation settings; the paper: AdamW, lr 1e-4, batch 64. Per-model, per-preset
+    defaults: :func:`train_config` (:data:`TRAIN_PRESETS`).
+
+    The effective batch is ``batch_size * grad_accum * world size``: 8 x 8 = 64 (the paper's)
+    in one process, 64 x N under ``torchrun --nproc_per_node N`` (lower ``grad_accum`` to keep
+    64: 8 GPUs with ``--grad-accum 1``).
+
+    AdamW (:func:`build_optimizer`) decays only weight matrices: biases, norm layers and
+    embeddings (nn.Embedding tables, START/END vectors) get no weight decay. The learning rate
+    (:func:`lr_factor`): linear warm-up over ``warmup_steps``, then ``schedule`` "constant" or
+    "cosine" decay from ``lr`` to ``min_lr`` at ``decay_steps`` (0: ``max_steps``).
+    """
 
     max_steps: int = 1000
     #: Micro-batch per process; effective batch = batch_size * grad_accum * world size.
@@ -47,14 +59,31 @@ class TrainConfig:
     lr: float = 1e-4
     weight_decay: float = 0.01
     betas: tuple[float, float] = (0.9, 0.99)
-    #: Linear warm-up steps, then constant.
+    #: Linear warm-up steps, then ``schedule``.
     warmup_steps: int = 0
+    #: "constant" or "cosine" (to ``min_lr`` at ``decay_steps``).
+    schedule: str = "constant"
+    min_lr: float = 0.0
+    #: Steps the cosine spans, warm-up included (0: ``max_steps``).
+    decay_steps: int = 0
+    #: AdamW's AMSGrad variant (the authors' autoencoder).
+    amsgrad: bool = False
     grad_clip: float = 1.0
     seed: int = 0
     log_every: int = 10
     checkpoint_every: int = 500
     device: str = "auto"
     num_workers: int = 0
+
+    def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, not {self.schedule!r}")
+        if self.lr <= 0 or self.min_lr < 0 or self.min_lr > self.lr:
+            raise ValueError(f"need 0 <= min_lr ({self.min_lr}) <= lr ({self.lr}) and lr > 0")
+        if self.weight_decay < 0:
+            raise ValueError("weight_decay must be >= 0")
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"betas must be two numbers in [0, 1), not {self.betas}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -66,6 +95,87 @@ class TrainConfig:
         d = dict(d)
         d["betas"] = tuple(d.get("betas", (0.9, 0.99)))
         return cls(**d)
+
+
+SCHEDULES = ("constant", "cosine")
+
+#: Optimiser defaults per (model, preset). ``paper``: lr 1e-4 (paper); AdamW weight decay 0.1,
+#: warm-up 2,000 steps, cosine decay to 6e-5 (the authors' code, both models); AdamW betas
+#: (0.9, 0.95) for the GPT and AMSGrad with torch's betas (0.9, 0.999) for the autoencoder (the
+#: authors' code). ``tiny``: the values this code used before schedules existed (constant lr
+#: 1e-4, weight decay 0.01), GPT betas (0.9, 0.95); set per preset so that a small model can
+#: learn at its own scale.
+TRAIN_PRESETS: dict[tuple[str, str], dict] = {
+    ("autoencoder", "paper"): dict(lr=1e-4, weight_decay=0.1, betas=(0.9, 0.999), amsgrad=True,
+                                   warmup_steps=2000, schedule="cosine", min_lr=6e-5),
+    ("autoencoder", "tiny"): dict(lr=1e-4, weight_decay=0.01, betas=(0.9, 0.99), amsgrad=False,
+                                  warmup_steps=0, schedule="constant", min_lr=0.0),
+    ("gpt", "paper"): dict(lr=1e-4, weight_decay=0.1, betas=(0.9, 0.95), amsgrad=False,
+                           warmup_steps=2000, schedule="cosine", min_lr=6e-5),
+    ("gpt", "paper-800"): dict(lr=1e-4, weight_decay=0.1, betas=(0.9, 0.95), amsgrad=False,
+                               warmup_steps=2000, schedule="cosine", min_lr=6e-5),
+    ("gpt", "tiny"): dict(lr=1e-4, weight_decay=0.01, betas=(0.9, 0.95), amsgrad=False,
+                          warmup_steps=0, schedule="constant", min_lr=0.0),
+}
+
+
+def train_config(model: str, preset: str, **overrides) -> TrainConfig:
+    """A :class:`TrainConfig` from :data:`TRAIN_PRESETS` for ``model`` ("autoencoder" or "gpt")
+    and ``preset``; ``overrides`` that are not None replace preset values (a CLI option left
+    unset keeps the preset's). A ``min_lr`` above an overridden ``lr`` is lowered to it."""
+    if (model, preset) not in TRAIN_PRESETS:
+        known = sorted(p for m, p in TRAIN_PRESETS if m == model)
+        raise ValueError(f"no training preset {preset!r} for the {model}; choose from {known}")
+    values = dict(TRAIN_PRESETS[(model, preset)])
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    if overrides.get("min_lr") is None and values["min_lr"] > values["lr"]:
+        values["min_lr"] = values["lr"]
+    return TrainConfig(**values)
+
+
+def lr_factor(step: int, config: TrainConfig) -> float:
+    """The learning rate after ``step`` optimizer steps, as a fraction of ``config.lr``: linear
+    warm-up ``(step + 1) / warmup_steps``, then constant or a half cosine from 1 down to
+    ``min_lr / lr`` at ``decay_steps`` (0: ``max_steps``), flat after that."""
+    warm = max(config.warmup_steps, 0)
+    if warm and step < warm:
+        return (step + 1) / warm
+    if config.schedule == "constant":
+        return 1.0
+    end = config.decay_steps or config.max_steps
+    progress = min(max(step - warm, 0) / max(end - warm, 1), 1.0)
+    floor = config.min_lr / config.lr
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def no_weight_decay(module: nn.Module, name: str, parameter: nn.Parameter) -> bool:
+    """Biases, every parameter of a norm layer or an embedding table, and vectors (START/END
+    embeddings): weight decay would pull them to zero for no regularising benefit."""
+    norms = (nn.modules.batchnorm._BatchNorm, nn.LayerNorm, nn.GroupNorm, nn.modules.instancenorm._InstanceNorm)
+    return isinstance(module, (*norms, nn.Embedding)) or name.endswith("bias") or parameter.ndim < 2
+
+
+def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW parameter groups: trainable weight matrices with ``weight_decay``, everything
+    :func:`no_weight_decay` names without. A parameter shared by two modules is listed once."""
+    decay, plain, seen = [], [], set()
+    for module in model.modules():
+        for name, p in module.named_parameters(recurse=False):
+            if not p.requires_grad or id(p) in seen:
+                continue
+            seen.add(id(p))
+            (plain if no_weight_decay(module, name, p) else decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": plain, "weight_decay": 0.0}]
+
+
+def build_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.AdamW:
+    return torch.optim.AdamW(
+        parameter_groups(model, config.weight_decay), lr=config.lr, betas=tuple(config.betas), amsgrad=config.amsgrad
+    )
+
+
+def build_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
 
 
 def resolve_device(name: str | torch.device) -> torch.device:
@@ -254,13 +364,8 @@ class Trainer:
         self.model_config = model_config
         torch.manual_seed(config.seed)
         self.model = model.to(self.device)
-        self.optimizer = torch.optim.AdamW(
-            self.model.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
-        )
-        warmup = max(config.warmup_steps, 0)
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, lambda s: min(1.0, (s + 1) / warmup) if warmup else 1.0
-        )
+        self.optimizer = build_optimizer(self.model, config)
+        self.scheduler = build_scheduler(self.optimizer, config)
         self.step, self.epoch, self.offset = 0, 0, 0
         self.progress = progress
         if self.dist.world > 1:

@@ -83,7 +83,7 @@ def test_paper_preset_has_the_papers_numbers():
     assert c == AutoencoderConfig()
     assert c.encoder_widths[-1] == 576 and c.code_dim == 192  # appendix: 576 = 3 x 192
     assert (c.codebook_size, c.rq_depth, c.codes_per_face) == (16384, 2, 6)
-    assert (c.ema_decay, c.sample_temperature, c.commitment_weight) == (0.99, 0.1, 0.1)
+    assert (c.ema_decay, c.sample_temperature, c.commitment_weight) == (0.99, 0.1, 1.0)  # issue 13: the paper's weight
     assert c.decoder_blocks == (3, 4, 6, 3)  # ResNet-34
     assert c.levels == 128
 
