@@ -77,6 +77,7 @@ def _fail(message: str) -> None:
 TemperatureOpt = Annotated[float, typer.Option(min=0.0, help="Sampling temperature (0 = greedy); with --beam, the scale of the beam sampling's Gumbel noise (0 = deterministic beam search).")]
 TopKOpt = Annotated[Optional[int], typer.Option(min=1, help="Sampling only (--beam 0): keep the k likeliest tokens (the authors: 200).")]
 TopPOpt = Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="Sampling only (--beam 0): nucleus mass (the authors: 0.95).")]
+MaxFacesOpt = Annotated[int, typer.Option(min=0, help="Stop each mesh at this many faces, prefix included (0: the model's limit, 767 for the paper preset, 800 for paper-800).")]
 BeamOpt = Annotated[int, typer.Option(min=0, help="Beam width of beam sampling (default 6: the paper samples with beam search, width 6 is the authors'); 0: plain sampling.")]
 
 
@@ -189,6 +190,7 @@ def sample(
     seed: Annotated[int, typer.Option(help="Same seed, same meshes.")] = 0,
     batch_size: Annotated[int, typer.Option(min=1, help="Sequences generated together (sampling; beams run one mesh at a time).")] = 8,
     merge_distance: MergeOpt = 0.01,
+    max_faces: MaxFacesOpt = 0,
     device: DeviceOpt = "auto",
 ) -> None:
     """Generate meshes: beam sampling of width 6 by default (the paper samples with beam search;
@@ -199,7 +201,7 @@ def sample(
 
     try:
         records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size,
-                                merge_distance=merge_distance)
+                                merge_distance=merge_distance, max_faces=max_faces)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"wrote {len(records)} meshes to {out}", err=True)
@@ -218,6 +220,7 @@ def complete(
     up_axis: Annotated[str, typer.Option(help="Vertical axis of the partial mesh's file.")] = "y",
     seed: Annotated[int, typer.Option()] = 0,
     merge_distance: MergeOpt = 0.01,
+    max_faces: MaxFacesOpt = 0,
     device: DeviceOpt = "auto",
 ) -> None:
     """Complete a partial mesh: normalise, order and encode it, use its codes as the prefix, then
@@ -227,7 +230,7 @@ def complete(
     try:
         prefix = partial_prefix(run, partial, up_axis=up_axis, device=device)
         records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, prefix=prefix,
-                                stem="completion", merge_distance=merge_distance)
+                                stem="completion", merge_distance=merge_distance, max_faces=max_faces)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"wrote {len(records)} completions of {partial} ({len(prefix)} prefix tokens) to {out}", err=True)

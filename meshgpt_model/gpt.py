@@ -84,7 +84,8 @@ class GPTConfig:
       faces); the face-index table has ``max_faces + 1`` rows, the last for END's position.
     - ``context_length`` (4608), ``n_layer`` (24), ``n_head`` (16), ``n_embd`` (768): the paper's
       GPT2-medium-like transformer. 4608 positions hold 767 faces of codes (511 of coordinates);
-      longer meshes are trained in windows and generation stops there.
+      longer meshes are trained in windows and generation stops there. The ``paper-800``
+      preset's 4802 positions (6 x 800 + START + END) hold the dataset's 800 faces whole.
     - ``dropout`` 0.0 and ``bias`` True: not in the paper; GPT-2 has biases, dropout is the
       usual knob against overfitting when finetuning on one category.
     """
@@ -313,20 +314,18 @@ class KVCache:
     def reorder(self, index: torch.Tensor) -> None:
         """Keep (and repeat) batch rows ``index``, for beam search.
 
-        Only the ``length`` filled columns are copied (the paper-size buffers hold 4608 columns
-        of 24 layers: copying all of them cost ~4 GB of traffic per beam step); the same number
-        of rows is rewritten in place, another number gets new buffers of the same capacity.
+        Only the ``length`` filled columns are copied, once, straight into a fresh buffer of
+        the same capacity (the paper-size cache holds 4608 columns of 24 layers, ~4 GB in fp32:
+        copying all of it every beam step was the old cost; see ``bench/bench_beam.py``).
         """
         n = self.length
         for cache in (self.keys, self.values):
             for i, x in enumerate(cache):
                 if x is None:
                     continue
-                kept = x[:, :, :n].index_select(0, index)  # (A', nh, n, hs)
-                if len(index) != x.shape[0]:
-                    x = x.new_empty(len(index), *x.shape[1:])
-                    cache[i] = x
-                x[:, :, :n] = kept
+                new = x.new_empty(len(index), *x.shape[1:])  # (A', nh, max_length, hs), columns past n unset
+                torch.index_select(x[:, :, :n], 0, index, out=new[:, :, :n])
+                cache[i] = new
 
 
 class CausalSelfAttention(nn.Module):

@@ -187,9 +187,13 @@ def sample_meshes(
     run: str | Path, out: str | Path, num: int = 4, temperature: float = 1.0, top_k: int | None = None,
     top_p: float | None = None, beam: int = 0, seed: int = 0, device: str = "auto", batch_size: int = 8,
     prefix: list[int] | None = None, stem: str = "sample", progress: bool = True,
-    merge_distance: float = MERGE_DISTANCE,
+    merge_distance: float = MERGE_DISTANCE, max_faces: int = 0,
 ) -> list[dict]:
     """Generate ``num`` meshes, write ``out/<stem>-<i>.obj`` and ``out/manifest.jsonl``.
+
+    ``max_faces`` > 0 stops a mesh at that many faces (prefix included; a mesh cut there has
+    ``ended`` false), 0 at the model's limit (:attr:`GPTConfig.max_generated_faces`: 767 for
+    the paper preset's context, 800 for ``paper-800``).
 
     ``beam`` 0 samples (``temperature``, ``top_k``, ``top_p``); ``beam`` W > 0 runs beam
     sampling of width W per mesh (:meth:`GPT.beam_search` with ``temperature`` as the scale of
@@ -207,6 +211,12 @@ def sample_meshes(
     generator = torch.Generator(device=dev).manual_seed(seed)
     records = []
     max_new = model.gpt.config.context_length - 1 - len(prefix or [])
+    if max_faces < 0:
+        raise ValueError("max_faces must be >= 0 (0: the model's limit)")
+    if max_faces:
+        max_new = min(max_new, max_faces * model.per_face + 1 - len(prefix or []))
+        if max_new < 1:
+            raise ValueError(f"the prefix already holds {len(prefix or []) // model.per_face} faces, max_faces is {max_faces}")
     done = 0
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -231,7 +241,7 @@ def sample_meshes(
                 path.write_text(obj_text(v, f, f"meshgpt sample {done} from {run}"))
                 seq = list(seq)
                 rec = {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)), "tokens": len(seq),
-                       "ended": model.gpt.config.end_token in seq,
+                       "ended": model.gpt.config.end_token in seq, "beam": beam, "temperature": temperature,
                        "seconds": round(seconds, 4)}
                 manifest.write(json.dumps(rec) + "\n")
                 records.append(rec)

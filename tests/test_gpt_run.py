@@ -14,6 +14,16 @@ from meshgpt_model.cli import app  # noqa: E402
 from meshgpt_model.gpt_run import MeshGPTRun, tokens_to_mesh  # noqa: E402
 
 runner = CliRunner()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models gain nothing from intra-op threads; on a busy machine waiting OpenMP threads
+    make sampling many times slower (see tests/test_gpt.py)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 COMMON = ["--preset", "tiny", "--batch-size", "2", "--grad-accum", "1", "--lr", "1e-3", "--device", "cpu", "--log-every", "1"]
 
 
@@ -47,7 +57,7 @@ def test_gpt_run_holds_the_frozen_autoencoder(gpt, autoencoder):
 
 def test_sample_writes_meshes_and_manifest(gpt, tmp_path):
     out = tmp_path / "samples"
-    r = runner.invoke(app, ["sample", str(gpt), "--out", str(out), "--num", "3", "--seed", "1", "--device", "cpu"])
+    r = runner.invoke(app, ["sample", str(gpt), "--out", str(out), "--num", "3", "--seed", "1", "--beam", "0", "--device", "cpu"])
     assert r.exit_code == 0, r.output
     records = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
     assert len(records) == 3
@@ -59,7 +69,7 @@ def test_sample_writes_meshes_and_manifest(gpt, tmp_path):
         if rec["ended"]:
             assert (rec["tokens"] - 1) % run.per_face == 0  # END only at a face boundary
     again = tmp_path / "again"
-    runner.invoke(app, ["sample", str(gpt), "--out", str(again), "--num", "3", "--seed", "1", "--device", "cpu"])
+    runner.invoke(app, ["sample", str(gpt), "--out", str(again), "--num", "3", "--seed", "1", "--beam", "0", "--device", "cpu"])
     assert [(again / r["file"]).read_text() for r in records] == [(out / r["file"]).read_text() for r in records]
 
 
@@ -75,7 +85,7 @@ def test_complete_keeps_the_partial_mesh(gpt, tokenized, tmp_path):
     prefix = partial_prefix(gpt, partial, up_axis="z", device="cpu")
     assert len(prefix) % 6 == 0 and len(prefix) > 0
     r = runner.invoke(app, ["complete", str(gpt), "--partial", str(partial), "--out", str(tmp_path / "c"), "--num", "2",
-                            "--up-axis", "z", "--temperature", "0", "--device", "cpu"])
+                            "--up-axis", "z", "--temperature", "0", "--max-faces", str(len(prefix) // 6 + 4), "--device", "cpu"])
     assert r.exit_code == 0, r.output
     records = [json.loads(x) for x in (tmp_path / "c" / "manifest.jsonl").read_text().splitlines()]
     assert len(records) == 2 and all(rec["tokens"] >= len(prefix) for rec in records)
@@ -151,3 +161,45 @@ def test_long_sequences_train_as_windows(autoencoder, tokenized):
         assert length == config.context_length and start % 6 == 0
         seen.add(start)
     assert len(seen) > 1  # different windows are drawn
+
+
+def test_beam_samples_with_one_seed_differ_and_repeat(gpt, tmp_path, monkeypatch):
+    # Issue 13, bug 2: `--beam N --num M` wrote M identical meshes. The token sequences are
+    # compared (a 4-step autoencoder decodes many sequences to the same few faces).
+    import meshgpt_model.gpt_run as gpt_run
+
+    seen = []
+    decode = gpt_run.tokens_to_mesh
+    monkeypatch.setattr(gpt_run, "tokens_to_mesh", lambda model, tokens, *a: (seen.append(tuple(tokens)), decode(model, tokens, *a))[1])
+    args = ["sample", str(gpt), "--num", "3", "--beam", "3", "--seed", "0", "--max-faces", "6", "--device", "cpu"]
+    runs = []
+    for name in ("a", "b"):
+        seen.clear()
+        r = runner.invoke(app, [*args, "--out", str(tmp_path / name)])
+        assert r.exit_code == 0, r.output
+        runs.append(list(seen))
+    assert len(runs[0]) == 3 and len(set(runs[0])) == 3  # distinct
+    assert runs[1] == runs[0]  # reproducible
+    records = [json.loads(x) for x in (tmp_path / "a" / "manifest.jsonl").read_text().splitlines()]
+    assert all(rec["beam"] == 3 and rec["tokens"] <= 6 * 6 + 1 for rec in records)
+
+
+def test_sample_defaults_to_beam_sampling_of_width_6(gpt, tmp_path):
+    r = runner.invoke(app, ["sample", str(gpt), "--out", str(tmp_path), "--num", "1", "--max-faces", "2", "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    (rec,) = [json.loads(x) for x in (tmp_path / "manifest.jsonl").read_text().splitlines()]
+    assert rec["beam"] == 6 and rec["temperature"] == 1.0
+    r = runner.invoke(app, ["sample", str(gpt), "--out", str(tmp_path), "--top-k", "200", "--device", "cpu"])
+    assert r.exit_code == 2 and "--beam 0" in r.output
+
+
+def test_init_from_refuses_another_autoencoder(gpt, tokenized, tmp_path):
+    # Issue 13, bug 4: the GPT's frozen code table would be replaced by another run's codebook.
+    other = tmp_path / "ae2"
+    r = runner.invoke(app, ["train", "autoencoder", "--data", str(tokenized), "--out", str(other), "--max-steps", "1",
+                            *COMMON, "--seed", "1"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--autoencoder", str(other), "--out", str(tmp_path / "g"),
+                            "--init-from", str(gpt), "--max-steps", "1", *COMMON])
+    assert r.exit_code == 2 and "another autoencoder" in r.output
+    assert not (tmp_path / "g" / "checkpoint").exists()

@@ -37,6 +37,14 @@ def batch():
     return collate_meshes([item(m, i) for i, m in enumerate(meshes)])
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def model_for(config: AutoencoderConfig = TINY, seed: int = 0) -> MeshAutoencoder:
     torch.manual_seed(seed)
     return MeshAutoencoder(config)

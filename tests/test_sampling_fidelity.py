@@ -4,6 +4,7 @@ reorder, the 800-face context, the optimiser and schedule, close-vertex merging 
 Toy GPTs and tiny meshes on the CPU.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -14,15 +15,10 @@ from torch import nn
 
 from meshgpt_data.quantize import quantize_mesh
 from meshgpt_model.autoencoder_run import soup_to_mesh
+from meshgpt_model import training
 from meshgpt_model.gpt import GPT, GPTConfig, KVCache
-from meshgpt_model.training import (
-    TrainConfig,
-    build_optimizer,
-    build_scheduler,
-    lr_factor,
-    parameter_groups,
-    train_config,
-)
+
+TrainConfig = training.TrainConfig
 
 #: 32 codes + END, D = 6, 10 faces fit the context.
 CODES = GPTConfig(vocab_size=33, codes_per_face=6, code_dim=8, max_faces=12, context_length=64,
@@ -67,24 +63,46 @@ def test_beam_sampling_gives_distinct_reproducible_sequences():
 # -- departure 11: the KV cache reorder copies the filled columns only ------------------------------
 
 
-def test_kv_cache_reorder_moves_filled_columns_in_place():
-    cache = KVCache(n_layer=1, max_length=10)
-    k = torch.arange(3 * 2 * 4 * 5, dtype=torch.float32).reshape(3, 2, 4, 5)  # (B, nh, T, hs)
-    cache.update(0, k, -k)
-    cache.advance(4)
-    buffer = cache.keys[0]
-    buffer[:, :, 4:] = torch.arange(3.0)[:, None, None, None] + 1000  # beyond length: row markers
-    pointer = buffer.data_ptr()
+def test_kv_cache_reorder_copies_only_the_filled_columns():
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class CountWrites(TorchDispatchMode):
+        """Sums the elements every aten op of the reorder produces."""
+
+        def __init__(self):
+            super().__init__()
+            self.elements = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            if func.__name__.split(".")[0] not in ("empty", "new_empty", "slice", "select", "alias", "view", "detach"):
+                for t in out if isinstance(out, (tuple, list)) else [out]:
+                    if isinstance(t, torch.Tensor):
+                        self.elements += t.numel()
+            return out
+
+    b, nh, hs, capacity, filled = 3, 2, 5, 1000, 4
+    cache = KVCache(n_layer=2, max_length=capacity)
+    k = torch.arange(b * nh * filled * hs, dtype=torch.float32).reshape(b, nh, filled, hs)  # (B, nh, T, hs)
+    for layer in range(2):
+        cache.update(layer, k, -k)
+    cache.advance(filled)
     index = torch.tensor([2, 0, 0])
-    cache.reorder(index)
-    assert cache.keys[0].data_ptr() == pointer  # same rows: rewritten in place, no new buffer
-    assert torch.equal(cache.keys[0][:, :, :4], k[index])
-    assert torch.equal(cache.values[0][:, :, :4], -k[index])
-    assert torch.equal(cache.keys[0][:, :, 4:], buffer[:, :, 4:])  # the unfilled columns were not copied
-    assert torch.equal(cache.keys[0][:, 0, 5, 0], torch.tensor([1000.0, 1001.0, 1002.0]))
-    cache.reorder(torch.tensor([1, 1, 2, 0]))  # another row count: new buffers, same capacity
-    assert cache.keys[0].shape == (4, 2, 10, 5)
-    assert torch.equal(cache.keys[0][:, :, :4], k[index][[1, 1, 2, 0]])
+    with CountWrites() as counter:
+        cache.reorder(index)
+    # 2 layers x keys and values x the filled (B, nh, 4, hs) block; the whole buffers would be 250x more.
+    assert counter.elements == 2 * 2 * b * nh * filled * hs
+    for layer in range(2):
+        assert cache.keys[layer].shape == (3, nh, capacity, hs)  # the capacity is kept
+        assert torch.equal(cache.keys[layer][:, :, :filled], k[index])
+        assert torch.equal(cache.values[layer][:, :, :filled], -k[index])
+    cache.reorder(torch.tensor([1, 1, 2, 0]))  # another row count
+    assert cache.keys[0].shape == (4, nh, capacity, hs)
+    assert torch.equal(cache.keys[0][:, :, :filled], k[index][[1, 1, 2, 0]])
+    # The cache keeps working after a reorder: the next column lands after the filled ones.
+    nxt = torch.ones(4, nh, 1, hs)
+    keys, _ = cache.update(0, nxt, nxt)
+    assert keys.shape == (4, nh, filled + 1, hs) and torch.equal(keys[:, :, filled:], nxt)
 
 
 def test_beam_search_with_the_new_reorder_still_matches_full_scoring():
@@ -115,35 +133,35 @@ def test_paper_800_preset_generates_up_to_800_faces():
 
 def test_warmup_then_cosine_to_the_floor():
     c = TrainConfig(max_steps=1000, lr=1e-4, warmup_steps=100, schedule="cosine", min_lr=6e-5)
-    lrs = [c.lr * lr_factor(s, c) for s in range(1200)]
+    lrs = [c.lr * training.lr_factor(s, c) for s in range(1200)]
     assert lrs[0] == pytest.approx(1e-6) and lrs[49] == pytest.approx(5e-5) and lrs[99] == pytest.approx(1e-4)
     assert all(a <= b + 1e-15 for a, b in zip(lrs[:100], lrs[1:101]))  # rising during warm-up
     assert all(a >= b - 1e-15 for a, b in zip(lrs[100:1000], lrs[101:1001]))  # falling after
     assert lrs[550] == pytest.approx((1e-4 + 6e-5) / 2)  # half-way through the cosine
     assert lrs[1000] == pytest.approx(6e-5) and lrs[1199] == pytest.approx(6e-5)  # the floor
     constant = TrainConfig(warmup_steps=10)
-    assert [lr_factor(s, constant) for s in (0, 9, 10, 500)] == [0.1, 1.0, 1.0, 1.0]
+    assert [training.lr_factor(s, constant) for s in (0, 9, 10, 500)] == [0.1, 1.0, 1.0, 1.0]
     with pytest.raises(ValueError, match="schedule"):
         TrainConfig(schedule="linear")
 
 
 def test_presets_follow_the_authors_and_cli_options_override():
-    ae, gpt = train_config("autoencoder", "paper"), train_config("gpt", "paper")
+    ae, gpt = training.train_config("autoencoder", "paper"), training.train_config("gpt", "paper")
     assert (ae.lr, ae.warmup_steps, ae.schedule, ae.min_lr, ae.weight_decay, ae.amsgrad) == (1e-4, 2000, "cosine", 6e-5, 0.1, True)
     assert gpt.betas == (0.9, 0.95) and (gpt.schedule, gpt.min_lr, gpt.warmup_steps) == ("cosine", 6e-5, 2000)
-    assert train_config("gpt", "tiny").betas == (0.9, 0.95)
-    mine = train_config("gpt", "paper", lr=2e-3, warmup_steps=None, max_steps=50)
+    assert training.train_config("gpt", "tiny").betas == (0.9, 0.95)
+    mine = training.train_config("gpt", "paper", lr=2e-3, warmup_steps=None, max_steps=50)
     assert (mine.lr, mine.warmup_steps, mine.max_steps) == (2e-3, 2000, 50)
-    assert train_config("autoencoder", "paper", lr=1e-5).min_lr == 1e-5  # the floor never exceeds the peak
+    assert training.train_config("autoencoder", "paper", lr=1e-5).min_lr == 1e-5  # the floor never exceeds the peak
     with pytest.raises(ValueError, match="preset"):
-        train_config("gpt", "huge")
+        training.train_config("gpt", "huge")
 
 
 def test_no_weight_decay_on_biases_norms_and_embeddings():
     from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
 
     for model in (make_model(), MeshAutoencoder(AutoencoderConfig.preset("tiny"))):
-        decay, plain = parameter_groups(model, 0.1)
+        decay, plain = training.parameter_groups(model, 0.1)
         names = {id(p): n for n, p in model.named_parameters()}
         decayed = {names[id(p)] for p in decay["params"]}
         assert decay["weight_decay"] == 0.1 and plain["weight_decay"] == 0.0
@@ -154,26 +172,32 @@ def test_no_weight_decay_on_biases_norms_and_embeddings():
                             or isinstance(owner, (nn.Embedding, nn.LayerNorm, nn.BatchNorm1d)))
             assert (name not in decayed) == expect_plain, name
     gpt = make_model()
-    decayed = {n for n, p in gpt.named_parameters() if any(p is q for q in parameter_groups(gpt, 0.1)[0]["params"])}
+    decayed = {n for n, p in gpt.named_parameters() if any(p is q for q in training.parameter_groups(gpt, 0.1)[0]["params"])}
     assert "face_position.weight" not in decayed and "start_embedding" not in decayed
     assert "blocks.0.attn.c_attn.weight" in decayed and "code_proj.weight" in decayed
 
 
-def test_optimizer_and_scheduler_drive_the_learning_rate():
+def test_optimizer_and_scheduler_drive_the_learning_rate(tmp_path):
     model = make_model()
     c = TrainConfig(max_steps=20, lr=1e-3, warmup_steps=5, schedule="cosine", min_lr=1e-4, betas=(0.9, 0.95),
                     weight_decay=0.1)
-    opt = build_optimizer(model, c)
-    sched = build_scheduler(opt, c)
+    opt = training.build_optimizer(model, c)
+    sched = training.build_scheduler(opt, c)
     assert opt.defaults["betas"] == (0.9, 0.95)
     seen = []
     for _ in range(20):
         seen.append(opt.param_groups[0]["lr"])
         opt.step()
         sched.step()
-    assert seen == pytest.approx([1e-3 * lr_factor(s, c) for s in range(20)])
+    assert seen == pytest.approx([1e-3 * training.lr_factor(s, c) for s in range(20)])
     assert all(g["lr"] == opt.param_groups[0]["lr"] for g in opt.param_groups)
     assert math.isclose(opt.param_groups[0]["lr"], 1e-4)
+    # The trainer builds the same optimiser and schedule from its config.
+    trainer = training.Trainer(make_model(), {}, [], lambda items: items, tmp_path, dataclasses.replace(c, device="cpu"),
+                               progress=False)
+    assert [g["weight_decay"] for g in trainer.optimizer.param_groups] == [0.1, 0.0]
+    assert trainer.optimizer.param_groups[0]["betas"] == (0.9, 0.95)
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * training.lr_factor(0, c))
 
 
 # -- departure 9: close vertices merge after decoding ------------------------------------------------
