@@ -175,3 +175,32 @@ def test_commitment_is_the_papers_sum_over_levels_weight_one(batch):
     mean_model = model_for(dataclasses.replace(TINY, commitment_reduction="mean")).eval()
     mean_model.load_state_dict(model.state_dict())
     assert torch.allclose(mean_model(batch)["commit_loss"], out["commit_loss"] / TINY.rq_depth)
+
+
+# -- the CLI carries the new choices ------------------------------------------------------------------
+
+
+def test_train_autoencoder_cli_takes_face_graph_commitment_and_schedule(tokenized, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from meshgpt_model.cli import app
+    from meshgpt_model.training import TrainConfig, lr_factor
+
+    runner = CliRunner()
+    out = tmp_path / "ae"
+    args = ["train", "autoencoder", "--data", str(tokenized), "--out", str(out), "--preset", "tiny", "--max-steps", "4",
+            "--batch-size", "2", "--grad-accum", "1", "--device", "cpu", "--log-every", "1", "--lr", "1e-3",
+            "--face-graph", "vertex", "--commitment-reduction", "mean", "--commitment-weight", "0.5",
+            "--schedule", "cosine", "--warmup-steps", "2", "--min-lr", "1e-4", "--weight-decay", "0.05"]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    config = json.loads((out / "checkpoint" / "config.json").read_text())["config"]
+    assert (config["face_graph"], config["commitment_reduction"], config["commitment_weight"]) == ("vertex", "mean", 0.5)
+    train = TrainConfig.from_dict(json.loads((out / "train_config.json").read_text()))
+    assert (train.schedule, train.warmup_steps, train.min_lr, train.weight_decay) == ("cosine", 2, 1e-4, 0.05)
+    lrs = [float(row.split(",")[1]) for row in (out / "metrics.csv").read_text().splitlines()[1:]]
+    assert lrs == pytest.approx([1e-3 * lr_factor(s, train) for s in range(1, 5)])
+    bad = runner.invoke(app, [*args[:5], str(tmp_path / "x"), "--face-graph", "corner"])
+    assert bad.exit_code == 2 and "--face-graph must be edge or vertex" in bad.output
