@@ -30,8 +30,15 @@ class DecimateConfig:
     weld_tolerance: float = 1e-7
     #: Faces of this area or less (canonical units^2) are degenerate and dropped.
     min_face_area: float = 1e-12
-    #: Blender limited dissolve (bmesh.ops.dissolve_limit); the Decimate modifier's defaults.
-    delimit: tuple[str, ...] = ("NORMAL",)
+    #: Make the cleaned source's winding consistent (per patch, the winding of more area wins)
+    #: before decimating it; a consistently wound source is unchanged. See
+    #: :func:`meshgpt_data.geometry.make_winding_consistent`.
+    reorient_source: bool = True
+    #: Blender limited dissolve (bmesh.ops.dissolve_limit). The Decimate modifier's defaults in
+    #: bpy 4.5 (empty ``delimit``; only the ``mesh.dissolve_limited`` operator defaults to
+    #: ``{'NORMAL'}``, which stops at every edge of inconsistent winding, so an inconsistently
+    #: wound source barely decimates). Stored faces get the source's winding back afterwards.
+    delimit: tuple[str, ...] = ()
     use_dissolve_boundaries: bool = False
     #: Triangulation of the dissolved n-gons (bmesh.ops.triangulate), one method for everything.
     quad_method: str = "BEAUTY"

@@ -146,6 +146,74 @@ def clean_mesh(
     return remove_unreferenced_vertices(vertices, faces)
 
 
+def make_winding_consistent(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """Reverse faces so that neighbours across every manifold edge agree in winding.
+
+    Two faces sharing an edge (and no third face shares it) are consistently wound when they
+    traverse it in opposite directions. Within each patch of faces connected through such edges,
+    the winding that covers more area wins (ties: that of the patch's first face) and the faces
+    wound the other way are reversed; a consistently wound mesh is returned unchanged, and
+    separate patches (double-sided copies, parts meeting only at non-manifold edges) keep their
+    own windings. A non-orientable patch (Moebius-like) has no consistent winding and is left as
+    it is. Vectorised: connected components of the orientation double cover (scipy).
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int, without degenerate faces.
+
+    Returns ``faces : (F, 3)`` (same dtype; a reversed ``(a, b, c)`` becomes ``(a, c, b)``) and the
+    number of faces reversed.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    faces = np.asarray(faces)
+    n_faces = len(faces)
+    if n_faces < 2:
+        return faces, 0
+    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)  # (3F, 2)
+    owner = np.repeat(np.arange(n_faces), 3)
+    forward = directed[:, 0] < directed[:, 1]
+    low, high = directed.min(axis=1), directed.max(axis=1)
+    key = low * (int(directed.max()) + 1) + high
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    counts = np.diff(np.r_[starts, len(key)])
+    first = starts[counts == 2]  # manifold edges: exactly two face corners use them
+    a, b = order[first], order[first + 1]
+    fa, fb = owner[a], owner[b]
+    consistent = forward[a] != forward[b]
+    # Node f is face f as wound, node F + f the same face reversed. A consistent edge links
+    # f-g and F+f-F+g, an inconsistent one f-F+g and F+f-g: in an orientable patch the faces
+    # whose "as wound" node shares a component already agree with one another.
+    rows = np.r_[fa, fa + n_faces]
+    cols = np.r_[np.where(consistent, fb, fb + n_faces), np.where(consistent, fb + n_faces, fb)]
+    graph = coo_matrix(
+        (np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(2 * n_faces, 2 * n_faces)
+    )
+    n_labels, labels = connected_components(graph, directed=False)
+    as_wound, reversed_ = labels[:n_faces], labels[n_faces:]
+    patch = np.minimum(as_wound, reversed_)
+    side = as_wound == patch  # which of the patch's two windings this face has now
+    area = face_areas(vertices, faces)
+    area_low = np.bincount(patch, weights=np.where(side, area, 0.0), minlength=n_labels)
+    area_high = np.bincount(patch, weights=np.where(side, 0.0, area), minlength=n_labels)
+    first_face = np.full(n_labels, n_faces)
+    np.minimum.at(first_face, patch, np.arange(n_faces))
+    first_side = np.zeros(n_labels, dtype=bool)
+    seen = first_face < n_faces
+    first_side[seen] = side[first_face[seen]]
+    keep_low = np.where(area_low != area_high, area_low > area_high, first_side)
+    flip = (as_wound != reversed_) & (side != keep_low[patch])
+    if not flip.any():
+        return faces, 0
+    out = faces.copy()
+    out[flip] = out[flip][:, [0, 2, 1]]
+    return out, int(flip.sum())
+
+
 def to_canonical_frame(vertices: np.ndarray, up_axis: str = "y") -> np.ndarray:
     """Rotate ``up_axis`` onto z, centre the bounding box at the origin, scale its longest side to 1.
 

@@ -13,7 +13,7 @@ from . import blender  # noqa: I001  (bpy must be imported before pymeshlab)
 from . import hausdorff
 from .config import DecimateConfig
 from .discovery import ModelEntry
-from .geometry import GeometryError, clean_mesh, mesh_digest
+from .geometry import GeometryError, clean_mesh, make_winding_consistent, mesh_digest
 from .reading import load_clean_mesh
 from .results import ModelResult, Variant
 
@@ -77,6 +77,37 @@ def select_variants(measured, delta: float, max_faces: int):
     return selected, augmentation
 
 
+def orient_variants(vertices, faces, chosen):
+    """Give every face of the chosen variants the winding of the source surface it lies on.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, the cleaned (and reoriented) source.
+    faces : (F, 3) int
+    chosen : ``(angle, distance, vertices, faces)`` tuples, the selected variant first.
+
+    Blender's dissolve does not keep orientation (see :func:`blender.dissolve_sweep`), so each
+    face of a decimated variant is compared with the nearest source faces
+    (:class:`blender.SourceSurface`) and reversed where they face the other way. The original
+    (angle 0) is the source itself and stays as it is. Winding changes neither distance nor
+    face count, so this runs after selection, on what is stored only; a variant that becomes
+    equal to an earlier one is dropped. Returns ``(oriented tuples, faces reversed)``.
+    """
+    surface = None
+    out, seen, reversed_total = [], set(), 0
+    for angle, distance, v, f in chosen:
+        if angle > 0:
+            if surface is None:
+                surface = blender.SourceSurface(vertices, faces)
+            f, n = surface.orient(v, f)
+            reversed_total += n
+        key = mesh_digest(v, f)
+        if key not in seen:
+            seen.add(key)
+            out.append((angle, distance, v, f))
+    return out, reversed_total
+
+
 def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateConfig) -> ModelResult:
     """Run the whole selection for one model; bad input becomes a rejection, never an exception."""
     result = ModelResult(entry.id, entry.category, entry.path)
@@ -96,6 +127,10 @@ def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateCo
         return result
     t1 = time.perf_counter()
     result.timings["load"] = t1 - t0
+    if config.reorient_source:
+        faces, _ = make_winding_consistent(vertices, faces)
+        t1 = time.perf_counter()
+        result.timings["reorient"] = t1 - t0 - result.timings["load"]
     variants = decimation_variants(vertices, faces, config, result.timings)
     t2 = time.perf_counter()
 
@@ -145,7 +180,10 @@ def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateCo
             f"selected variant (angle {selected[0]:g}, Hausdorff {selected[1]:.4g}) has "
             f"{len(selected[3])} faces > {config.max_faces}"
         )
-    else:
-        result.variants = [Variant(a, d, v, f) for a, d, v, f in [selected, *augmentation]]
+        result.timings["hausdorff"] = t3 - t2
+        return result
     result.timings["hausdorff"] = t3 - t2
+    stored, _ = orient_variants(vertices, faces, [selected, *augmentation])
+    result.variants = [Variant(a, d, v, f) for a, d, v, f in stored]
+    result.timings["orient"] = time.perf_counter() - t3
     return result
