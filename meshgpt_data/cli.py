@@ -44,6 +44,13 @@ def parse_angles(text: str) -> tuple[float, ...]:
     return tuple(sorted(set(angles)))
 
 
+def parse_delimit(text: str) -> tuple[str, ...]:
+    """``"none"`` (or empty) for no delimit, else comma-separated flags such as ``"normal"``."""
+    if text.strip().lower() in ("", "none"):
+        return ()
+    return tuple(part.strip().upper() for part in text.split(",") if part.strip())
+
+
 @app.command()
 def sample(
     out: Annotated[Path, typer.Argument(help="Directory to write the ShapeNetCore v2-style tree to.")],
@@ -123,6 +130,7 @@ def decimate(
     max_faces: Annotated[int, typer.Option(min=1, help="Keep a model only if its selected variant has at most this many faces.")] = 800,
     angles: Annotated[str, typer.Option(help="Dissolve angles in degrees: a range '1-60', a list '1,5,10', or both.")] = "1-60",
     up_axis: Annotated[str, typer.Option(help="Vertical axis of the source files (ShapeNet: y); it becomes z.")] = "y",
+    delimit: Annotated[str, typer.Option(help="Blender dissolve delimit: 'none' (default, the Decimate modifier's) or 'normal', which stops at edges of inconsistent winding.")] = "none",
     hausdorff_samples: Annotated[int, typer.Option(min=0, help="Edge+face samples per direction, besides every vertex.")] = 4000,
     shard_size: Annotated[int, typer.Option(min=1, help="Models per shard.")] = 256,
     timeout: Annotated[float, typer.Option(min=1, help="Seconds per model before it is recorded as 'timeout'.")] = 300.0,
@@ -150,6 +158,7 @@ def decimate(
             delta=delta,
             max_faces=max_faces,
             up_axis=up_axis,
+            delimit=parse_delimit(delimit),
             hausdorff_samples=hausdorff_samples,
             shard_size=shard_size,
             timeout=timeout,

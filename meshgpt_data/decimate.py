@@ -117,6 +117,10 @@ class _Run:
                     "quad_method": config.quad_method,
                     "ngon_method": config.ngon_method,
                 },
+                "orientation": "source winding made consistent per patch (the winding of more "
+                "area wins) when reorient_source; each face of a stored decimated variant is "
+                "reversed where the nearest source faces (Blender BVH, 4 points per face) face "
+                "the other way; faces over double-sided source keep their winding",
                 "hausdorff": {
                     "library": "pymeshlab get_hausdorff_distance, both directions",
                     "sampling": "every vertex + hausdorff_samples points (half on edges, "

@@ -27,7 +27,8 @@ def test_dataset_contents(decimated, sample_tree):
     assert index["complete"] and index["discovered"] == 8
     assert index["config"]["delta"] == 0.01 and index["config"]["max_faces"] == 800
     assert index["provenance"]["worker_versions"]["blender"].startswith("4.5")
-    assert index["provenance"]["blender_dissolve"]["delimit"] == ["NORMAL"]
+    assert index["provenance"]["blender_dissolve"]["delimit"] == []
+    assert index["config"]["reorient_source"] is True
     assert index["source_root"] == str(sample_tree.resolve())
     assert [s["name"] for s in index["shards"]] == ["shard-00000", "shard-00001", "shard-00002"]
     assert index["totals"]["kept"] + index["totals"]["rejected"] == 8

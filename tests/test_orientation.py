@@ -7,9 +7,13 @@ import pytest
 import trimesh
 from trimesh.proximity import closest_point
 
+from typer.testing import CliRunner
+
 from conftest import PYMESHLAB_MESHES
 from meshgpt_data import blender, process
+from meshgpt_data.cli import app
 from meshgpt_data.config import DecimateConfig
+from meshgpt_data.dataset import DecimatedDataset
 from meshgpt_data.discovery import discover
 from meshgpt_data.geometry import clean_mesh, make_winding_consistent
 from meshgpt_data.process import process_model
@@ -225,3 +229,27 @@ def test_source_with_30_percent_flipped_faces_decimates_like_the_consistent_one(
     stuck = process_model(flipped, root, as_given)
     assert not stuck.kept and stuck.reason == "too_many_faces"
     assert len(result.variants[0].faces) * 4 < len(f)
+
+
+# -- the setting: CLI, provenance, resume ---------------------------------------------------
+
+
+def test_cli_delimit_is_recorded_and_resume_refuses_another(decimated, sample_tree, tmp_path):
+    """The fixture was written with the defaults (delimit empty); resuming it with
+    ``--delimit normal`` is refused like any other changed setting, ``--delimit none`` resumes."""
+    import shutil
+
+    copy = tmp_path / "ds"
+    shutil.copytree(decimated, copy)
+    base = ["decimate", str(sample_tree), "--out", str(copy), "--shard-size", "3",
+            "--timeout", "120", "--workers", "1", "--no-progress"]
+    r = CliRunner().invoke(app, [*base, "--delimit", "normal"])
+    assert r.exit_code == 2 and "delimit differ" in " ".join(r.output.split())
+    r = CliRunner().invoke(app, [*base, "--delimit", "upside-down"])
+    assert r.exit_code == 2 and "unknown delimit ['UPSIDE-DOWN']" in " ".join(r.output.split())
+    r = CliRunner().invoke(app, [*base, "--delimit", "none", "--json"])
+    assert r.exit_code == 0, r.output
+    assert '"processed": 0' in r.stdout
+    index = DecimatedDataset(copy).index
+    assert index["config"]["delimit"] == [] and index["config"]["reorient_source"] is True
+    assert "orientation" in index["provenance"]
