@@ -91,7 +91,7 @@ def measure(root: Path, flip: float, lift: int = 0) -> list[dict]:
     from meshgpt_data import blender
     from meshgpt_data.config import DecimateConfig
     from meshgpt_data.discovery import discover
-    from meshgpt_data.geometry import clean_mesh
+    from meshgpt_data.geometry import clean_mesh, make_winding_consistent
     from meshgpt_data.process import process_model
     from meshgpt_data.reading import load_clean_mesh
 
@@ -110,6 +110,8 @@ def measure(root: Path, flip: float, lift: int = 0) -> list[dict]:
                     row = {"model": e.id, "source": label, "setting": name,
                            "source_faces": int(len(truth_f))}
                     v, f, _ = load_clean_mesh(tree / path)
+                    if kw["reorient_source"]:
+                        f, _ = make_winding_consistent(v, f)
                     [(_, dv, df)] = blender.dissolve_sweep(
                         v.astype("float32"), f.astype("int32"), [5.0], delimit=kw["delimit"]
                     )
