@@ -20,12 +20,14 @@ Set ``MESHGPT_RENDER_ENGINE=workbench`` or ``=cycles`` to skip the probe.
 
 Edges
 -----
-Render engines do not draw viewport overlays, so edges are real geometry: each mesh gets a
-Wireframe modifier that keeps the original faces (light material) and adds a thin tube around
-every edge (dark material, via ``material_offset``). The wire thickness is chosen so that lines
-are about ``line_width`` pixels wide whatever the cell size; edges hidden behind surfaces are
-hidden (depth test), so what is seen is the visible wireframe over the shaded, flat-shaded
-surface.
+Render engines do not draw viewport overlays, so edges are drawn over the render: every edge
+of the mesh is projected with the same orthographic camera and drawn by Pillow as a straight
+line about ``line_width`` pixels wide (anti-aliased by drawing at 4x and downsampling), exactly
+from one projected corner to the other, so a sliver triangle shows as a sliver. Hidden parts are
+left out by a depth test: points along each edge, one per pixel, are visible when a ray from
+the camera (Blender's BVH tree of the mesh) reaches them before any other surface. (A Wireframe
+modifier, used before, puts a tube around each edge whose mitred corners shoot far out of sliver
+triangles: long spikes that read as broken geometry.)
 
 Process hygiene
 ---------------
@@ -53,6 +55,7 @@ from pathlib import Path
 import bpy  # bpy first: see the module docstring
 import numpy as np
 from mathutils import Vector
+from mathutils.bvhtree import BVHTree
 from PIL import Image, ImageDraw, ImageFont
 
 #: A grid cell: ``(vertices (V, 3) float, faces (F, 3) int, label str)``, or None (empty cell).
@@ -72,8 +75,8 @@ FRAME_MARGIN = 1.04
 
 #: Linear RGB colours.
 SURFACE_COLOR = (0.80, 0.87, 1.00)
-WIRE_COLOR = (0.015, 0.015, 0.02)
 #: sRGB 8-bit colours of the composed image.
+EDGE_RGB = (20, 20, 26)
 BACKGROUND_RGB = (255, 255, 255)
 EMPTY_CELL_RGB = (244, 244, 244)
 TEXT_RGB = (20, 20, 20)
@@ -267,17 +270,102 @@ def configure_output(scene, engine: str, size: int) -> None:
     scene.display_settings.display_device = "sRGB"
 
 
+#: Edge overlay: drawn at this multiple of the cell size, then downsampled (anti-aliasing).
+EDGE_SUPERSAMPLING = 4
+#: A point of an edge is hidden when another surface lies this much (canonical units) or more
+#: in front of it along the view ray.
+EDGE_DEPTH_TOLERANCE = 1e-3
+
+
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """The distinct edges of the triangles, ``(E, 2) int`` (smaller index first, sorted)."""
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    pairs = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    return np.unique(pairs, axis=0) if len(pairs) else pairs.reshape(0, 2)
+
+
+def project(vertices: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates ``(V, 2) float`` (x right, y down, in a ``size``-pixel cell) and depth
+    towards the camera ``(V,) float`` of canonical-frame points, for the fixed camera."""
+    d, right, up = _camera_basis()
+    scale = _ortho_scale()
+    v = np.asarray(vertices, dtype=np.float64)
+    xy = np.c_[(v @ right / scale + 0.5) * size, (0.5 - v @ up / scale) * size]
+    return xy, v @ d
+
+
+def visible_edge_segments(
+    vertices: np.ndarray, faces: np.ndarray, size: int
+) -> list[tuple[float, float, float, float]]:
+    """The visible parts of the mesh's edges as pixel segments ``(x0, y0, x1, y1)``.
+
+    Each edge is split into pieces about one pixel long; a piece is visible when a ray from
+    the camera towards its middle hits no surface more than :data:`EDGE_DEPTH_TOLERANCE` in
+    front of it. Runs of visible pieces become one segment whose ends are exact projections of
+    points of the edge, so a drawn edge never leaves its triangle.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+    edges = mesh_edges(faces)
+    if len(edges) == 0:
+        return []
+    tree = BVHTree.FromPolygons(vertices.tolist(), faces.tolist(), all_triangles=True)
+    d, _, _ = _camera_basis()
+    toward_camera = Vector(d.tolist())
+    away = -toward_camera
+    reach = CAMERA_DISTANCE
+    xy, _ = project(vertices, size)
+    segments = []
+    for a, b in edges.tolist():
+        pa, pb = vertices[a], vertices[b]
+        pieces = max(1, int(np.ceil(np.linalg.norm(xy[b] - xy[a]))))
+        seen = []
+        for k in range(pieces):
+            t = (k + 0.5) / pieces
+            point = Vector((pa + t * (pb - pa)).tolist())
+            hit = tree.ray_cast(point + toward_camera * reach, away, reach + 1.0)
+            seen.append(hit[3] is None or hit[3] >= reach - EDGE_DEPTH_TOLERANCE)
+        k = 0
+        while k < pieces:
+            if not seen[k]:
+                k += 1
+                continue
+            start = k
+            while k < pieces and seen[k]:
+                k += 1
+            t0, t1 = start / pieces, k / pieces
+            p0, p1 = xy[a] + t0 * (xy[b] - xy[a]), xy[a] + t1 * (xy[b] - xy[a])
+            segments.append((float(p0[0]), float(p0[1]), float(p1[0]), float(p1[1])))
+    return segments
+
+
+def edge_overlay(
+    vertices: np.ndarray, faces: np.ndarray, size: int, line_width: float = 1.3
+) -> Image.Image:
+    """An RGBA image of the visible edges (:func:`visible_edge_segments`), transparent elsewhere."""
+    k = EDGE_SUPERSAMPLING
+    canvas = Image.new("L", (size * k, size * k), 0)
+    draw = ImageDraw.Draw(canvas)
+    width = max(1, round(line_width * k))
+    for x0, y0, x1, y1 in visible_edge_segments(vertices, faces, size):
+        draw.line([(x0 * k, y0 * k), (x1 * k, y1 * k)], fill=255, width=width)
+    alpha = canvas.resize((size, size), Image.Resampling.BOX)
+    overlay = Image.new("RGBA", (size, size), (*EDGE_RGB, 0))
+    overlay.putalpha(alpha)
+    return overlay
+
+
 class _Scene:
     """A private bpy scene with the fixed camera, light and settings; removes all it made."""
 
-    def __init__(self, engine: str, size: int, line_width: float):
+    def __init__(self, engine: str, size: int):
         self.engine = engine
         self.size = size
         self.scene = bpy.data.scenes.new("meshgpt_render")
         self.created: list = []  # (collection, datablock) to remove, in order
         self.ortho_scale = _ortho_scale()
-        # wire tube thickness in world units: ~line_width pixels on screen
-        self.wire_thickness = line_width * self.ortho_scale / size
         self._setup()
 
     def _keep(self, collection, block):
@@ -367,7 +455,7 @@ class _Scene:
         if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
             raise ValueError("faces index outside vertices")
         mesh = bpy.data.meshes.new("meshgpt_cell")
-        obj = surface = wire = None
+        obj = surface = None
         try:
             mesh.vertices.add(len(vertices))
             mesh.vertices.foreach_set("co", vertices.ravel())
@@ -382,19 +470,8 @@ class _Scene:
                 # degenerate triangles (a repeated corner) are invalid in Blender: drop them
                 mesh.validate(verbose=False)
             surface = self._material("meshgpt_surface", SURFACE_COLOR)
-            wire = self._material("meshgpt_wire", WIRE_COLOR)
-            mesh.materials.append(surface)  # index 0: the faces
-            mesh.materials.append(wire)  # index 1: the wireframe (material_offset)
+            mesh.materials.append(surface)
             obj = bpy.data.objects.new("meshgpt_cell", mesh)
-            mod = obj.modifiers.new("meshgpt_wire", "WIREFRAME")
-            mod.thickness = self.wire_thickness
-            mod.offset = 0.0  # centred on the surface: half of each tube stands out of it
-            mod.use_replace = False  # keep the faces
-            mod.use_boundary = True
-            mod.use_even_offset = True
-            mod.use_relative_offset = False
-            mod.use_crease = False
-            mod.material_offset = 1
             self.scene.collection.objects.link(obj)
             self.scene.render.filepath = target
             with _render_quietly():
@@ -405,9 +482,8 @@ class _Scene:
             if obj is not None:
                 bpy.data.objects.remove(obj)
             bpy.data.meshes.remove(mesh)
-            for mat in (surface, wire):
-                if mat is not None:
-                    bpy.data.materials.remove(mat)
+            if surface is not None:
+                bpy.data.materials.remove(surface)
 
     def close(self) -> None:
         bpy.data.scenes.remove(self.scene)
@@ -430,7 +506,7 @@ def render_meshes(
         (z up, centred, longest side ~1).
     size : side of each square image in pixels.
     engine : ``"auto"``, ``"workbench"`` or ``"cycles"`` (see :func:`render_engine`).
-    line_width : approximate width of the edge lines in pixels.
+    line_width : approximate width of the edge lines in pixels (0: no edges).
 
     Returns one ``(size, size, 3)`` uint8 sRGB image per mesh.
     """
@@ -439,12 +515,14 @@ def render_meshes(
     engine_id = render_engine(engine)
     images = []
     with tempfile.TemporaryDirectory(prefix="meshgpt_render_") as tmp:
-        scene = _Scene(engine_id, int(size), float(line_width))
+        scene = _Scene(engine_id, int(size))
         try:
             for i, (vertices, faces) in enumerate(meshes):
                 rgba = scene.render(vertices, faces, os.path.join(tmp, f"cell{i}.png"))
                 image = Image.new("RGBA", (size, size), (*BACKGROUND_RGB, 255))
                 image.alpha_composite(Image.fromarray(rgba, "RGBA"))
+                if line_width > 0:
+                    image.alpha_composite(edge_overlay(vertices, faces, int(size), float(line_width)))
                 images.append(np.asarray(image.convert("RGB")))
         finally:
             scene.close()
@@ -471,7 +549,7 @@ def render_grid(
     cell_size : side of each rendered cell in pixels; a label strip goes under each cell.
     titles : optional column titles, drawn in a strip on top (one per column; fewer is fine).
     engine : ``"auto"``, ``"workbench"`` or ``"cycles"`` (see :func:`render_engine`).
-    line_width : approximate width of the edge lines in pixels.
+    line_width : approximate width of the edge lines in pixels (0: no edges).
 
     The image is ``grid_size(len(rows), n_cols, cell_size, bool(titles))`` pixels, RGB.
     Same input, same pixels (and PNG bytes). Nothing is printed on stdout.

@@ -170,3 +170,35 @@ def test_ragged_rows_and_bad_input(tmp_path):
     with pytest.raises(ValueError):
         bad = (COARSE[0], COARSE[1] + 100, "bad")
         render_grid([[bad]], tmp_path / "bad.png", cell_size=48)
+
+
+def _grown(mask: np.ndarray, pixels: int) -> np.ndarray:
+    grown = mask.copy()
+    for _ in range(pixels):
+        grown[1:] |= grown[:-1].copy()
+        grown[:-1] |= grown[1:].copy()
+        grown[:, 1:] |= grown[:, :-1].copy()
+        grown[:, :-1] |= grown[:, 1:].copy()
+    return grown
+
+
+def test_sliver_edges_stay_on_the_surface(decimated, tmp_path):
+    """Every edge pixel lies on the surface Blender rendered (grown by 3 px for the line width):
+    slivers show as slivers, not as spikes shooting out of the model. The decimated sample
+    lamps have slivers on a thin pole and dissolved caps; the Wireframe modifier used before
+    drew their edges far out of the model (this test fails on it)."""
+    from meshgpt_data.dataset import DecimatedDataset
+
+    ds = DecimatedDataset(decimated)
+    meshes = [ds[i].selected for i in ds.ids if i.startswith("03636649/")]
+    assert meshes
+    size = 160
+    rows = [[(m.vertices, m.faces, "")] for m in meshes]
+    plain, edged = tmp_path / "plain.png", tmp_path / "edged.png"
+    render_grid(rows, plain, cell_size=size, line_width=0)
+    render_grid(rows, edged, cell_size=size)
+    background = np.array(BACKGROUND_RGB)
+    surface = np.abs(_pixels(plain) - background).max(axis=2) > 10
+    dark = _pixels(edged).max(axis=2) < 60
+    assert surface.sum() > 100 * len(meshes) and dark.sum() > 100 * len(meshes)  # both drawn
+    assert not (dark & ~_grown(surface, 3)).any()
