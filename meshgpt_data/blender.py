@@ -111,21 +111,23 @@ ORIENTATION_POINTS = np.array(
 def _coplanar_opposite(normals: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     """Faces that share their plane with a face of the opposite winding, ``(F,) bool``.
 
-    The planes are compared after rounding (normals to 1e-3, offsets to 1e-4): a cheap, slightly
-    generous filter that tells :meth:`SourceSurface.votes` where a source may be double-sided.
+    The planes (unit normal up to sign, offset) are compared on grids of 1e-3 and 1e-4, twice,
+    the second grid shifted by half a step, so that two planes closer than half a step always
+    meet on one of them: a cheap, slightly generous filter that tells
+    :meth:`SourceSurface.votes` where a source may be double-sided.
     """
     axis = np.abs(normals).argmax(axis=1)
     sign = np.sign(normals[np.arange(len(normals)), axis])
     sign[sign == 0] = 1.0
-    plane = np.c_[
-        np.round(normals * sign[:, None] / 1e-3),
-        np.round((normals * centroids).sum(axis=1) * sign / 1e-4),
-    ].astype(np.int64)
-    _, group = np.unique(plane, axis=0, return_inverse=True)
-    group = group.reshape(-1)
-    up = np.bincount(group, weights=sign > 0)
-    down = np.bincount(group, weights=sign < 0)
-    return (up[group] > 0) & (down[group] > 0)
+    plane = np.c_[normals * sign[:, None] / 1e-3, (normals * centroids).sum(axis=1) * sign / 1e-4]
+    found = np.zeros(len(normals), dtype=bool)
+    for shift in (0.0, 0.5):
+        _, group = np.unique(np.floor(plane + shift).astype(np.int64), axis=0, return_inverse=True)
+        group = group.reshape(-1)
+        up = np.bincount(group, weights=sign > 0)
+        down = np.bincount(group, weights=sign < 0)
+        found |= (up[group] > 0) & (down[group] > 0)
+    return found
 
 
 class SourceSurface:
@@ -156,11 +158,12 @@ class SourceSurface:
     ) -> np.ndarray:
         """How well each face's winding agrees with the source surface under it, ``(F',) float``.
 
-        At each of :data:`ORIENTATION_POINTS` of a face, the nearest source faces (all those
-        within ``tie_tolerance`` of the nearest distance) are looked up; the point votes the
-        cosine between the face's normal and theirs (their mean). A point where the source is
-        double-sided, i.e. near source faces facing both ways (cosine above 0.5 and below -0.5),
-        abstains (votes 0). A face's vote is the sum over its points: positive where the winding
+        At each of :data:`ORIENTATION_POINTS` of a face, the nearest source face is looked up;
+        the point votes the cosine between the face's normal and its normal. Where that source
+        face shares its plane with one of opposite winding, all source faces within
+        ``tie_tolerance`` of the nearest distance are looked up and the point votes their mean
+        cosine, or abstains (votes 0) if they face both ways (cosines above 0.5 and below
+        -0.5): the source is double-sided there. A face's vote is the sum over its points: positive where the winding
         agrees, negative where it is opposite, 0 where nothing one-sided lies under it.
 
         ``reach`` only bounds the first search (a stored variant lies within delta of the
