@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import sys
+import warnings
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -25,6 +28,43 @@ err = Console(stderr=True)
 def _fail(message: str, code: int = 2) -> None:
     err.print(f"[bold red]error:[/] {message}")
     raise typer.Exit(code)
+
+
+def os_error_text(e: OSError) -> str:
+    """One line for an error of the file system (disk full, permission denied, ...)."""
+    where = f": {e.filename}" if e.filename else ""
+    text = f"{e.strerror or e}{where}"
+    if e.errno == errno.ENOSPC:
+        text += " (disk full: finished work is kept; free space and rerun the same command)"
+    elif e.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        text += " (no permission to write there; choose another --out)"
+    return text
+
+
+@contextmanager
+def user_errors():
+    """Turn the errors a user's environment causes into one line and exit code 1; warnings from
+    the library (e.g. a suspicious source tree) become one line each on stderr."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = lambda message, *args, **kwargs: err.print(
+            f"[yellow]warning:[/] {message}", soft_wrap=True
+        )
+        try:
+            yield
+        except OSError as e:
+            _fail(os_error_text(e), code=1)
+
+
+def parse_memory(text: str) -> int:
+    """Bytes from ``"8G"``, ``"512M"``, ``"2.5GiB"``, ``"1073741824"`` or ``"0"`` (no cap)."""
+    units = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+    t = text.strip().upper().removesuffix("IB").removesuffix("B")
+    unit = t[-1:] if t[-1:] in units and t[-1:] else ""
+    try:
+        return int(float(t[: len(t) - len(unit)]) * units[unit])
+    except ValueError:
+        raise typer.BadParameter(f"{text!r} is not a size like 8G, 512M or 0") from None
 
 
 def parse_angles(text: str) -> tuple[float, ...]:
@@ -126,6 +166,8 @@ def decimate(
     hausdorff_samples: Annotated[int, typer.Option(min=0, help="Edge+face samples per direction, besides every vertex.")] = 4000,
     shard_size: Annotated[int, typer.Option(min=1, help="Models per shard.")] = 256,
     timeout: Annotated[float, typer.Option(min=1, help="Seconds per model before it is recorded as 'timeout'.")] = 300.0,
+    max_source_faces: Annotated[int, typer.Option(min=0, help="Reject source files with more faces than this as 'too_large', before Blender (0: no limit).")] = 200_000,
+    worker_memory: Annotated[str, typer.Option(help="Address-space cap per worker process (RLIMIT_AS), e.g. 8G, 4096M; a model that exceeds it is 'crashed'. 0: no cap.")] = "8G",
     workers: Annotated[Optional[int], typer.Option(min=1, help="Worker processes (default: all cores).")] = None,
     ray: Annotated[Optional[str], typer.Option("--ray", help="Run on an existing Ray cluster at this address (e.g. 'auto', 'host:6379').")] = None,
     overwrite: Annotated[bool, typer.Option(help="Delete an existing dataset in --out and start again.")] = False,
@@ -153,6 +195,8 @@ def decimate(
             hausdorff_samples=hausdorff_samples,
             shard_size=shard_size,
             timeout=timeout,
+            max_source_faces=max_source_faces,
+            worker_memory=parse_memory(worker_memory),
             categories=tuple(category or ()),
             limit=limit,
         )
@@ -160,11 +204,12 @@ def decimate(
         _fail(str(e))
     hook = _RichProgress(err) if progress else None
     try:
-        if hook:
-            with hook:
-                summary = decimate_tree(src, out, config, workers=workers, ray_address=ray, overwrite=overwrite, progress=hook)
-        else:
-            summary = decimate_tree(src, out, config, workers=workers, ray_address=ray, overwrite=overwrite)
+        with user_errors():
+            if hook:
+                with hook:
+                    summary = decimate_tree(src, out, config, workers=workers, ray_address=ray, overwrite=overwrite, progress=hook)
+            else:
+                summary = decimate_tree(src, out, config, workers=workers, ray_address=ray, overwrite=overwrite)
     except (DecimateError, DiscoveryError) as e:
         _fail(str(e))
     except KeyboardInterrupt:
@@ -206,7 +251,8 @@ def tokenize(
 
     try:
         config = TokenizeConfig(levels, max_faces, test_fraction, split_seed, tuple(finetune_category or FINETUNE_SYNSETS))
-        summary = tokenize_dataset(src, out, config, overwrite=overwrite)
+        with user_errors():
+            summary = tokenize_dataset(src, out, config, overwrite=overwrite)
     except (TokenizeError, FormatError, ValueError) as e:
         _fail(str(e))
     report = summary.to_dict()
@@ -335,8 +381,14 @@ def export(
         _fail("--variants must be 'selected' or 'all'")
     if format not in ("obj", "ply", "npz"):
         _fail("--format must be obj, ply or npz")
+    from .format import FormatError
+
     _open_or_fail(dataset)
-    summary = export_dataset(dataset, out, variants=variants, format=format)
+    try:
+        with user_errors():
+            summary = export_dataset(dataset, out, variants=variants, format=format)
+    except FormatError as e:
+        _fail(str(e))
     err.print(f"wrote {summary.files} {format.upper()} files for {summary.models} models; manifest {summary.manifest}")
 
 

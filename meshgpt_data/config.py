@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 DEFAULT_ANGLES: tuple[float, ...] = tuple(float(a) for a in range(1, 61))
+#: The smallest worker memory cap accepted: a worker that imported bpy and pymeshlab maps ~1.3 GiB.
+MIN_WORKER_MEMORY = 2 << 30
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,12 @@ class DecimateConfig:
     shard_size: int = 256
     #: Seconds a model may take before it is recorded as ``timeout``.
     timeout: float = 300.0
+    #: Source files with more faces than this are rejected (``too_large``) before Blender sees
+    #: them; 0 = no limit. A 2M-face OBJ costs seconds and GBs per angle (see the README).
+    max_source_faces: int = 200_000
+    #: Address-space cap of each worker process in bytes (RLIMIT_AS), so that a runaway
+    #: allocation becomes ``crashed`` instead of calling the OOM killer; 0 = no cap.
+    worker_memory: int = 8 << 30
     #: Restrict to these categories (names or synset ids); empty = all.
     categories: tuple[str, ...] = field(default=())
     #: Process at most this many models (after sorting by id); 0 = all.
@@ -54,7 +62,8 @@ class DecimateConfig:
         # Normalise types so that equal settings compare and hash equal (120 vs 120.0, lists).
         for name, kind in (("delta", float), ("weld_tolerance", float), ("min_face_area", float),
                            ("timeout", float), ("max_faces", int), ("hausdorff_samples", int),
-                           ("hausdorff_seed", int), ("shard_size", int), ("limit", int)):
+                           ("hausdorff_seed", int), ("shard_size", int), ("limit", int),
+                           ("max_source_faces", int), ("worker_memory", int)):
             object.__setattr__(self, name, kind(getattr(self, name)))
         object.__setattr__(self, "angles", tuple(float(a) for a in self.angles))
         object.__setattr__(self, "delimit", tuple(sorted(self.delimit)))
@@ -75,6 +84,13 @@ class DecimateConfig:
             raise ValueError("shard_size must be at least 1")
         if self.timeout <= 0:
             raise ValueError("timeout must be positive")
+        if self.max_source_faces < 0:
+            raise ValueError("max_source_faces must be >= 0 (0: no limit)")
+        if self.worker_memory != 0 and self.worker_memory < MIN_WORKER_MEMORY:
+            raise ValueError(
+                f"worker_memory must be 0 (no cap) or at least {MIN_WORKER_MEMORY >> 20} MiB "
+                "(Blender and pymeshlab alone map about 1.3 GiB)"
+            )
         if self.quad_method not in ("BEAUTY", "FIXED", "ALTERNATE", "SHORT_EDGE", "LONG_EDGE"):
             raise ValueError(f"unknown quad_method {self.quad_method!r}")
         if self.ngon_method not in ("BEAUTY", "EAR_CLIP"):

@@ -21,6 +21,8 @@ from .format import (
     TOKENIZED_ARRAYS,
     TOKENIZED_FORMAT_NAME,
     FormatError,
+    array_checksum,
+    check_model_names,
     check_version,
     read_index,
 )
@@ -66,6 +68,10 @@ class Shard:
         except Exception as e:
             raise FormatError(f"shard {self.path} is unreadable: {type(e).__name__}: {e}") from e
         self._group = group
+        # Ids become file paths (export): a hand-edited ``../escape`` must never be used.
+        check_model_names(
+            self.attrs.get("model_ids", []), self.attrs.get("model_categories", []), str(self.path)
+        )
         self.ids: list[str] = list(self.attrs["model_ids"])
 
     def read(self, name: str) -> np.ndarray:
@@ -74,11 +80,30 @@ class Shard:
 
     @cached_property
     def arrays(self) -> dict[str, np.ndarray]:
-        """Every array of the shard, read whole on first use."""
+        """Every array of the shard, read whole on first use (and kept by this object)."""
+        return self.read_arrays()
+
+    def load(self, verify: bool = False) -> dict[str, np.ndarray]:
+        """Read every array now into :attr:`arrays` (checked against the checksums if ``verify``)."""
+        self.__dict__["arrays"] = self.read_arrays(verify)
+        return self.arrays
+
+    def read_arrays(self, verify: bool = False) -> dict[str, np.ndarray]:
+        """Every array of the shard, read whole and not kept; ``verify`` checks each against its
+        stored SHA-256 and raises :class:`FormatError` naming the first that differs."""
         try:
-            return {s.name: self._group[s.name][...] for s in self.specs}
+            arrays = {s.name: self._group[s.name][...] for s in self.specs}
         except Exception as e:
             raise FormatError(f"shard {self.path} is unreadable: {type(e).__name__}: {e}") from e
+        if verify:
+            stored = self.attrs.get("checksums", {})
+            for name, data in arrays.items():
+                if array_checksum(data) != stored.get(name):
+                    raise FormatError(
+                        f"shard {self.path} is damaged: array {name} does not match its stored "
+                        "checksum"
+                    )
+        return arrays
 
     def model(self, i: int) -> StoredModel:
         a = self.arrays

@@ -25,9 +25,10 @@ from typing import Protocol
 from . import format as fmt
 from .config import DecimateConfig
 from .discovery import ModelEntry, discover
+from .reading import MESH_SUFFIXES
 from .results import ModelResult
 from .storage import DatasetDir, OutputError, load_staged, stage_result, write_shard
-from .worker import WorkerFn, make_pool, outcome, probe, process_entry, windowed
+from .worker import WorkerFn, make_pool, memory_text, outcome, probe, process_entry, windowed
 
 
 class DecimateError(OutputError):
@@ -81,7 +82,7 @@ def _versions() -> dict[str, str]:
 def plan_digest(entries: list[ModelEntry], config: DecimateConfig) -> str:
     h = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode())
     for e in entries:
-        h.update(f"{e.id}\t{e.path}\t{e.problem}\n".encode())
+        h.update(f"{e.id}\t{e.path}\t{e.problem}\n".encode("utf-8", "backslashreplace"))
     return h.hexdigest()
 
 
@@ -91,6 +92,13 @@ class _Run:
     def __init__(self, source: Path, out: Path, config: DecimateConfig, overwrite: bool):
         self.source, self.out, self.config = source, out, config
         self.entries = discover(source, config.categories, config.limit)
+        if not self.entries:
+            suffixes = "/".join(s[1:].upper() for s in MESH_SUFFIXES)
+            wanted = f" in categories {', '.join(config.categories)}" if config.categories else ""
+            raise DecimateError(
+                f"no models found under {source}{wanted}: expected a ShapeNetCore v2 root "
+                f"(synset folders) or a folder of {suffixes} files"
+            )
         size = config.shard_size
         self.shards = [self.entries[i : i + size] for i in range(0, len(self.entries), size)]
         try:
@@ -208,7 +216,7 @@ def decimate_tree(
                     resumed += 1
                 elif entry.problem:  # nothing to read: no need for a worker
                     results[k][pos] = ModelResult(
-                        entry.id, entry.category, entry.path, "missing", entry.problem
+                        entry.id, entry.category, entry.path, entry.reason, entry.problem
                     )
                 else:
                     pending.append((k, pos, entry))
@@ -290,14 +298,18 @@ def _execute_local(
     from concurrent.futures import FIRST_COMPLETED, wait
 
     workers = min(workers or default_workers(), len(pending))
-    pool = make_pool(workers, log_path)
+    pool = make_pool(workers, log_path, config.worker_memory)
     try:
         try:
             probe_result = pool.schedule(probe).result(timeout=300)
         except Exception as e:
+            cap = (
+                f" under the worker memory cap of {memory_text(config.worker_memory)}"
+                if config.worker_memory else ""
+            )
             raise DecimateError(
-                f"worker processes cannot start Blender/pymeshlab ({type(e).__name__}: {e}); "
-                f"see {log_path}"
+                f"worker processes cannot start Blender/pymeshlab{cap} "
+                f"({type(e).__name__}: {e}); see {log_path}"
             ) from e
         on_probe(probe_result)
 
@@ -308,7 +320,7 @@ def _execute_local(
             return wait(futures, return_when=FIRST_COMPLETED)[0]
 
         for (k, pos, entry), future in windowed(pending, 4 * workers, submit, wait_any):
-            on_result(k, pos, outcome(entry, future, config.timeout))
+            on_result(k, pos, outcome(entry, future, config.timeout, config.worker_memory))
     except BaseException:
         pool.stop()
         pool.join()

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .dataset import DecimatedDataset
-from .format import TOKENIZED_FORMAT_NAME, read_index
+from .format import TOKENIZED_FORMAT_NAME, FormatError, id_problem, read_index
 from .quantize import dequantize
 from .tokenized import TokenizedDataset
 
@@ -88,6 +88,8 @@ def export_dataset(
             ids.add(item.id)
             synset, _, model_id = item.id.rpartition("/")
             suffix = f".{format}" if item.selected else f".a{item.angle:g}.{format}"
+            if id_problem(item.id):  # the readers check ids too; never write outside out
+                raise FormatError(f"model id {item.id!r} is invalid ({id_problem(item.id)})")
             path = out / f"{item.id}{suffix}"
             path.parent.mkdir(parents=True, exist_ok=True)
             if format == "obj":

@@ -55,6 +55,12 @@ REJECTION_REASONS: dict[str, str] = {
     "too_many_faces": "the selected decimation variant has more than max_faces faces",
     "crashed": "the worker died (e.g. Blender segfaulted) or raised an unexpected error",
     "timeout": "processing took longer than the per-model timeout",
+    "too_large": "the source file has more faces than max_source_faces; not loaded into Blender",
+    "not_regular": "the mesh path is not a regular file (a FIFO, socket, device, or a symlink to "
+    "one); never opened",
+    "bad_name": "the file or folder name cannot be a model id (not valid UTF-8, control "
+    "characters, a backslash)",
+    "ambiguous": "several mesh files map to the same model id (e.g. x.obj beside x.off)",
 }
 
 
@@ -203,6 +209,49 @@ class FormatError(RuntimeError):
     """The directory is not a dataset of a format/version this code can read."""
 
 
+def id_problem(model_id: object) -> str:
+    """Why ``model_id`` is not a valid model id (``""`` if it is).
+
+    A model id is a relative POSIX path of one or more ``/``-separated parts (ShapeNet:
+    ``<synset>/<model>``; a plain folder: the file's relative path without suffix); no part is
+    empty, ``.`` or ``..``, and no character is a backslash or a control character (NUL
+    included). So ``<out>/<id>.<ext>`` always stays inside ``<out>``.
+    """
+    if not isinstance(model_id, str) or not model_id:
+        return "not a non-empty string"
+    bad = [c for c in model_id if ord(c) < 0x20 or c in "\\\x7f"]
+    if bad:
+        return f"holds the character {bad[0]!r}"
+    if any(part in ("", ".", "..") for part in model_id.split("/")):
+        return "has an empty, '.' or '..' path part (or a leading or trailing '/')"
+    return ""
+
+
+def category_problem(category: object) -> str:
+    """Why ``category`` is not a valid category name (``""`` if it is): a string (``""`` allowed,
+    the plain-folder case of files at the root) without ``/``, backslash or control characters,
+    and not ``.`` or ``..``."""
+    if not isinstance(category, str):
+        return "not a string"
+    if category in (".", ".."):
+        return f"is {category!r}"
+    bad = [c for c in category if ord(c) < 0x20 or c in "/\\\x7f"]
+    return f"holds the character {bad[0]!r}" if bad else ""
+
+
+def check_model_names(ids: list, categories: list, where: str) -> None:
+    """Raise :class:`FormatError` naming the first invalid model id or category of a shard."""
+    if len(ids) != len(categories):
+        raise FormatError(f"{where}: {len(ids)} model ids but {len(categories)} categories")
+    for model_id, category in zip(ids, categories):
+        problem = id_problem(model_id)
+        if problem:
+            raise FormatError(f"{where}: model id {model_id!r} is invalid ({problem})")
+        problem = category_problem(category)
+        if problem:
+            raise FormatError(f"{where}: category {category!r} of {model_id!r} is invalid ({problem})")
+
+
 def shard_name(index: int) -> str:
     return f"shard-{index:05d}"
 
@@ -221,6 +270,7 @@ def atomic_open(path: Path, mode: str = "w"):
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~current_umask())  # mkstemp's 0600 would hide it from other users
         with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
             yield f
             f.flush()
@@ -229,6 +279,20 @@ def atomic_open(path: Path, mode: str = "w"):
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def current_umask() -> int:
+    """The process's umask, read without changing it (Linux); else set and restored at once."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(path: Path, text: str) -> None:

@@ -81,7 +81,7 @@ def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateCo
     """Run the whole selection for one model; bad input becomes a rejection, never an exception."""
     result = ModelResult(entry.id, entry.category, entry.path)
     if entry.problem:
-        result.reason, result.detail = "missing", entry.problem
+        result.reason, result.detail = entry.reason, entry.problem
         return result
     t0 = time.perf_counter()
     try:
@@ -90,6 +90,7 @@ def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateCo
             up_axis=config.up_axis,
             weld_tolerance=config.weld_tolerance,
             min_face_area=config.min_face_area,
+            max_source_faces=config.max_source_faces,
         )
     except GeometryError as e:
         result.reason, result.detail = e.reason, e.detail

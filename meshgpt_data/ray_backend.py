@@ -24,10 +24,10 @@ def _task(entry: ModelEntry, source_root: str, config: DecimateConfig, worker_fn
     return run_isolated(entry, source_root, config, worker_fn)
 
 
-def _probe() -> dict:
+def _probe(memory: int = 0) -> dict:
     from .worker import make_pool, probe
 
-    pool = make_pool(1, None)
+    pool = make_pool(1, None, memory)
     try:
         return pool.schedule(probe).result(timeout=300)
     finally:
@@ -61,7 +61,7 @@ def run_on_ray(
     try:
         remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False)(_task)
         try:
-            on_probe(ray.get(ray.remote(num_cpus=1)(_probe).remote(), timeout=600))
+            on_probe(ray.get(ray.remote(num_cpus=1)(_probe).remote(config.worker_memory), timeout=600))
         except Exception as e:
             raise DecimateError(
                 f"Ray workers cannot start Blender/pymeshlab ({type(e).__name__}: {e})"

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import io
 import logging
+import os
 import re
+import stat
+import struct
 import warnings
 from pathlib import Path
 
@@ -29,12 +32,65 @@ def mesh_files(root: str | Path) -> list[Path]:
     return sorted(files, key=lambda p: p.relative_to(root).as_posix())
 
 
-def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+def read_regular_file(path: Path) -> bytes:
+    """The bytes of ``path`` if it is a regular file (symlinks followed); a FIFO, socket or
+    device is never read (it could block forever or never end): :class:`GeometryError`
+    ``not_regular``. Opened non-blocking so that even a FIFO's open returns at once."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as e:
+        raise GeometryError("unreadable", f"cannot open {path}: {e.strerror}") from e
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise GeometryError("not_regular", f"{path} is not a regular file")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            return f.read()
+    except OSError as e:
+        raise GeometryError("unreadable", f"cannot read {path}: {e.strerror}") from e
+    finally:
+        os.close(fd)
+
+
+def count_faces(data: bytes, suffix: str) -> int | None:
+    """A cheap lower bound on the triangles of a mesh file, without parsing it (None: unknown).
+
+    OBJ: the ``f`` lines (a polygon is at least one triangle); PLY/OFF: the face count of the
+    header; STL: the triangle count (binary header, or ``endfacet`` lines). A few ms per 100 MB.
+    """
+    if suffix == ".obj":
+        return data.count(b"\nf ") + data.count(b"\nf\t") + int(data[:2] in (b"f ", b"f\t"))
+    if suffix == ".ply":
+        header = data[: data.find(b"end_header")] if b"end_header" in data[:65536] else b""
+        match = re.search(rb"^element\s+face\s+(\d+)", header, re.M)
+        return int(match.group(1)) if match else None
+    if suffix == ".off":
+        words: list[bytes] = []
+        for line in data[:65536].splitlines():
+            words += line.split(b"#", 1)[0].split()
+            if len(words) >= 3:
+                break
+        words = words[1:] if words and words[0].endswith(b"OFF") else words
+        try:
+            return int(words[1])
+        except (IndexError, ValueError):
+            return None
+    if suffix == ".stl":
+        if len(data) >= 84:
+            (n,) = struct.unpack("<I", data[80:84])
+            if len(data) == 84 + 50 * n:
+                return n
+        return data.count(b"endfacet")
+    return None
+
+
+def read_mesh(path: str | Path, max_faces: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Read the triangles of a mesh file.
 
     Returns ``vertices : (V, 3) float64`` and ``faces : (F, 3) int64`` exactly as the file has
-    them (no welding, no cleaning). Raises :class:`GeometryError` with reason ``missing``,
-    ``empty``, ``unreadable`` or ``invalid_geometry``.
+    them (no welding, no cleaning). ``max_faces`` > 0 rejects larger files (``too_large``),
+    before parsing where :func:`count_faces` can tell. Raises :class:`GeometryError` with reason
+    ``missing``, ``not_regular``, ``too_large``, ``empty``, ``unreadable`` or
+    ``invalid_geometry``.
     """
     path = Path(path)
     if not path.exists():
@@ -44,12 +100,15 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise GeometryError("unreadable", f"unsupported file type {suffix!r}")
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise GeometryError("unreadable", f"cannot read {path}: {e}") from e
+    data = read_regular_file(path)
     if not data.strip():
         raise GeometryError("empty", "the file is empty")
+    hint = "raise --max-source-faces to process it"
+    counted = count_faces(data, suffix) if max_faces > 0 else None
+    if counted is not None and counted > max_faces:
+        raise GeometryError(
+            "too_large", f"{counted} faces counted before loading > max_source_faces {max_faces}; {hint}"
+        )
     try:
         with warnings.catch_warnings():
             # trimesh warns about UV oddities we do not use; keep the worker log readable
@@ -57,6 +116,8 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             loaded = _load(data, suffix)
     except GeometryError:
         raise
+    except MemoryError:
+        raise  # not the file's fault: the worker reports it as crashed
     except IndexError as e:
         raise GeometryError("invalid_geometry", f"face index out of range ({e})") from e
     except Exception as e:  # the loaders raise anything from ValueError to struct.error
@@ -65,6 +126,10 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     vertices = getattr(loaded, "vertices", None)
     if faces is None or vertices is None or len(faces) == 0:
         raise GeometryError("empty", "the file holds no faces")
+    if max_faces > 0 and len(faces) > max_faces:
+        raise GeometryError(
+            "too_large", f"{len(faces)} triangles > max_source_faces {max_faces}; {hint}"
+        )
     return np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
 
 
@@ -124,14 +189,16 @@ def load_clean_mesh(
     up_axis: str = "y",
     weld_tolerance: float = 1e-7,
     min_face_area: float = 1e-12,
+    max_source_faces: int = 0,
 ) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """Read, validate, clean and move a mesh to the canonical frame.
 
     Welding and the degenerate-area test run in canonical units (longest side 1). Returns
     ``vertices : (V, 3) float64``, ``faces : (F, 3) int64`` and the source ``(faces, vertices)``
-    counts. Raises :class:`GeometryError` (``invalid_geometry`` when no face survives cleaning).
+    counts. Raises :class:`GeometryError` (``invalid_geometry`` when no face survives cleaning,
+    ``too_large`` for a source with more than ``max_source_faces`` > 0 faces).
     """
-    vertices, faces = read_mesh(path)
+    vertices, faces = read_mesh(path, max_source_faces)
     source_counts = (len(faces), len(vertices))
     validate(vertices, faces)
     # First in source units (exact duplicates), which also settles the bounding box, then in

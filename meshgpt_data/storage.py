@@ -26,9 +26,12 @@ from .format import (
     SHARD_ARRAYS,
     SHARDS_DIR,
     STAGING_DIR,
+    FormatError,
     array_checksum,
     atomic_open,
     atomic_write_text,
+    check_model_names,
+    current_umask,
     read_index,
 )
 from .results import ModelResult, Variant
@@ -75,6 +78,9 @@ def write_group(final: Path, arrays: dict[str, np.ndarray], attrs: dict) -> None
     final = Path(final)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.stem}.", suffix=".tmp", dir=final.parent))
     try:
+        os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's 0700 would hide it from other users
+        if "model_ids" in attrs:
+            check_model_names(attrs["model_ids"], attrs.get("model_categories", []), str(final))
         group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
         for name, data in arrays.items():
             chunks = (max(len(data), 1),) + data.shape[1:]
@@ -186,6 +192,16 @@ class DatasetDir:
         if out.exists() and not out.is_dir():
             raise OutputError(f"--out {out} exists and is not a directory")
         is_dataset = (out / INDEX_FILE).is_file()
+        if is_dataset:
+            try:
+                existing = read_index(out)
+            except FormatError as e:
+                raise OutputError(f"--out {out}: {e}; choose another directory") from None
+            if existing.get("format") != fresh_index["format"]:
+                raise OutputError(
+                    f"--out {out} holds a {existing.get('format')} dataset, not "
+                    f"{fresh_index['format']}; choose another directory"
+                )
         # (a .lock alone is what a run killed before writing its index leaves behind)
         if out.exists() and any(p.name != ".lock" for p in out.iterdir()) and not is_dataset:
             raise OutputError(

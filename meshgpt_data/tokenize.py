@@ -101,7 +101,12 @@ class TokenizeSummary:
 
 
 def tokenize_shard(shard: Shard, config: TokenizeConfig) -> tuple[dict[str, np.ndarray], dict]:
-    """Arrays and attributes of the tokenized version of one decimated shard."""
+    """Arrays and attributes of the tokenized version of one decimated shard.
+
+    The shard's arrays are checked against their stored checksums first: a damaged source shard
+    raises :class:`meshgpt_data.format.FormatError` naming it, rather than being tokenized.
+    """
+    shard.load(verify=True)
     model_rows, mesh_rows = [], []
     rejections, dropped = [], []
     for m in range(len(shard.ids)):
@@ -218,8 +223,14 @@ def tokenize_dataset(
             total = sum(s["kept"] for s in decimate_index["shards"])
             progress.start(total, total - sum(s["kept"] for s in todo))
         for entry in todo:
-            shard = Shard(source / entry["path"])
-            arrays, attrs = tokenize_shard(shard, config)
+            try:
+                shard = Shard(source / entry["path"])
+                arrays, attrs = tokenize_shard(shard, config)
+            except fmt.FormatError as e:
+                raise TokenizeError(
+                    f"{e}; stopped before tokenizing it (delete that shard directory and re-run "
+                    "the same decimate command to rebuild it)"
+                ) from None
             path = out / fmt.SHARDS_DIR / f"{entry['name']}.zarr"
             write_group(path, arrays, attrs)
             splits = np.bincount(arrays["model_split"], minlength=len(fmt.SPLITS))

@@ -13,6 +13,7 @@ from __future__ import annotations
 import itertools
 import multiprocessing
 import os
+import resource
 import signal
 import sys
 import traceback
@@ -41,8 +42,17 @@ def process_entry(entry: ModelEntry, source_root: str, config: DecimateConfig) -
     return process_model(entry, source_root, config)
 
 
-def init_worker(log_path: str | None) -> None:
-    """Runs once in every new worker: quiet stdout, then bpy before pymeshlab."""
+def init_worker(log_path: str | None, memory: int = 0) -> None:
+    """Runs once in every new worker: memory cap, quiet stdout, then bpy before pymeshlab.
+
+    ``memory`` > 0 caps the worker's address space (RLIMIT_AS, bytes): an allocation past it
+    fails inside the worker (``MemoryError``, or Blender aborting) instead of the kernel's OOM
+    killer choosing a victim on the machine.
+    """
+    if memory > 0:
+        _, hard = resource.getrlimit(resource.RLIMIT_AS)
+        cap = memory if hard == resource.RLIM_INFINITY else min(memory, hard)
+        resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
     # bpy prints from C onto fd 1 (and warnings onto fd 2); the parent's stdout may promise JSON
     # and its stderr carries the progress bar, so both go to the dataset's worker log.
     target = os.open(log_path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
@@ -65,29 +75,40 @@ def _is_blender_script_path(entry: str) -> bool:
 
 def probe() -> dict[str, str]:
     """Runs in a fresh worker before any model: proves bpy and pymeshlab load, gives versions."""
+    from importlib import metadata
+
     import bpy
     import pymeshlab
 
-    return {
-        "blender": bpy.app.version_string,
-        "pymeshlab": getattr(pymeshlab, "__version__", "unknown"),
-    }
+    try:  # pymeshlab has no __version__; its wheel's metadata has the release
+        pymeshlab_version = metadata.version("pymeshlab")
+    except metadata.PackageNotFoundError:
+        pymeshlab_version = getattr(pymeshlab, "__version__", "unknown")
+    return {"blender": bpy.app.version_string, "pymeshlab": pymeshlab_version}
 
 
-def make_pool(workers: int, log_path: str | None):
+def make_pool(workers: int, log_path: str | None, memory: int = 0):
     from pebble import ProcessPool
 
     return ProcessPool(
         max_workers=workers,
         max_tasks=TASKS_PER_WORKER,
         initializer=init_worker,
-        initargs=(log_path,),
+        initargs=(log_path, memory),
         context=multiprocessing.get_context("spawn"),
     )
 
 
-def outcome(entry: ModelEntry, future: Future, timeout: float) -> ModelResult:
-    """The result of a finished pebble future, with deaths and timeouts turned into rejections."""
+def memory_text(n: int) -> str:
+    return f"{n / (1 << 30):g} GiB" if n >= 1 << 30 else f"{n >> 20} MiB"
+
+
+def outcome(entry: ModelEntry, future: Future, timeout: float, memory: int = 0) -> ModelResult:
+    """The result of a finished pebble future, with deaths and timeouts turned into rejections.
+
+    ``memory`` is the workers' cap (bytes, 0: none), named in the detail of a model that ran
+    out of memory.
+    """
     from pebble import ProcessExpired
 
     try:
@@ -99,11 +120,16 @@ def outcome(entry: ModelEntry, future: Future, timeout: float) -> ModelResult:
         code = e.exitcode
         how = f"signal {signal.Signals(-code).name}" if code and code < 0 else f"exit code {code}"
         detail = f"the worker process died ({how}) while processing this model"
+        if memory:
+            detail += f" (a worker that hits its memory cap of {memory_text(memory)} can die so)"
         return ModelResult(entry.id, entry.category, entry.path, "crashed", detail)
     except Exception as e:  # an unexpected error in our own code: record it, keep the run going
         tb = traceback.extract_tb(e.__traceback__)
         where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
         detail = f"{type(e).__name__}: {e}{where}"
+        if isinstance(e, MemoryError):
+            cap = f"the worker memory cap of {memory_text(memory)}" if memory else "memory"
+            detail = f"out of memory: the model needs more than {cap} ({detail})"
         return ModelResult(entry.id, entry.category, entry.path, "crashed", detail)
 
 
@@ -131,6 +157,7 @@ def windowed(items: Iterable[T], window: int, submit: Callable[[T], H], wait_any
 
 
 _ISOLATED_POOL = None
+_ISOLATED_MEMORY = 0
 
 
 def run_isolated(
@@ -141,10 +168,15 @@ def run_isolated(
     log_path: str | None = None,
 ) -> ModelResult:
     """Process one model in this process's private one-worker pool (used by Ray tasks)."""
-    global _ISOLATED_POOL
+    global _ISOLATED_POOL, _ISOLATED_MEMORY
+    if _ISOLATED_POOL is not None and _ISOLATED_MEMORY != config.worker_memory:
+        _ISOLATED_POOL.stop()
+        _ISOLATED_POOL.join()
+        _ISOLATED_POOL = None
     if _ISOLATED_POOL is None or not _ISOLATED_POOL.active:
-        _ISOLATED_POOL = make_pool(1, log_path)
+        _ISOLATED_POOL = make_pool(1, log_path, config.worker_memory)
+        _ISOLATED_MEMORY = config.worker_memory
     future = _ISOLATED_POOL.schedule(
         worker_fn, args=(entry, source_root, config), timeout=config.timeout
     )
-    return outcome(entry, future, config.timeout)  # waits for the future
+    return outcome(entry, future, config.timeout, config.worker_memory)  # waits for the future
