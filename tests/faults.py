@@ -11,6 +11,10 @@ from meshgpt_data.worker import process_entry
 #: Substrings of model ids that trigger a fault; ids are chosen by the tests.
 CRASH_MARK = "crash"
 HANG_MARK = "hang"
+HOG_MARK = "hog"
+#: What a "hog" model asks for: more than a 3 GiB worker cap, far less than the machine has (and
+#: never touched, so without a cap it costs address space, not memory).
+HOG_BYTES = 6 << 30
 
 
 def faulty(entry, source_root, config):
@@ -18,6 +22,11 @@ def faulty(entry, source_root, config):
         os.kill(os.getpid(), signal.SIGSEGV)  # what a Blender segfault looks like from outside
     if HANG_MARK in entry.id:
         time.sleep(3600)
+    if HOG_MARK in entry.id:
+        import numpy as np
+
+        hog = np.empty(HOG_BYTES, np.uint8)  # a runaway allocation
+        del hog
     return process_entry(entry, source_root, config)
 
 
