@@ -70,10 +70,11 @@ def shard_arrays(results: list[ModelResult]) -> dict[str, np.ndarray]:
     return arrays
 
 
-def write_group(final: Path, arrays: dict[str, np.ndarray], attrs: dict) -> None:
+def write_group(final: Path, arrays: dict[str, np.ndarray], attrs: dict, compressors="auto") -> None:
     """Write a zarr v3 group of one-chunk arrays at ``final``, atomically (temp dir + rename).
 
-    ``attrs`` gets a ``checksums`` entry: the SHA-256 of every array's bytes.
+    ``attrs`` gets a ``checksums`` entry: the SHA-256 of every array's bytes. ``compressors`` is
+    zarr's (``"auto"``: its default, zstd).
     """
     final = Path(final)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.stem}.", suffix=".tmp", dir=final.parent))
@@ -84,7 +85,7 @@ def write_group(final: Path, arrays: dict[str, np.ndarray], attrs: dict) -> None
         group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
         for name, data in arrays.items():
             chunks = (max(len(data), 1),) + data.shape[1:]
-            group.create_array(name, data=data, chunks=chunks)
+            group.create_array(name, data=data, chunks=chunks, compressors=compressors)
         group.attrs.update({**attrs, "checksums": {k: array_checksum(v) for k, v in arrays.items()}})
         _fsync_tree(tmp)
         if final.exists():  # a leftover of an interrupted earlier write of the same shard

@@ -33,6 +33,14 @@ class TokenizeError(OutputError):
     pass
 
 
+def tokenized_compressors() -> list:
+    """Blosc LZ4 with byte shuffle: as small as zstd on these arrays (13 MB for a 42 MB shard of
+    800-face meshes) and about 3x faster to read, which is what a training reader does most."""
+    from zarr.codecs import BloscCodec
+
+    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
+
+
 @dataclass(frozen=True)
 class TokenizeConfig:
     """Everything that decides what the tokenize stage writes."""
@@ -232,7 +240,7 @@ def tokenize_dataset(
                     "the same decimate command to rebuild it)"
                 ) from None
             path = out / fmt.SHARDS_DIR / f"{entry['name']}.zarr"
-            write_group(path, arrays, attrs)
+            write_group(path, arrays, attrs, tokenized_compressors())
             splits = np.bincount(arrays["model_split"], minlength=len(fmt.SPLITS))
             directory.add_shard(
                 {

@@ -1,12 +1,18 @@
 """Reading a tokenized dataset: ``len``, access by position or id, shard-order iteration, filters.
 
-A shard's arrays are read whole on first use (one zarr call per array) and kept; every mesh is
-then a handful of numpy slices. One zarr call per mesh would cost about a millisecond each.
+A shard's arrays are read whole on first use (one zarr call per array) and kept in a bounded
+cache (a byte budget, least recently used shard evicted first); every mesh is then a handful of
+numpy slices. One zarr call per mesh would cost about a millisecond each.
+
+Random order over the whole dataset with a cache smaller than the dataset re-reads a shard on
+most accesses (the hit rate is about budget / dataset size): :meth:`TokenizedDataset.block_order`
+gives a random order that visits a few shards at a time, so each shard is read once per epoch.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections import OrderedDict
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +46,55 @@ class TokenizedMesh:
     float_faces: np.ndarray
 
 
+#: Default byte budget of a dataset's shard cache (per process: each DataLoader worker has its own).
+DEFAULT_CACHE_BYTES = 256 << 20
+
+
+class ShardCache:
+    """The arrays of recently used shards, at most ``budget`` bytes (least recently used evicted
+    first; the shard just read is always kept, even if it alone is larger)."""
+
+    def __init__(self, budget: int = DEFAULT_CACHE_BYTES):
+        if budget < 0:
+            raise ValueError("the cache budget must be >= 0 bytes")
+        self.budget = int(budget)
+        self._entries: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
+        self.nbytes = 0
+        #: shards read from disk, and accesses served from memory, since creation
+        self.loads = 0
+        self.hits = 0
+        self._last: tuple[int, dict[str, np.ndarray]] | None = None
+
+    def get(self, key: int, load: Callable[[int], dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        last = self._last
+        if last is not None and last[0] == key:  # consecutive accesses mostly hit one shard
+            self.hits += 1
+            return last[1]
+        arrays = self._entries.get(key)
+        if arrays is not None:
+            self.hits += 1
+            self._entries.move_to_end(key)
+            self._last = (key, arrays)
+            return arrays
+        arrays = load(key)
+        self.loads += 1
+        self._entries[key] = arrays
+        self.nbytes += sum(a.nbytes for a in arrays.values())
+        while self.nbytes > self.budget and len(self._entries) > 1:
+            _, old = self._entries.popitem(last=False)
+            self.nbytes -= sum(a.nbytes for a in old.values())
+        self._last = (key, arrays)
+        return arrays
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def clear(self) -> None:
+        self._entries.clear()
+        self._last = None
+        self.nbytes = 0
+
+
 def _as_set(value: str | Iterable[str] | None) -> set[str] | None:
     if value is None:
         return None
@@ -50,14 +105,24 @@ class TokenizedDataset:
     """A tokenized dataset, or a filtered view of one.
 
     ``split``: "train", "test", "pretrain" (or several); ``category``: names or synset ids;
-    ``variant``: "selected" (default: one mesh per model), "augmentation" or "all".
+    ``variant``: "selected" (default: one mesh per model), "augmentation" or "all";
+    ``cache_bytes``: the byte budget of the shard cache (shared by the views of :meth:`filter`;
+    a copy sent to another process starts with an empty cache).
 
     >>> ds = TokenizedDataset("data/tokenized", split="train")    # doctest: +SKIP
     >>> mesh = ds[0]; mesh.vertices.shape, mesh.faces.shape         # doctest: +SKIP
     """
 
-    def __init__(self, path: str | Path, split=None, category=None, variant: str = "selected"):
+    def __init__(
+        self,
+        path: str | Path,
+        split=None,
+        category=None,
+        variant: str = "selected",
+        cache_bytes: int = DEFAULT_CACHE_BYTES,
+    ):
         self.path = Path(path)
+        self.cache = ShardCache(cache_bytes)
         self.index = read_index(self.path, TOKENIZED_FORMAT_NAME)
         self.levels = int(self.index["config"]["levels"])
         self._shards: list[Shard] = []
@@ -122,14 +187,21 @@ class TokenizedDataset:
         view._select = self._selection(split, category, variant)
         return view
 
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["cache"] = ShardCache(self.cache.budget)  # no arrays through pickle
+        return state
+
     # -- access -------------------------------------------------------------------------------
     def __len__(self) -> int:
         return len(self._select)
 
+    def _read_shard(self, s: int) -> dict[str, np.ndarray]:
+        return self._shards[s].read_arrays()
+
     def mesh(self, g: int) -> TokenizedMesh:
         """The mesh at global mesh index ``g`` (ignoring the filters)."""
-        shard = self._shards[self._mesh_shard[g]]
-        a = shard.arrays
+        a = self.cache.get(int(self._mesh_shard[g]), self._read_shard)
         n = self._mesh_local[g]
         m = self._mesh_model[g]
 
@@ -164,6 +236,38 @@ class TokenizedDataset:
     def __iter__(self) -> Iterator[TokenizedMesh]:
         for g in self._select:
             yield self.mesh(int(g))
+
+    def shard_nbytes(self) -> np.ndarray:
+        """Bytes each shard's arrays take in memory, from the array metadata (nothing read)."""
+        if not hasattr(self, "_shard_nbytes"):
+            self._shard_nbytes = np.array(
+                [sum(shard._group[spec.name].nbytes for spec in shard.specs) for shard in self._shards],
+                np.int64,
+            )
+        return self._shard_nbytes
+
+    def block_order(self, seed: int = 0, shards_at_once: int | None = None) -> np.ndarray:
+        """A random permutation of the positions of this view that the shard cache can serve.
+
+        Shards are shuffled and taken ``shards_at_once`` at a time; the items of those shards are
+        shuffled together and come before the next group's. Default: as many shards as fit in
+        half the cache budget (at least one), so each shard is read once per pass. Same ``seed``,
+        same order. Hand it to a DataLoader as its ``sampler`` (one seed per epoch).
+        """
+        rng = np.random.default_rng(seed)
+        shard_of = self._mesh_shard[self._select]
+        n_shards = len(self._shards)
+        if shards_at_once is None:
+            sizes = self.shard_nbytes()
+            typical = int(np.median(sizes)) if len(sizes) else 1
+            shards_at_once = max(1, self.cache.budget // 2 // max(typical, 1))
+        if shards_at_once < 1:
+            raise ValueError("shards_at_once must be at least 1")
+        shard_rank = np.empty(n_shards, np.int64)
+        shard_rank[rng.permutation(n_shards)] = np.arange(n_shards)
+        group = shard_rank[shard_of] // shards_at_once
+        # sort by group, random within a group
+        return np.lexsort((rng.random(len(shard_of)), group)).astype(np.int64)
 
     def __contains__(self, model_id: str) -> bool:
         return model_id in self._row
