@@ -43,17 +43,22 @@ def os_error_text(e: OSError) -> str:
 
 @contextmanager
 def user_errors():
-    """Turn the errors a user's environment causes into one line and exit code 1; warnings from
+    """Turn the errors a user's environment causes into one line and exit code 1 (a damaged
+    dataset: exit code 2); warnings from
     the library (e.g. a suspicious source tree) become one line each on stderr."""
     with warnings.catch_warnings():
         warnings.simplefilter("always")
         warnings.showwarning = lambda message, *args, **kwargs: err.print(
             f"[yellow]warning:[/] {message}", soft_wrap=True
         )
+        from .format import FormatError
+
         try:
             yield
         except OSError as e:
             _fail(os_error_text(e), code=1)
+        except FormatError as e:  # a damaged or hand-edited dataset
+            _fail(str(e))
 
 
 def parse_memory(text: str) -> int:
@@ -97,7 +102,8 @@ def sample(
     """
     from .sample import write_sample_tree
 
-    ids = write_sample_tree(out, count=count, seed=seed)
+    with user_errors():
+        ids = write_sample_tree(out, count=count, seed=seed)
     err.print(f"wrote {len(ids)} models to {out}")
 
 
@@ -287,7 +293,8 @@ def info(
     from .toolkit import info as dataset_info
 
     _open_or_fail(dataset)
-    report = dataset_info(dataset)
+    with user_errors():
+        report = dataset_info(dataset)
     if as_json:
         sys.stdout.write(json.dumps(report) + "\n")
         return
@@ -322,7 +329,8 @@ def stats(
     from .toolkit import plot_stats
 
     _open_or_fail(dataset)
-    err.print(f"wrote {plot_stats(dataset, plot)}")
+    with user_errors():
+        err.print(f"wrote {plot_stats(dataset, plot)}")
 
 
 @app.command()
@@ -361,7 +369,8 @@ def preview(
 
     _open_or_fail(dataset)
     try:
-        path = render_preview(dataset, out, ids=ids, count=count, cell_size=cell_size)
+        with user_errors():
+            path = render_preview(dataset, out, ids=ids, count=count, cell_size=cell_size)
     except KeyError as e:
         _fail(str(e))
     err.print(f"wrote {path}")

@@ -245,6 +245,10 @@ def verify(path: str | Path, deep: bool = True) -> VerifyReport:
             continue
         ids = attrs["model_ids"]
         report.models += len(ids)
+        try:  # attributes have no checksum: ids and categories are checked by their rules
+            fmt.check_model_names(ids, attrs.get("model_categories", []), where)
+        except fmt.FormatError as e:
+            problems.append(str(e))
         count_key = "models" if tokenized else "kept"
         if entry.get(count_key) != len(ids):
             problems.append(f"{where}: the index lists {entry.get(count_key)} models, the shard holds {len(ids)}")

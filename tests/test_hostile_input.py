@@ -203,6 +203,11 @@ def test_an_edited_id_cannot_make_export_write_outside_out(decimated, tmp_path):
     assert r.exit_code == 2 and "../escape/pwned" in one_line_error(r)
     assert not (tmp_path / "export" / "escape").exists()
     assert not list(tmp_path.rglob("pwned*"))
+    from meshgpt_data.toolkit import verify
+
+    assert any("'../escape/pwned' is invalid" in p for p in verify(copy).problems)
+    r = runner.invoke(app, ["info", str(copy)])
+    assert r.exit_code == 2 and "../escape/pwned" in one_line_error(r)
     edit_attrs(shard, model_ids=ids, model_categories=["../x"] * len(ids))
     with pytest.raises(FormatError, match="category"):
         DecimatedDataset(copy)
