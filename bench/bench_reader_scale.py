@@ -14,7 +14,8 @@ decimate default), then reads it, each case in a fresh process (so each peak RSS
 * ``unbounded``: uniform random with a cache that holds everything (the old behaviour).
 
 Each reports meshes per wall-clock second and per CPU second of the process (the two differ on
-a busy machine), every access building a ``TokenizedMesh`` (five array slices); shard reads,
+a busy machine), every access building a ``TokenizedMesh`` (five array slices) and copying its
+five arrays (so every stored byte is read, memory-mapped or not); shard reads,
 cache hits and the process's peak RSS (``ru_maxrss``), including Python, numpy and zarr.
 Goal (issue 12): peak RSS < 1 GB per process at >= 50k meshes/s stored access.
 """
@@ -46,7 +47,8 @@ def base_mesh(faces: int) -> tuple[np.ndarray, np.ndarray]:
     return v[used], remap[f]
 
 
-def write_dataset(root: Path, models: int, variants: int, faces: int, shard_models: int) -> dict:
+def write_dataset(root: Path, models: int, variants: int, faces: int, shard_models: int,
+                  compression: str = "none") -> dict:
     """A tokenized dataset of synthetic meshes; every mesh differs (jittered, randomly rotated
     bumpy grid, quantized and ordered by the canonical code)."""
     from meshgpt_data import format as fmt
@@ -97,7 +99,7 @@ def write_dataset(root: Path, models: int, variants: int, faces: int, shard_mode
         attrs = {"format": fmt.TOKENIZED_FORMAT_NAME, "version": fmt.TOKENIZED_FORMAT_VERSION,
                  "shard": name, "levels": 128, "model_ids": ids, "model_categories": ["chair"] * len(ids),
                  "rejections": [], "dropped_variants": []}
-        write_group(root / fmt.SHARDS_DIR / f"{name}.zarr", arrays, attrs, tokenized_compressors())
+        write_group(root / fmt.SHARDS_DIR / f"{name}.zarr", arrays, attrs, tokenized_compressors(compression))
         total_bytes += sum(a.nbytes for a in arrays.values())
         shards.append({"name": name, "path": f"{fmt.SHARDS_DIR}/{name}.zarr", "models": len(ids), "meshes": n})
     index = {"format": fmt.TOKENIZED_FORMAT_NAME, "version": fmt.TOKENIZED_FORMAT_VERSION,
@@ -106,6 +108,9 @@ def write_dataset(root: Path, models: int, variants: int, faces: int, shard_mode
     disk = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
     return {"shards": len(shards), "meshes": models * variants, "array_mb": round(total_bytes / 2**20),
             "disk_mb": round(disk / 2**20)}
+
+
+FIELDS = ("vertices", "faces", "adjacency", "float_vertices", "float_faces")
 
 
 def _case(path: str, case: str, cache_mb: int, seconds: float) -> dict:
@@ -124,7 +129,9 @@ def _case(path: str, case: str, cache_mb: int, seconds: float) -> dict:
         else:
             order = rng.integers(0, len(ds), 4096)
         for i in order:
-            ds[int(i)]
+            mesh = ds[int(i)]
+            for name in FIELDS:  # touch every byte, as any consumer (collate, augmentation) does
+                getattr(mesh, name).copy()
         done += len(order)
     elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     return {"case": case, "cache_mb": None if case == "unbounded" else cache_mb, "open_s": round(open_s, 3),
@@ -143,6 +150,7 @@ def main() -> None:
     parser.add_argument("--cache-mb", type=int, default=256)
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--cases", default="block,random,unbounded")
+    parser.add_argument("--compression", default="none", help="none (memory-mapped), lz4 or zstd")
     parser.add_argument("--keep", type=Path, help="Write (or reuse) the dataset here.")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
@@ -153,9 +161,10 @@ def main() -> None:
         if (path / "index.json").is_file():
             report = {"dataset": "reused"}
         else:
-            report = write_dataset(path, args.models, args.variants, args.faces, args.shard_models)
+            report = write_dataset(path, args.models, args.variants, args.faces, args.shard_models,
+                                   args.compression)
             report["write_s"] = round(time.perf_counter() - t, 1)
-        report.update(path=str(path), faces=args.faces, shard_models=args.shard_models, cases=[])
+        report.update(path=str(path), compression=args.compression, faces=args.faces, shard_models=args.shard_models, cases=[])
         for case in args.cases.split(","):
             with ctx.Pool(1, maxtasksperchild=1) as pool:
                 report["cases"].append(pool.apply(_case, (str(path), case, args.cache_mb, args.seconds)))

@@ -247,6 +247,7 @@ def tokenize(
     finetune_category: Annotated[
         Optional[list[str]], typer.Option(help="Categories split train/test (synset or name, repeatable; default chair, table, bench, lamp).")
     ] = None,
+    compression: Annotated[str, typer.Option(help="Shard storage: none (memory-mapped by the reader, fastest), lz4 (about 1/3 the disk) or zstd.")] = "none",
     overwrite: Annotated[bool, typer.Option(help="Delete an existing tokenized dataset in --out first.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON summary on stdout.")] = False,
 ) -> None:
@@ -256,7 +257,7 @@ def tokenize(
     from .tokenize import FINETUNE_SYNSETS, TokenizeConfig, TokenizeError, tokenize_dataset
 
     try:
-        config = TokenizeConfig(levels, max_faces, test_fraction, split_seed, tuple(finetune_category or FINETUNE_SYNSETS))
+        config = TokenizeConfig(levels, max_faces, test_fraction, split_seed, tuple(finetune_category or FINETUNE_SYNSETS), compression)
         with user_errors():
             summary = tokenize_dataset(src, out, config, overwrite=overwrite)
     except (TokenizeError, FormatError, ValueError) as e:

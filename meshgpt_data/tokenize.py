@@ -33,12 +33,22 @@ class TokenizeError(OutputError):
     pass
 
 
-def tokenized_compressors() -> list:
-    """Blosc LZ4 with byte shuffle: as small as zstd on these arrays (13 MB for a 42 MB shard of
-    800-face meshes) and about 3x faster to read, which is what a training reader does most."""
-    from zarr.codecs import BloscCodec
+#: How tokenized shards may be stored: uncompressed (memory-mapped by the reader, no decoding),
+#: Blosc LZ4 with byte shuffle (as small as zstd here, ~3x faster to decode), or zstd.
+COMPRESSIONS: tuple[str, ...] = ("none", "lz4", "zstd")
 
-    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
+
+def tokenized_compressors(compression: str = "none"):
+    """zarr ``compressors`` for a tokenized shard (see :data:`COMPRESSIONS`)."""
+    from zarr.codecs import BloscCodec, ZstdCodec
+
+    if compression == "none":
+        return None
+    if compression == "lz4":
+        return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
+    if compression == "zstd":
+        return [ZstdCodec(level=0)]
+    raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}")
 
 
 @dataclass(frozen=True)
@@ -56,6 +66,9 @@ class TokenizeConfig:
     split_seed: int = 0
     #: Categories split train/test (synset ids or category names); all others are "pretrain".
     finetune_categories: tuple[str, ...] = FINETUNE_SYNSETS
+    #: Storage of the shards (:data:`COMPRESSIONS`): "none" is about 3x the disk of "lz4" and the
+    #: fastest to read (memory-mapped).
+    compression: str = "none"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "levels", int(self.levels))
@@ -69,6 +82,8 @@ class TokenizeConfig:
             raise ValueError("test_fraction must lie in [0, 1]")
         if self.max_faces < 1:
             raise ValueError("max_faces must be at least 1")
+        if self.compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -240,7 +255,7 @@ def tokenize_dataset(
                     "the same decimate command to rebuild it)"
                 ) from None
             path = out / fmt.SHARDS_DIR / f"{entry['name']}.zarr"
-            write_group(path, arrays, attrs, tokenized_compressors())
+            write_group(path, arrays, attrs, tokenized_compressors(config.compression))
             splits = np.bincount(arrays["model_split"], minlength=len(fmt.SPLITS))
             directory.add_shard(
                 {

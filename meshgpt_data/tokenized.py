@@ -1,8 +1,9 @@
 """Reading a tokenized dataset: ``len``, access by position or id, shard-order iteration, filters.
 
-A shard's arrays are read whole on first use (one zarr call per array) and kept in a bounded
-cache (a byte budget, least recently used shard evicted first); every mesh is then a handful of
-numpy slices. One zarr call per mesh would cost about a millisecond each.
+A shard's arrays are opened whole on first use and kept in a bounded cache (a byte budget, least
+recently used shard evicted first); every mesh is then a handful of numpy slices. Uncompressed
+shards (the tokenize default) are memory-mapped, so opening one reads nothing; compressed ones are
+read whole (one zarr call per array). One zarr call per mesh would cost about a millisecond.
 
 Random order over the whole dataset with a cache smaller than the dataset re-reads a shard on
 most accesses (the hit rate is about budget / dataset size): :meth:`TokenizedDataset.block_order`
@@ -11,6 +12,8 @@ gives a random order that visits a few shards at a time, so each shard is read o
 
 from __future__ import annotations
 
+import json
+import mmap
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -93,6 +96,45 @@ class ShardCache:
         self._entries.clear()
         self._last = None
         self.nbytes = 0
+
+
+def mapped_arrays(shard_path: Path, names: Iterable[str]) -> dict[str, np.ndarray] | None:
+    """The arrays of a shard as read-only views of memory-mapped chunk files, or None when any
+    of them is not stored as one uncompressed little-endian chunk (then read it through zarr).
+
+    Mapping costs no reading: pages come from the OS page cache as the slices touch them, so a
+    shard in the cache costs memory only for the meshes actually used.
+    """
+    out = {}
+    for name in names:
+        try:
+            meta = json.loads((shard_path / name / "zarr.json").read_text(encoding="utf-8"))
+            codecs = meta["codecs"]
+            shape = tuple(meta["shape"])
+            chunk = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
+            dtype = np.dtype(meta["data_type"]).newbyteorder("<")
+            separator = meta["chunk_key_encoding"].get("configuration", {}).get("separator", "/")
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        plain = len(codecs) == 1 and codecs[0].get("name") == "bytes"
+        little = codecs[0].get("configuration", {}).get("endian", "little") == "little" if plain else False
+        if not (plain and little and chunk[:1] >= shape[:1] and meta["chunk_key_encoding"]["name"] == "default"):
+            return None
+        if 0 in shape:
+            out[name] = np.zeros(shape, dtype)
+            continue
+        file = shard_path / name / separator.join(["c"] + ["0"] * len(shape))
+        if not file.is_file():  # zarr leaves out a chunk equal to the fill value
+            out[name] = np.full(shape, meta.get("fill_value", 0), dtype)
+            continue
+        if file.stat().st_size != int(np.prod(shape)) * dtype.itemsize:
+            return None  # damaged: let zarr raise a clear error
+        with open(file, "rb") as f:
+            buffer = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        out[name] = np.frombuffer(buffer, dtype=dtype).reshape(shape)
+    for array in out.values():
+        array.flags.writeable = False  # shared with the page cache (and with every view)
+    return out
 
 
 def _as_set(value: str | Iterable[str] | None) -> set[str] | None:
@@ -197,7 +239,9 @@ class TokenizedDataset:
         return len(self._select)
 
     def _read_shard(self, s: int) -> dict[str, np.ndarray]:
-        return self._shards[s].read_arrays()
+        shard = self._shards[s]
+        mapped = mapped_arrays(shard.path, [spec.name for spec in shard.specs])
+        return mapped if mapped is not None else shard.read_arrays()
 
     def mesh(self, g: int) -> TokenizedMesh:
         """The mesh at global mesh index ``g`` (ignoring the filters)."""

@@ -89,3 +89,30 @@ def test_views_share_the_cache_and_pickles_carry_no_arrays(tokenized):
     copy = pickle.loads(blob)
     assert len(copy.cache) == 0 and copy.cache.budget == ds.cache.budget
     assert np.array_equal(copy[3].faces, ds[3].faces)
+
+
+def test_mapped_shards_equal_zarr_reads_and_compressed_shards_fall_back(tokenized, decimated, tmp_path):
+    import zarr
+
+    from meshgpt_data.tokenize import TokenizeConfig, tokenize_dataset
+    from meshgpt_data.tokenized import mapped_arrays
+
+    ds = TokenizedDataset(tokenized, variant="all")
+    for shard in ds._shards:
+        names = [spec.name for spec in shard.specs]
+        mapped = mapped_arrays(shard.path, names)
+        assert mapped is not None  # tokenize writes uncompressed shards by default
+        group = zarr.open_group(str(shard.path), mode="r")
+        for name in names:
+            stored = group[name][...]
+            assert mapped[name].dtype == stored.dtype and np.array_equal(mapped[name], stored), name
+            assert not mapped[name].flags.writeable
+    tokenize_dataset(decimated, tmp_path / "lz4", TokenizeConfig(compression="lz4"))
+    lz4 = TokenizedDataset(tmp_path / "lz4", variant="all")
+    assert mapped_arrays(lz4._shards[0].path, ["faces"]) is None
+    assert len(lz4) == len(ds)
+    for i in range(len(ds)):
+        for name in FIELDS:
+            assert np.array_equal(getattr(lz4[i], name), getattr(ds[i], name)), name
+    disk = {p: sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) for p in (tokenized, tmp_path / "lz4")}
+    assert disk[tmp_path / "lz4"] < disk[tokenized]
