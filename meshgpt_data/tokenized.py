@@ -130,7 +130,9 @@ def mapped_arrays(shard_path: Path, names: Iterable[str]) -> dict[str, np.ndarra
         if file.stat().st_size != int(np.prod(shape)) * dtype.itemsize:
             return None  # damaged: let zarr raise a clear error
         with open(file, "rb") as f:
-            buffer = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+            # MAP_POPULATE maps every page at once: far cheaper than one fault per page later
+            flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+            buffer = mmap.mmap(f.fileno(), 0, flags=flags, prot=mmap.PROT_READ)
         out[name] = np.frombuffer(buffer, dtype=dtype).reshape(shape)
     for array in out.values():
         array.flags.writeable = False  # shared with the page cache (and with every view)
