@@ -44,6 +44,15 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def _vm_peak_mb() -> float:
+    """Peak address space (what ``--worker-memory``/RLIMIT_AS limits), Linux only."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) / 1024 for line in f if line.startswith("VmPeak:"))
+    except (OSError, StopIteration):
+        return float("nan")
+
+
 def _before(path: str, n_angles: int) -> dict:
     import bpy  # noqa: F401
     import pymeshlab  # noqa: F401
@@ -67,7 +76,8 @@ def _before(path: str, n_angles: int) -> dict:
     sweep_s = time.perf_counter() - t
     return {"source_faces": counts[0], "imports_rss_mb": round(base), "load_s": round(load_s, 2),
             "load_peak_rss_mb": round(load_rss), "angles": n_angles,
-            "dissolve_s_per_angle": round(sweep_s / n_angles, 2), "peak_rss_mb": round(_rss_mb())}
+            "dissolve_s_per_angle": round(sweep_s / n_angles, 2), "peak_rss_mb": round(_rss_mb()),
+            "peak_address_space_mb": round(_vm_peak_mb())}
 
 
 def _after(path: str) -> dict:
@@ -85,7 +95,8 @@ def _after(path: str) -> dict:
     result = process_model(ModelEntry("big", "", p.name), str(p.parent), config)
     return {"max_source_faces": config.max_source_faces, "imports_rss_mb": round(base),
             "reason": result.reason, "detail": result.detail,
-            "seconds": round(time.perf_counter() - t, 3), "peak_rss_mb": round(_rss_mb())}
+            "seconds": round(time.perf_counter() - t, 3), "peak_rss_mb": round(_rss_mb()),
+            "peak_address_space_mb": round(_vm_peak_mb())}
 
 
 def main() -> None:

@@ -178,6 +178,8 @@ def _discover_shapenet(root: Path, categories: tuple[str, ...]) -> list[ModelEnt
     entries = []
     for synset in synsets:
         category = (taxonomy.get(synset) or [synset])[0]
+        if category_problem(category):  # e.g. a "/" in a taxonomy name: the synset id names it
+            category = synset
         for model_dir in sorted((root / synset).iterdir()):
             if not model_dir.is_dir():
                 continue
