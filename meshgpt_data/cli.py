@@ -172,7 +172,7 @@ def decimate(
     hausdorff_samples: Annotated[int, typer.Option(min=0, help="Edge+face samples per direction, besides every vertex.")] = 4000,
     shard_size: Annotated[int, typer.Option(min=1, help="Models per shard.")] = 256,
     timeout: Annotated[float, typer.Option(min=1, help="Seconds per model before it is recorded as 'timeout'.")] = 300.0,
-    max_source_faces: Annotated[int, typer.Option(min=0, help="Reject source files with more faces than this as 'too_large', before Blender (0: no limit).")] = 200_000,
+    max_source_faces: Annotated[int, typer.Option(min=0, help="Reject source files with more faces than this as 'too_large', before Blender (0: no limit).")] = 100_000,
     worker_memory: Annotated[str, typer.Option(help="Address-space cap per worker process (RLIMIT_AS), e.g. 8G, 4096M; a model that exceeds it is 'crashed'. 0: no cap.")] = "8G",
     workers: Annotated[Optional[int], typer.Option(min=1, help="Worker processes (default: all cores).")] = None,
     ray: Annotated[Optional[str], typer.Option("--ray", help="Run on an existing Ray cluster at this address (e.g. 'auto', 'host:6379').")] = None,

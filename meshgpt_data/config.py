@@ -48,8 +48,9 @@ class DecimateConfig:
     #: Seconds a model may take before it is recorded as ``timeout``.
     timeout: float = 300.0
     #: Source files with more faces than this are rejected (``too_large``) before Blender sees
-    #: them; 0 = no limit. A 2M-face OBJ costs seconds and GBs per angle (see the README).
-    max_source_faces: int = 200_000
+    #: them; 0 = no limit. A 2M-face OBJ costs minutes and GBs per angle; a 200k-face one can
+    #: outlast the 300 s timeout (measured: README, benchmarks).
+    max_source_faces: int = 100_000
     #: Address-space cap of each worker process in bytes (RLIMIT_AS), so that a runaway
     #: allocation becomes ``crashed`` instead of calling the OOM killer; 0 = no cap.
     worker_memory: int = 8 << 30

@@ -362,7 +362,7 @@ def test_cli_memory_and_source_face_options(tmp_path):
 
     assert parse_memory("8G") == 8 << 30 and parse_memory("512MiB") == 512 << 20
     assert parse_memory("0") == 0 and parse_memory("2.5g") == int(2.5 * (1 << 30))
-    assert DecimateConfig().max_source_faces == 200_000 and DecimateConfig().worker_memory == 8 << 30
+    assert DecimateConfig().max_source_faces == 100_000 and DecimateConfig().worker_memory == 8 << 30
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         with pytest.raises(ValueError, match="max_source_faces"):
