@@ -44,8 +44,8 @@ def os_error_text(e: OSError) -> str:
 @contextmanager
 def user_errors():
     """Turn the errors a user's environment causes into one line and exit code 1 (a damaged
-    dataset: exit code 2); warnings from
-    the library (e.g. a suspicious source tree) become one line each on stderr."""
+    dataset: exit code 2); warnings from the library (e.g. a suspicious source tree) become one
+    line each on stderr."""
     with warnings.catch_warnings():
         warnings.simplefilter("always")
         warnings.showwarning = lambda message, *args, **kwargs: err.print(
