@@ -292,7 +292,7 @@ class TokenizedDataset:
             )
         return self._shard_nbytes
 
-    def block_order(self, seed: int = 0, shards_at_once: int | None = None) -> np.ndarray:
+    def block_order(self, seed: int | tuple[int, ...] = 0, shards_at_once: int | None = None) -> np.ndarray:
         """A random permutation of the positions of this view that the shard cache can serve.
 
         Shards are shuffled and taken ``shards_at_once`` at a time; the items of those shards are

@@ -60,6 +60,12 @@ class MeshTokenDataset(Dataset):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
+    def epoch_order(self, seed: int, epoch: int) -> np.ndarray:
+        """A random order of the items for ``(seed, epoch)`` that visits a few shards at a time,
+        so the reader's bounded shard cache reads each shard once per epoch (a uniform
+        permutation would re-read a shard on most items once the data outgrows the cache)."""
+        return self.data.block_order(seed=(seed, epoch))
+
     def __len__(self) -> int:
         return len(self.data)
 

@@ -116,10 +116,10 @@ def init_distributed(device: torch.device) -> Dist:
 # -- data order -----------------------------------------------------------------------------------
 
 
-def epoch_indices(n: int, seed: int, epoch: int, dist: Dist) -> np.ndarray:
-    """This rank's item order for an epoch: a seeded permutation, cut to a multiple of the
-    world size, every ``world``-th item from ``rank``."""
-    perm = np.random.default_rng((seed, epoch)).permutation(n)
+def epoch_indices(n: int, seed: int, epoch: int, dist: Dist, permutation=None) -> np.ndarray:
+    """This rank's item order for an epoch: a seeded permutation (or the given one of ``n``
+    items), cut to a multiple of the world size, every ``world``-th item from ``rank``."""
+    perm = np.random.default_rng((seed, epoch)).permutation(n) if permutation is None else permutation
     usable = (n // dist.world) * dist.world
     return perm[:usable][dist.rank :: dist.world]
 
@@ -310,7 +310,10 @@ class Trainer:
         """Micro-batches from the current (epoch, offset), forever."""
         b = self.config.batch_size
         while True:
-            order = epoch_indices(len(self.dataset), self.config.seed, self.epoch, self.dist)
+            # a dataset with a shard cache gives an order it can serve (a few shards at a time)
+            epoch_order = getattr(self.dataset, "epoch_order", None)
+            perm = epoch_order(self.config.seed, self.epoch) if epoch_order else None
+            order = epoch_indices(len(self.dataset), self.config.seed, self.epoch, self.dist, perm)
             if hasattr(self.dataset, "set_epoch"):
                 self.dataset.set_epoch(self.epoch)
             starts = range(self.offset, len(order) - b + 1, b)

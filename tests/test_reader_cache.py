@@ -116,3 +116,15 @@ def test_mapped_shards_equal_zarr_reads_and_compressed_shards_fall_back(tokenize
             assert np.array_equal(getattr(lz4[i], name), getattr(ds[i], name)), name
     disk = {p: sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) for p in (tokenized, tmp_path / "lz4")}
     assert disk[tmp_path / "lz4"] < disk[tokenized]
+
+
+def test_training_order_reads_each_shard_once_per_epoch(tokenized):
+    from meshgpt_model.data import MeshTokenDataset
+
+    data = MeshTokenDataset(TokenizedDataset(tokenized, cache_bytes=1), variant="all")
+    order = data.epoch_order(0, 1)
+    assert sorted(order.tolist()) == list(range(len(data)))
+    assert not np.array_equal(order, data.epoch_order(0, 2))  # a new order every epoch
+    for i in order:
+        data[int(i)]
+    assert data.data.cache.loads == len(data.data.index["shards"])
