@@ -33,6 +33,24 @@ class TokenizeError(OutputError):
     pass
 
 
+#: How tokenized shards may be stored: uncompressed (memory-mapped by the reader, no decoding),
+#: Blosc LZ4 with byte shuffle (as small as zstd here, ~3x faster to decode), or zstd.
+COMPRESSIONS: tuple[str, ...] = ("none", "lz4", "zstd")
+
+
+def tokenized_compressors(compression: str = "none"):
+    """zarr ``compressors`` for a tokenized shard (see :data:`COMPRESSIONS`)."""
+    from zarr.codecs import BloscCodec, ZstdCodec
+
+    if compression == "none":
+        return None
+    if compression == "lz4":
+        return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
+    if compression == "zstd":
+        return [ZstdCodec(level=0)]
+    raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}")
+
+
 @dataclass(frozen=True)
 class TokenizeConfig:
     """Everything that decides what the tokenize stage writes."""
@@ -48,6 +66,9 @@ class TokenizeConfig:
     split_seed: int = 0
     #: Categories split train/test (synset ids or category names); all others are "pretrain".
     finetune_categories: tuple[str, ...] = FINETUNE_SYNSETS
+    #: Storage of the shards (:data:`COMPRESSIONS`): "none" is about 3x the disk of "lz4" and the
+    #: fastest to read (memory-mapped).
+    compression: str = "none"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "levels", int(self.levels))
@@ -61,6 +82,8 @@ class TokenizeConfig:
             raise ValueError("test_fraction must lie in [0, 1]")
         if self.max_faces < 1:
             raise ValueError("max_faces must be at least 1")
+        if self.compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -101,7 +124,12 @@ class TokenizeSummary:
 
 
 def tokenize_shard(shard: Shard, config: TokenizeConfig) -> tuple[dict[str, np.ndarray], dict]:
-    """Arrays and attributes of the tokenized version of one decimated shard."""
+    """Arrays and attributes of the tokenized version of one decimated shard.
+
+    The shard's arrays are checked against their stored checksums first: a damaged source shard
+    raises :class:`meshgpt_data.format.FormatError` naming it, rather than being tokenized.
+    """
+    shard.load(verify=True)
     model_rows, mesh_rows = [], []
     rejections, dropped = [], []
     for m in range(len(shard.ids)):
@@ -218,10 +246,16 @@ def tokenize_dataset(
             total = sum(s["kept"] for s in decimate_index["shards"])
             progress.start(total, total - sum(s["kept"] for s in todo))
         for entry in todo:
-            shard = Shard(source / entry["path"])
-            arrays, attrs = tokenize_shard(shard, config)
+            try:
+                shard = Shard(source / entry["path"])
+                arrays, attrs = tokenize_shard(shard, config)
+            except fmt.FormatError as e:
+                raise TokenizeError(
+                    f"{e}; stopped before tokenizing it (delete that shard directory and re-run "
+                    "the same decimate command to rebuild it)"
+                ) from None
             path = out / fmt.SHARDS_DIR / f"{entry['name']}.zarr"
-            write_group(path, arrays, attrs)
+            write_group(path, arrays, attrs, tokenized_compressors(config.compression))
             splits = np.bincount(arrays["model_split"], minlength=len(fmt.SPLITS))
             directory.add_shard(
                 {
