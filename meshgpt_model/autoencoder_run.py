@@ -18,7 +18,7 @@ from meshgpt_data.tokenized import TokenizedDataset
 
 from .autoencoder import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, AutoencoderConfig, MeshAutoencoder
 from .data import MeshTokenDataset, collate_meshes, mesh_item
-from .training import TrainConfig, Trainer, init_distributed, resolve_device
+from .training import Evaluator, TrainConfig, Trainer, init_distributed, resolve_device
 
 #: The autoencoder learns the vocabulary of every shape but the test split (paper: all 55
 #: ShapeNet categories; the fine-tuning categories' test models are held out).
@@ -43,8 +43,14 @@ def train_autoencoder(
     augment: bool = True,
     resume: bool = False,
     progress: bool = True,
+    evaluate: bool = True,
 ):
-    """Train (or, with ``resume``, continue) an autoencoder; returns the finished Trainer."""
+    """Train (or, with ``resume``, continue) an autoencoder; returns the finished Trainer
+    (``trainer.result`` says why it stopped and holds the final held-out figures).
+
+    With ``evaluate`` (and a dataset that has a test split) the test split and the first
+    :data:`EVAL_TRAIN_MESHES` training meshes are evaluated un-augmented every
+    ``config.eval_every`` steps and at the end (:class:`AutoencoderEvaluator`)."""
     model_config = AutoencoderConfig.preset(preset)
     # Join the process group (under torchrun) before building the model: the quantizer decides at
     # construction whether to all-reduce its k-means and EMA codebook statistics across ranks.
@@ -55,7 +61,10 @@ def train_autoencoder(
     if len(dataset) == 0:
         raise ValueError(f"{data} has no meshes in the splits {splits}")
     meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": model_config.to_dict()}
-    trainer = Trainer(model, meta, dataset, collate_meshes, out, config, progress=progress)
+    evaluator = AutoencoderEvaluator(data, splits) if evaluate else None
+    if evaluator is not None and not evaluator.sets:
+        evaluator = None
+    trainer = Trainer(model, meta, dataset, collate_meshes, out, config, progress=progress, evaluator=evaluator)
     if resume and not trainer.resume():
         raise FileNotFoundError(f"--resume: {out} has no checkpoint to resume from")
     if trainer.dist.main:
@@ -67,9 +76,10 @@ def train_autoencoder(
     return trainer
 
 
-def _batches(dataset: TokenizedDataset, batch_size: int):
-    for start in range(0, len(dataset), batch_size):
-        idx = range(start, min(start + batch_size, len(dataset)))
+def _batches(dataset: TokenizedDataset, batch_size: int, limit: int = 0):
+    n = min(limit, len(dataset)) if limit else len(dataset)
+    for start in range(0, n, batch_size):
+        idx = range(start, min(start + batch_size, n))
         items = [mesh_item(dataset[i].vertices, dataset[i].faces, dataset[i].adjacency, i) for i in idx]
         yield list(idx), collate_meshes(items)
 
@@ -95,8 +105,54 @@ def evaluate_autoencoder(
     dev = resolve_device(device)
     model = MeshAutoencoder.load(checkpoint_of(run), dev)
     dataset = TokenizedDataset(data, split=split)
+    if len(dataset) == 0:
+        raise ValueError(f"{data} has no meshes in split {split!r}")
+    return evaluate_model(model, dataset, batch_size)
+
+
+#: Training meshes scored by the evaluator during training (the first ones, un-augmented).
+EVAL_TRAIN_MESHES = 64
+
+
+class AutoencoderEvaluator(Evaluator):
+    """Held-out (``test_*``) and training (``train_*``, the first :data:`EVAL_TRAIN_MESHES`
+    meshes of the training splits) triangle accuracy, coordinate accuracy and cross-entropy,
+    un-augmented, for :class:`~meshgpt_model.training.Trainer`'s ``--eval-every``."""
+
+    METRICS = ("triangle_accuracy", "coordinate_accuracy", "cross_entropy")
+
+    def __init__(self, data: str | Path, train_splits=TRAIN_SPLITS, batch_size: int = 16,
+                 train_meshes: int = EVAL_TRAIN_MESHES):
+        base = TokenizedDataset(data)
+        self.sets = {}
+        test = base.filter(split="test")
+        if len(test):
+            self.sets["test"] = test
+        train = base.filter(split=list(train_splits))
+        if len(train) and train_meshes:
+            self.sets["train"] = train
+        self.train_meshes = train_meshes
+        self.batch_size = batch_size
+        self.fields = [f"{name}_{m}" for name in self.sets for m in self.METRICS]
+
+    def __call__(self, model) -> dict[str, float]:
+        out = {}
+        for name, dataset in self.sets.items():
+            limit = self.train_meshes if name == "train" else 0
+            e = evaluate_model(model, dataset, self.batch_size, limit=limit)
+            out.update({f"{name}_{m}": getattr(e, m) for m in self.METRICS})
+        return out
+
+
+@torch.no_grad()
+def evaluate_model(model: MeshAutoencoder, dataset: TokenizedDataset, batch_size: int = 16, limit: int = 0) -> Evaluation:
+    """:func:`evaluate_autoencoder` for a model in memory (put in eval mode by the caller) over
+    the first ``limit`` meshes of ``dataset`` (0: all)."""
+    dev = next(model.parameters()).device
     exact = ce = right = faces = 0.0
-    for _, batch in _batches(dataset, batch_size):
+    meshes = 0
+    for idx, batch in _batches(dataset, batch_size, limit):
+        meshes += len(idx)
         batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
         out = model(batch)
         mask = batch["face_mask"]
@@ -109,8 +165,8 @@ def evaluate_autoencoder(
         exact += hit.all(-1).sum().item()
         faces += len(targets)
     if faces == 0:
-        raise ValueError(f"{data} has no meshes in split {split!r}")
-    return Evaluation(exact / faces, ce / (9 * faces), right / (9 * faces), len(dataset), int(faces))
+        raise ValueError("no faces to evaluate")
+    return Evaluation(exact / faces, ce / (9 * faces), right / (9 * faces), meshes, int(faces))
 
 
 def soup_to_mesh(coordinates: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray]:

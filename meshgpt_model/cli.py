@@ -55,42 +55,80 @@ def _fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+MaxStepsOpt = Annotated[Optional[int], typer.Option(min=1, help="Optimizer steps (default 1000; or give --epochs).")]
+EpochsOpt = Annotated[Optional[int], typer.Option(min=1, help="Train this many passes over the training meshes instead of --max-steps.")]
+TimeLimitOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Minutes of wall clock for this invocation: stop cleanly after the last step that fits, write a checkpoint; continue later with --resume.")]
+EvalEveryOpt = Annotated[int, typer.Option(min=0, help="Steps between held-out evaluations (test split + first training meshes, un-augmented) written to metrics.csv; 0: only at the end.")]
+EvaluateOpt = Annotated[bool, typer.Option(help="Evaluate on the test split (and the first training meshes) at the end and every --eval-every steps.")]
+
+
+def _train_config(model: str, preset: str, max_steps, epochs, time_limit, eval_every, **given):
+    """The TrainConfig of a train command: the preset's defaults (meshgpt_model.recipes) for
+    every option left out."""
+    from .recipes import DEFAULT_MAX_STEPS, train_defaults
+    from .training import TrainConfig
+
+    if max_steps is not None and epochs is not None:
+        _fail("give --max-steps or --epochs, not both")
+    settings = train_defaults(model, preset, **given)
+    return TrainConfig(max_steps=max_steps or DEFAULT_MAX_STEPS, epochs=epochs or 0,
+                       time_limit=time_limit or 0.0, eval_every=eval_every, **settings)
+
+
+def _report(trainer) -> None:
+    """Final figures on stderr; exit 128 + signal number after a SIGINT / SIGTERM."""
+    if not trainer.dist.main:
+        return
+    result = trainer.result
+    typer.echo(f"trained to step {trainer.step} ({result.stopped}, {result.seconds:.0f} s); "
+               f"checkpoint {trainer.checkpoint_dir}", err=True)
+    if result.final:
+        typer.echo("final: " + ", ".join(f"{k} {v:.4f}" for k, v in result.final.items()), err=True)
+    if result.stopped != "max_steps":
+        typer.echo(f"continue with the same command and --resume", err=True)
+    if result.signal:
+        raise typer.Exit(128 + result.signal)
+
+
 @train_app.command("autoencoder")
 def train_autoencoder_cmd(
     data: DataOpt,
     out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, curves.")],
     preset: Annotated[str, typer.Option(help="'tiny' (CPU in minutes) or 'paper' (the paper's sizes).")] = "tiny",
-    max_steps: Annotated[int, typer.Option(min=1, help="Optimizer steps.")] = 1000,
-    batch_size: Annotated[int, typer.Option(min=1, help="Meshes per micro-batch per process.")] = 8,
-    grad_accum: Annotated[int, typer.Option(min=1, help="Micro-batches per step (effective batch = batch-size x grad-accum x GPUs; paper: 64).")] = 8,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate (paper: 1e-4).")] = 1e-4,
-    warmup_steps: Annotated[int, typer.Option(min=0, help="Linear warm-up steps.")] = 0,
+    max_steps: MaxStepsOpt = None,
+    epochs: EpochsOpt = None,
+    time_limit: TimeLimitOpt = None,
+    batch_size: Annotated[Optional[int], typer.Option(min=1, help="Meshes per micro-batch per process (default: the preset's, meshgpt_model.recipes).")] = None,
+    grad_accum: Annotated[Optional[int], typer.Option(min=1, help="Micro-batches per step (effective batch = batch-size x grad-accum x GPUs; paper: 64; default: the preset's).")] = None,
+    lr: Annotated[Optional[float], typer.Option(help="AdamW learning rate (paper: 1e-4; tiny default 2e-3).")] = None,
+    warmup_steps: Annotated[Optional[int], typer.Option(min=0, help="Linear warm-up steps (default: the preset's).")] = None,
     device: DeviceOpt = "auto",
     seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation (scale, shift, decimation variants).")] = True,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
     log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics rows.")] = 10,
+    eval_every: EvalEveryOpt = 0,
+    evaluate: EvaluateOpt = True,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out exactly where it stopped.")] = False,
 ) -> None:
     """Train the graph-conv encoder, per-vertex residual VQ and ResNet decoder (paper Sec. 3.1).
 
     Trains on the train and pretrain splits with online augmentation; bf16 autocast on CUDA; run
-    under torchrun for DDP. Checkpoints (safetensors + JSON) land in OUT/checkpoint.
+    under torchrun for DDP. Checkpoints (safetensors + JSON) land in OUT/checkpoint; SIGINT /
+    SIGTERM write one before exiting. Ends with the held-out figures on stderr and in metrics.csv.
     """
     from .autoencoder_run import train_autoencoder
-    from .training import TrainConfig
 
     if preset not in ("tiny", "paper"):
         _fail("--preset must be tiny or paper")
-    config = TrainConfig(max_steps=max_steps, batch_size=batch_size, grad_accum=grad_accum, lr=lr,
-                         warmup_steps=warmup_steps, device=device, seed=seed,
-                         checkpoint_every=checkpoint_every, log_every=log_every)
+    config = _train_config("autoencoder", preset, max_steps, epochs, time_limit, eval_every,
+                           batch_size=batch_size, grad_accum=grad_accum, lr=lr, warmup_steps=warmup_steps,
+                           device=device, seed=seed, checkpoint_every=checkpoint_every, log_every=log_every)
     try:
-        trainer = train_autoencoder(data, out, preset, config, augment=augment, resume=resume)
+        trainer = train_autoencoder(data, out, preset, config, augment=augment, resume=resume, evaluate=evaluate)
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         _fail(str(e))
-    if trainer.dist.main:
-        typer.echo(f"trained to step {trainer.step}; checkpoint {trainer.checkpoint_dir}", err=True)
+    _report(trainer)
 
 
 @train_app.command("gpt")
@@ -102,38 +140,41 @@ def train_gpt_cmd(
     tokens: Annotated[str, typer.Option(help="'codes' (the paper) or 'coordinates' (the naive 9 tokens per face baseline).")] = "codes",
     category: Annotated[Optional[list[str]], typer.Option("--categories", help="Only these categories (fine-tuning; repeatable).")] = None,
     init_from: Annotated[Optional[Path], typer.Option(help="Start from this GPT run's weights (pretrain -> fine-tune).")] = None,
-    max_steps: Annotated[int, typer.Option(min=1)] = 1000,
-    batch_size: Annotated[int, typer.Option(min=1)] = 8,
-    grad_accum: Annotated[int, typer.Option(min=1, help="Effective batch = batch-size x grad-accum x GPUs; paper: 64.")] = 8,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate (paper: 1e-4).")] = 1e-4,
-    warmup_steps: Annotated[int, typer.Option(min=0)] = 0,
+    max_steps: MaxStepsOpt = None,
+    epochs: EpochsOpt = None,
+    time_limit: TimeLimitOpt = None,
+    batch_size: Annotated[Optional[int], typer.Option(min=1, help="Meshes per micro-batch per process (default: the preset's).")] = None,
+    grad_accum: Annotated[Optional[int], typer.Option(min=1, help="Effective batch = batch-size x grad-accum x GPUs; paper: 64; default: the preset's.")] = None,
+    lr: Annotated[Optional[float], typer.Option(help="AdamW learning rate (paper: 1e-4; tiny default 1e-3).")] = None,
+    warmup_steps: Annotated[Optional[int], typer.Option(min=0, help="Linear warm-up steps (default: the preset's).")] = None,
     device: DeviceOpt = "auto",
-    seed: Annotated[int, typer.Option()] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation before encoding.")] = True,
-    checkpoint_every: Annotated[int, typer.Option(min=1)] = 500,
-    log_every: Annotated[int, typer.Option(min=1)] = 10,
+    checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
+    log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics rows.")] = 10,
+    eval_every: EvalEveryOpt = 0,
+    evaluate: EvaluateOpt = True,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out exactly.")] = False,
 ) -> None:
     """Train the decoder-only transformer on the frozen encoder's codes (paper Sec. 3.2).
 
     Sequences longer than the context train as windows of the context length starting every half
-    context (whole faces), one drawn per mesh and step.
+    context (whole faces), one drawn per mesh and step. SIGINT / SIGTERM write a checkpoint before
+    exiting; the run ends with held-out next-token loss and accuracy on stderr and in metrics.csv.
     """
     from .gpt_run import train_gpt
-    from .training import TrainConfig
 
     if preset not in ("tiny", "paper") or tokens not in ("codes", "coordinates"):
         _fail("--preset must be tiny or paper, --tokens codes or coordinates")
-    config = TrainConfig(max_steps=max_steps, batch_size=batch_size, grad_accum=grad_accum, lr=lr,
-                         warmup_steps=warmup_steps, device=device, seed=seed,
-                         checkpoint_every=checkpoint_every, log_every=log_every)
+    config = _train_config("gpt", preset, max_steps, epochs, time_limit, eval_every,
+                           batch_size=batch_size, grad_accum=grad_accum, lr=lr, warmup_steps=warmup_steps,
+                           device=device, seed=seed, checkpoint_every=checkpoint_every, log_every=log_every)
     try:
         trainer = train_gpt(data, autoencoder, out, preset, config, tokens=tokens, categories=category,
-                            init_from=init_from, augment=augment, resume=resume)
+                            init_from=init_from, augment=augment, resume=resume, evaluate=evaluate)
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         _fail(str(e))
-    if trainer.dist.main:
-        typer.echo(f"trained to step {trainer.step}; checkpoint {trainer.checkpoint_dir}", err=True)
+    _report(trainer)
 
 
 @app.command()

@@ -20,7 +20,7 @@ from .autoencoder import MeshAutoencoder
 from .autoencoder_run import checkpoint_of, soup_to_mesh
 from .data import MeshTokenDataset, collate_meshes, mesh_item
 from .gpt import GPT, GPTConfig, collate_examples, training_example, training_windows
-from .training import TrainConfig, Trainer, init_distributed, load_weights, resolve_device
+from .training import Evaluator, TrainConfig, Trainer, init_distributed, load_weights, resolve_device
 
 RUN_FORMAT = "meshgpt-gpt-run"
 RUN_VERSION = 1
@@ -91,6 +91,29 @@ class MeshGPTRun(nn.Module):
             "gpt": self.gpt.config.to_dict(),
         }
 
+    @torch.no_grad()
+    def score(self, batch: dict) -> tuple[float, int, int]:
+        """Teacher-forced next-token cross-entropy over whole sequences (START .. END), every
+        target counted once: a sequence longer than the context runs as its training windows
+        with the overlap masked. Returns (summed cross-entropy, right argmax predictions, targets)."""
+        config = self.gpt.config
+        device = batch["faces"].device
+        ce, right, count = 0.0, 0, 0
+        for seq in self.sequences(batch):
+            inputs, targets = training_example(seq, config)
+            previous_stop = 0
+            for a, b in training_windows(len(inputs), config.context_length, self.window_stride()):
+                t = targets[a:b].clone()
+                t[: max(0, previous_stop - a)] = -1
+                previous_stop = b
+                logits, _ = self.gpt(inputs[a:b][None].to(device), start_position=a)
+                keep = t >= 0
+                logits, t = logits[0][keep.to(device)].float(), t[keep].to(device)
+                ce += float(nn.functional.cross_entropy(logits, t, reduction="sum"))
+                right += int((logits.argmax(-1) == t).sum())
+                count += int(keep.sum())
+        return ce, right, count
+
     @classmethod
     def load(cls, run: str | Path, device="cpu") -> "MeshGPTRun":
         from .autoencoder import AutoencoderConfig
@@ -102,6 +125,44 @@ class MeshGPTRun(nn.Module):
         model = cls(MeshAutoencoder(AutoencoderConfig.from_dict(meta["autoencoder"])), GPTConfig.from_dict(meta["gpt"]))
         load_weights(ckpt, model)
         return model.to(device).eval()
+
+
+#: Training meshes scored by the evaluator during training (the first ones, un-augmented).
+EVAL_TRAIN_MESHES = 32
+
+
+class GPTEvaluator(Evaluator):
+    """Held-out (``test_*``) and training (``train_*``: the first :data:`EVAL_TRAIN_MESHES`
+    meshes of the training splits) next-token cross-entropy per token and argmax token accuracy,
+    teacher forced, un-augmented (:meth:`MeshGPTRun.score`), for ``--eval-every``."""
+
+    METRICS = ("token_loss", "token_accuracy")
+
+    def __init__(self, data: str | Path, train_splits=("train", "pretrain"), categories=None,
+                 batch_size: int = 8, train_meshes: int = EVAL_TRAIN_MESHES):
+        self.sets = {}
+        test = MeshTokenDataset(data, split="test", category=categories)
+        if len(test):
+            self.sets["test"] = (test, len(test))
+        train = MeshTokenDataset(data, split=list(train_splits), category=categories)
+        if len(train) and train_meshes:
+            self.sets["train"] = (train, min(train_meshes, len(train)))
+        self.batch_size = batch_size
+        self.fields = [f"{name}_{m}" for name in self.sets for m in self.METRICS]
+
+    def __call__(self, model: MeshGPTRun) -> dict[str, float]:
+        device = next(model.parameters()).device
+        out = {}
+        for name, (dataset, n) in self.sets.items():
+            ce = right = count = 0
+            for start in range(0, n, self.batch_size):
+                batch = collate_meshes([dataset[i] for i in range(start, min(start + self.batch_size, n))])
+                batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+                c, r, k = model.score(batch)
+                ce, right, count = ce + c, right + r, count + k
+            out[f"{name}_token_loss"] = ce / max(count, 1)
+            out[f"{name}_token_accuracy"] = right / max(count, 1)
+        return out
 
 
 def train_gpt(
@@ -117,8 +178,11 @@ def train_gpt(
     augment: bool = True,
     resume: bool = False,
     progress: bool = True,
+    evaluate: bool = True,
 ) -> Trainer:
-    """Pretrain (all categories) or fine-tune (``categories`` + ``init_from``) the GPT."""
+    """Pretrain (all categories) or fine-tune (``categories`` + ``init_from``) the GPT; with
+    ``evaluate``, held-out figures every ``config.eval_every`` steps and at the end
+    (:class:`GPTEvaluator`, in ``trainer.result.final``)."""
     device = resolve_device(config.device)
     init_distributed(device)
     ae = MeshAutoencoder.load(checkpoint_of(autoencoder), "cpu")
@@ -134,7 +198,11 @@ def train_gpt(
     dataset = MeshTokenDataset(data, split=list(splits), category=categories, augment=augment, seed=config.seed)
     if len(dataset) == 0:
         raise ValueError(f"{data} has no meshes in splits {splits} and categories {categories}")
-    trainer = Trainer(model, model.config_json(), dataset, collate_meshes, out, config, progress=progress)
+    evaluator = GPTEvaluator(data, splits, categories) if evaluate else None
+    if evaluator is not None and not evaluator.sets:
+        evaluator = None
+    trainer = Trainer(model, model.config_json(), dataset, collate_meshes, out, config, progress=progress,
+                      evaluator=evaluator)
     if resume and not trainer.resume():
         raise FileNotFoundError(f"--resume: {out} has no checkpoint to resume from")
     trainer.train()

@@ -9,6 +9,15 @@ restorable, so ``resume`` continues exactly where a run stopped:
 - model, optimizer (AdamW) and LR schedule state, the step, the epoch and the offset in it;
 - the torch, numpy and Python RNG states.
 
+How long a run lasts: ``max_steps``, or ``epochs`` (whole passes over this rank's data, turned
+into steps), cut short by ``time_limit`` (minutes of wall clock in this process: the run stops
+after the last step that is expected to fit, writes a checkpoint and can be resumed) or by SIGINT /
+SIGTERM (the current step finishes, a checkpoint is written, then the command exits 130 / 143).
+Under ``torchrun`` the ranks agree on the stop (one all-reduce per step). With an ``evaluator``
+the held-out figures are computed every ``eval_every`` steps and when the run ends, written into
+``metrics.csv`` beside the training columns; evaluation runs on a forked torch RNG, so a run with
+evaluation trains exactly as one without.
+
 Checkpoints are a directory: ``model.safetensors`` + ``config.json`` (the model's config, to
 rebuild it; the layout ``MeshAutoencoder.load`` reads), ``optimizer.safetensors`` +
 ``trainer.json`` (everything else). No pickles: a
@@ -22,8 +31,11 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import random
+import signal
+import threading
 import time
 from collections.abc import Callable
 from contextlib import nullcontext
@@ -41,6 +53,12 @@ class TrainConfig:
     """Optimisation settings; the paper: AdamW, lr 1e-4, batch 64."""
 
     max_steps: int = 1000
+    #: When > 0, train this many epochs instead of ``max_steps`` (see :meth:`Trainer.total_steps`).
+    epochs: int = 0
+    #: Minutes of wall clock for this invocation (0: none); the run stops cleanly, resumable.
+    time_limit: float = 0.0
+    #: Steps between held-out evaluations (0: only at the end), when the run has an evaluator.
+    eval_every: int = 0
     #: Micro-batch per process; effective batch = batch_size * grad_accum * world size.
     batch_size: int = 8
     grad_accum: int = 8
@@ -66,6 +84,19 @@ class TrainConfig:
         d = dict(d)
         d["betas"] = tuple(d.get("betas", (0.9, 0.99)))
         return cls(**d)
+
+    def trajectory(self) -> dict:
+        """The settings that decide the weights step by step; a resumed run must match them.
+        How long it runs (``max_steps``, ``epochs``, ``time_limit``) and how often it evaluates
+        may change between invocations."""
+        return {k: v for k, v in self.to_dict().items() if k not in RUN_LENGTH_KEYS}
+
+
+#: TrainConfig fields that a resumed run may change (see :meth:`TrainConfig.trajectory`).
+RUN_LENGTH_KEYS = ("max_steps", "epochs", "time_limit", "eval_every")
+
+#: ``TrainResult.stopped`` values besides ``signal <NAME>``.
+STOP_MAX_STEPS, STOP_TIME_LIMIT = "max_steps", "time_limit"
 
 
 def resolve_device(name: str | torch.device) -> torch.device:
@@ -223,6 +254,22 @@ class TrainResult:
     step: int
     metrics: list[dict] = field(default_factory=list)
     seconds: float = 0.0
+    #: Why the run ended: ``max_steps`` (also for ``epochs``), ``time_limit`` or ``signal SIGTERM``.
+    stopped: str = STOP_MAX_STEPS
+    #: The held-out figures at the end (empty without an evaluator or after a signal).
+    final: dict = field(default_factory=dict)
+    #: The signal number that stopped the run, else 0.
+    signal: int = 0
+
+
+class Evaluator:
+    """Held-out figures for :class:`Trainer`: ``fields`` names the columns, ``__call__(model)``
+    returns ``{field: float}`` (the trainer puts the model in eval mode and back)."""
+
+    fields: list[str] = []
+
+    def __call__(self, model: nn.Module) -> dict[str, float]:  # pragma: no cover - interface
+        raise NotImplementedError
 
 
 class Trainer:
@@ -242,8 +289,10 @@ class Trainer:
         out: str | Path,
         config: TrainConfig,
         progress: bool = True,
+        evaluator: Evaluator | None = None,
     ):
         self.config = config
+        self.evaluator = evaluator
         self.device = resolve_device(config.device)
         self.dist = init_distributed(self.device)
         if self.device.type == "cuda" and self.dist.world > 1:
@@ -263,6 +312,7 @@ class Trainer:
         )
         self.step, self.epoch, self.offset = 0, 0, 0
         self.progress = progress
+        self._signal = 0
         if self.dist.world > 1:
             from torch.nn.parallel import DistributedDataParallel
 
@@ -283,8 +333,10 @@ class Trainer:
         if not (ckpt / "trainer.json").is_file():
             return False
         state = json.loads((ckpt / "trainer.json").read_text())
-        if state["train_config"] != self.config.to_dict() | {"max_steps": state["train_config"]["max_steps"]}:
-            raise RuntimeError(f"{ckpt} was written with other training settings; use a new --out")
+        saved = TrainConfig.from_dict(state["train_config"]).trajectory()
+        if saved != self.config.trajectory():
+            changed = sorted(k for k in saved if saved[k] != self.config.trajectory().get(k))
+            raise RuntimeError(f"{ckpt} was written with other training settings ({', '.join(changed)}); use a new --out")
         load_weights(ckpt, self.model)
         saved = load_file(str(ckpt / "optimizer.safetensors"))
         opt = {k[4:]: v for k, v in saved.items() if k.startswith("opt.")}
@@ -323,11 +375,62 @@ class Trainer:
             if len(order) < b:
                 raise RuntimeError(f"the dataset has {len(order)} items per rank, fewer than --batch-size {b}")
 
+    @property
+    def total_steps(self) -> int:
+        """``max_steps``, or with ``epochs`` the steps of that many passes over this rank's
+        data: ceil(epochs * micro-batches per epoch / grad_accum)."""
+        cfg = self.config
+        if cfg.epochs <= 0:
+            return cfg.max_steps
+        micro = (len(self.dataset) // self.dist.world) // cfg.batch_size
+        if micro == 0:
+            raise RuntimeError(f"the dataset has {len(self.dataset) // self.dist.world} items per rank, fewer than --batch-size {cfg.batch_size}")
+        return math.ceil(cfg.epochs * micro / cfg.grad_accum)
+
+    def _evaluate(self) -> dict:
+        """The evaluator's figures, in eval mode, on a forked torch RNG (training is unaffected)."""
+        devices = [self.device] if self.device.type == "cuda" else []
+        self.model.eval()
+        try:
+            with torch.random.fork_rng(devices=devices), torch.no_grad():
+                return {k: float(v) for k, v in self.evaluator(self.model).items()}
+        finally:
+            self.model.train()
+
+    def _install_signal_handlers(self):
+        """SIGINT / SIGTERM ask the loop to stop after the current step; a second one of the
+        same kind acts as usual. Returns the previous handlers (restored by :meth:`train`)."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+
+        def handler(signum, frame):
+            if self._signal:
+                signal.signal(signum, previous.get(signum, signal.SIG_DFL))
+                signal.raise_signal(signum)
+                return
+            self._signal = signum
+
+        previous = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, handler)
+        return previous
+
+    def _agree(self, stop: bool) -> bool:
+        """Whether any rank wants to stop (every rank must leave the loop at the same step)."""
+        if self.dist.world <= 1:
+            return stop
+        import torch.distributed as td
+
+        flag = torch.tensor([1.0 if stop else 0.0], device=self.device)
+        td.all_reduce(flag, op=td.ReduceOp.MAX)
+        return bool(flag.item())
+
     def _to_device(self, batch: dict) -> dict:
         return {k: v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
     def train(self) -> TrainResult:
         cfg = self.config
+        total = self.total_steps
         self.out.mkdir(parents=True, exist_ok=True)
         if self.dist.main:
             (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
@@ -351,14 +454,35 @@ class Trainer:
 
             bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
                            TextColumn("{task.fields[info]}"), TimeRemainingColumn())
-            task = bar.add_task("train", total=cfg.max_steps, completed=self.step, info="")
+            task = bar.add_task("train", total=total, completed=self.step, info="")
             bar.start()
+        eval_fields = list(self.evaluator.fields) if self.evaluator is not None and self.dist.main else []
+
+        def write_row(row: dict) -> None:
+            nonlocal writer
+            if writer is None:
+                fields = [k for k in row if k not in eval_fields] + eval_fields
+                writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+                if metrics_path.stat().st_size == 0:
+                    writer.writeheader()
+            writer.writerow({k: row.get(k, "") for k in writer.fieldnames})
+            fh.flush()
+            if tb:
+                for k, v in row.items():
+                    if k != "step" and v != "":
+                        tb.add_scalar(k, v, self.step)
+
         result = TrainResult(self.step)
         t0 = time.perf_counter()
+        limit = cfg.time_limit * 60.0
         batches = self._batches()
         self.model.train()
+        self._signal = 0
+        previous = self._install_signal_handlers()
+        saved_at = -1
         try:
-            while self.step < cfg.max_steps:
+            while self.step < total:
+                step_start = time.perf_counter()
                 sums: dict[str, float] = {}
                 for micro in range(cfg.grad_accum):
                     batch = self._to_device(next(batches))
@@ -378,25 +502,44 @@ class Trainer:
                 self.optimizer.zero_grad(set_to_none=True)
                 self.step += 1
                 row = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], **sums}
+                now = time.perf_counter()
+                # Stop when the next step (as long as this one) would end past the limit.
+                out_of_time = bool(limit) and (now - t0) + (now - step_start) > limit and self.step < total
+                stop = self._agree(out_of_time or bool(self._signal))
+                if stop:
+                    if self._signal:
+                        result.stopped = f"signal {signal.Signals(self._signal).name}"
+                        result.signal = self._signal
+                    else:
+                        result.stopped = STOP_TIME_LIMIT
+                ending = stop or self.step == total
+                evaluated = {}
+                periodic = bool(cfg.eval_every) and self.step % cfg.eval_every == 0
+                if eval_fields and (periodic or (ending and not result.signal)):
+                    evaluated = self._evaluate()
+                    row.update(evaluated)
+                    if ending:
+                        result.final = evaluated
                 result.metrics.append(row)
                 if self.dist.main:
-                    if writer is None:
-                        writer = csv.DictWriter(fh, fieldnames=list(row))
-                        if metrics_path.stat().st_size == 0:
-                            writer.writeheader()
-                    if self.step % cfg.log_every == 0 or self.step == cfg.max_steps:
-                        writer.writerow({k: row.get(k, "") for k in writer.fieldnames})
-                        fh.flush()
-                        if tb:
-                            for k, v in row.items():
-                                if k != "step":
-                                    tb.add_scalar(k, v, self.step)
+                    if self.step % cfg.log_every == 0 or ending or evaluated:
+                        write_row(row)
                     if bar:
                         info = " ".join(f"{k} {v:.4g}" for k, v in sums.items() if k in ("loss", "triangle_accuracy"))
                         bar.update(task, completed=self.step, info=info)
-                if self.step % cfg.checkpoint_every == 0 or self.step == cfg.max_steps:
+                if self.step % cfg.checkpoint_every == 0 or ending:
                     self._save()
+                    saved_at = self.step
+                if stop:
+                    break
+            if saved_at != self.step:  # resumed at the end already: nothing trained
+                self._save()
+            if eval_fields and not result.final and not result.signal:
+                result.final = self._evaluate()
+                write_row({"step": self.step, **result.final})
         finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
             if bar:
                 bar.stop()
             if fh:
@@ -405,5 +548,5 @@ class Trainer:
                 tb.close()
         result.step = self.step
         result.seconds = time.perf_counter() - t0
+        self.result = result
         return result
-

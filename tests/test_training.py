@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -123,3 +124,126 @@ def test_plot_run(tokenized, tmp_path):
         assert im.size[0] > 500
     r = CliRunner().invoke(app, ["plot", str(tmp_path)])
     assert r.exit_code == 2 and "metrics.csv" in r.output
+
+
+# -- run length: time limit, signals, epochs; periodic evaluation ------------------------------------
+
+
+class SlowModel(CoordinateModel):
+    """CoordinateModel whose forward takes at least ``seconds`` (a stand-in for a big model)."""
+
+    def __init__(self, seconds: float = 0.03):
+        super().__init__()
+        self.seconds = seconds
+
+    def forward(self, batch):
+        import time
+
+        time.sleep(self.seconds)
+        return super().forward(batch)
+
+
+class SignalAtCall(CoordinateModel):
+    """Sends ``signum`` to this process from its ``at``-th forward (a Ctrl-C / pre-emption)."""
+
+    def __init__(self, signum, at: int):
+        super().__init__()
+        self.signum, self.at, self.calls = signum, at, 0
+
+    def forward(self, batch):
+        self.calls += 1
+        if self.calls == self.at:
+            os.kill(os.getpid(), self.signum)
+        return super().forward(batch)
+
+
+def make_trainer(model, tokenized, out, evaluator=None, resume=False, **overrides):
+    """A Trainer on the un-augmented meshes (fast), weights from seed 0; ``model``: a factory
+    (None: CoordinateModel)."""
+    settings = dict(batch_size=2, grad_accum=2, lr=1e-2, checkpoint_every=1000, log_every=1, device="cpu")
+    config = TrainConfig(**{"max_steps": 8, **settings, **overrides})
+    torch.manual_seed(0)
+    model = (model or CoordinateModel)()  # a factory: built after the seed, same initial weights
+    trainer = Trainer(model, {"name": "coordinate"}, MeshTokenDataset(tokenized), collate_meshes, out,
+                      config, progress=False, evaluator=evaluator)
+    if resume:
+        assert trainer.resume()
+    return trainer
+
+
+def assert_same_weights(a, b):
+    for (name, p), q in zip(a.model.state_dict().items(), b.model.state_dict().values()):
+        assert torch.equal(p, q), name
+
+
+def test_time_limit_stops_writes_a_checkpoint_and_resumes_exactly(tokenized, tmp_path):
+    straight = make_trainer(None, tokenized, tmp_path / "a")
+    straight.train()
+    # Each step takes >= 2 x 50 ms; 0.25 s leaves room for one to three steps of eight.
+    limited = make_trainer(lambda: SlowModel(0.05), tokenized, tmp_path / "b", time_limit=0.25 / 60)
+    result = limited.train()
+    assert result.stopped == "time_limit" and 1 <= result.step < 8
+    saved = json.loads((tmp_path / "b" / "checkpoint" / "trainer.json").read_text())
+    assert saved["step"] == result.step
+    resumed = make_trainer(None, tokenized, tmp_path / "b", resume=True)  # no limit now: to the end
+    final = resumed.train()
+    assert final.stopped == "max_steps" and resumed.step == 8
+    assert_same_weights(straight, resumed)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_signal_finishes_the_step_and_writes_a_checkpoint(tokenized, tmp_path, signum):
+    trainer = make_trainer(lambda: SignalAtCall(signum, at=3), tokenized, tmp_path / "run", max_steps=100,
+                           checkpoint_every=50)  # no regular checkpoint before the signal
+    previous = signal.getsignal(signum)
+    result = trainer.train()
+    assert result.signal == signum and result.stopped == f"signal {signal.Signals(signum).name}"
+    assert result.step == 2  # forward 3 is in step 2 (2 micro-batches per step): that step completes
+    assert json.loads((tmp_path / "run" / "checkpoint" / "trainer.json").read_text())["step"] == 2
+    assert signal.getsignal(signum) == previous  # handlers restored
+    straight = make_trainer(None, tokenized, tmp_path / "straight", max_steps=4)
+    straight.train()
+    resumed = make_trainer(None, tokenized, tmp_path / "run", resume=True, max_steps=4, checkpoint_every=50)
+    resumed.train()
+    assert_same_weights(straight, resumed)
+
+
+def test_epochs_set_the_step_count(tokenized, tmp_path):
+    trainer = make_trainer(None, tokenized, tmp_path / "run", epochs=3, max_steps=1)
+    n = len(trainer.dataset)
+    assert trainer.total_steps == -(-3 * (n // 2) // 2)  # ceil(epochs x micro-batches / grad_accum)
+    result = trainer.train()
+    assert result.step == trainer.total_steps and result.stopped == "max_steps"
+
+
+class CountingEvaluator:
+    """Records when it ran and in which mode; draws from the torch RNG (which must not leak into
+    training) and returns a figure that changes with the weights."""
+
+    fields = ["test_weight_sum", "test_calls"]
+
+    def __init__(self):
+        self.steps, self.modes = [], []
+
+    def __call__(self, model):
+        self.modes.append(model.training)
+        torch.rand(100)
+        self.steps.append(len(self.steps))
+        return {"test_weight_sum": float(sum(p.sum() for p in model.parameters())), "test_calls": len(self.steps)}
+
+
+def test_eval_every_writes_curves_and_leaves_training_unchanged(tokenized, tmp_path):
+    plain = make_trainer(None, tokenized, tmp_path / "plain", max_steps=7)
+    plain.train()
+    evaluator = CountingEvaluator()
+    trainer = make_trainer(None, tokenized, tmp_path / "eval", evaluator, max_steps=7, eval_every=3)
+    result = trainer.train()
+    assert evaluator.modes == [False, False, False]  # steps 3, 6 and the end (7), in eval mode
+    assert trainer.model.training
+    rows = list(csv.DictReader(open(tmp_path / "eval" / "metrics.csv")))
+    assert [int(r["step"]) for r in rows] == list(range(1, 8))  # one row per step, eval merged in
+    assert [float(r["test_calls"] or 0) for r in rows] == [0, 0, 1, 0, 0, 2, 3]
+    assert {"loss", "triangle_accuracy", "test_weight_sum"} <= set(rows[0])
+    final_sum = float(sum(p.sum() for p in trainer.model.parameters()))
+    assert result.final["test_weight_sum"] == pytest.approx(final_sum)
+    assert_same_weights(plain, trainer)  # evaluation changed nothing in training
