@@ -150,23 +150,68 @@ def _legs_at(
     return parts
 
 
+def _star_base(rng: np.random.Generator, top: float, material: int) -> list[_Part]:
+    """An office-chair base: a column from the hub to ``top`` and 4 or 5 arms on the floor."""
+    arms = int(rng.choice([4, 5]))
+    reach, aw = rng.uniform(0.22, 0.32), rng.uniform(0.03, 0.05)
+    parts = [_Part("column", _disc(rng.uniform(0.025, 0.045), 0.04, top, int(rng.integers(12, 21))), material)]
+    for i, angle in enumerate(np.linspace(0.0, 2 * np.pi, arms, endpoint=False) + rng.uniform(0, np.pi)):
+        arm = _box([0.0, -aw / 2, 0.01], [reach, aw / 2, 0.05])
+        arm.apply_transform(trimesh.transformations.rotation_matrix(angle, [0.0, 0.0, 1.0]))
+        parts.append(_Part(f"star_arm{i}", arm, material))
+    return parts
+
+
 def _chair(rng: np.random.Generator, index: int) -> list[_Part]:
+    """Chairs and stools: legs (box, round or splayed), sled runners or an office star base; a
+    solid, slatted or spindle back (none for a stool), optional arms."""
+    base = str(rng.choice(["legs", "legs", "legs", "sled", "star"]))
+    stool = base == "legs" and rng.random() < 0.2
     w, d = rng.uniform(0.42, 0.6), rng.uniform(0.4, 0.58)
     h, t = rng.uniform(0.4, 0.5), rng.uniform(0.03, 0.08)
-    parts = [_Part("seat", _box([-w / 2, -d / 2, h - t], [w / 2, d / 2, h]), 0)]
+    if stool:
+        h = rng.uniform(0.45, 0.75)  # bar stools are taller
+        r = rng.uniform(0.16, 0.22)
+        w = d = 2 * r
+        parts = [_Part("seat", _disc(r, h - t, h, int(rng.integers(20, 33))), 0)]
+    else:
+        parts = [_Part("seat", _box([-w / 2, -d / 2, h - t], [w / 2, d / 2, h]), 0)]
 
-    kind = "box" if rng.random() < 0.5 else "cylinder"
+    kind = "box" if rng.random() < 0.5 and not stool else "cylinder"
     thick = rng.uniform(0.03, 0.055)
     inset = rng.uniform(0.01, 0.05) + thick / 2
     xs, ys = w / 2 - inset, d / 2 - inset
-    corners = np.array([[-xs, -ys], [xs, -ys], [xs, ys], [-xs, ys]])
-    splay = rng.uniform(0.0, 0.15) if kind == "cylinder" else 0.0
-    parts += _legs_at(rng, corners, h - t + 0.005, thick, kind, 1, splay)
+    if base == "legs":
+        if stool:
+            legs = int(rng.choice([3, 4]))
+            ang = np.linspace(0.0, 2 * np.pi, legs, endpoint=False) + np.pi / 4
+            corners = (w / 2 - inset) * np.column_stack([np.cos(ang), np.sin(ang)])
+        else:
+            corners = np.array([[-xs, -ys], [xs, -ys], [xs, ys], [-xs, ys]])
+        splay = rng.uniform(0.0, 0.15) if kind == "cylinder" else 0.0
+        parts += _legs_at(rng, corners, h - t + 0.005, thick, kind, 1, splay)
+        if stool and rng.random() < 0.6:  # a foot ring of rungs
+            zr = rng.uniform(0.15, 0.3)
+            for i in range(len(corners)):
+                a, b = corners[i] * 1.05, corners[(i + 1) % len(corners)] * 1.05
+                parts.append(_Part(f"rung{i}", _rod(thick * 0.3, [a[0], a[1], zr], [b[0], b[1], zr], 8), 1))
+    elif base == "sled":
+        rr = rng.uniform(0.012, 0.02)
+        for i, sx in enumerate((-1.0, 1.0)):
+            x0 = sx * xs
+            parts.append(_Part(f"runner{i}", _rod(rr, [x0, -ys - 0.03, rr], [x0, ys + 0.03, rr], 12), 1))
+            for j, y0 in enumerate((-ys, ys)):
+                parts.append(_Part(f"upright{i}{j}", _rod(rr, [x0, y0, rr], [x0, y0 * 0.8, h - t + 0.005], 12), 1))
+    else:
+        parts += _star_base(rng, h - t + 0.005, 1)
+    if stool:
+        return parts
 
     bh, bt = rng.uniform(0.35, 0.6), rng.uniform(0.02, 0.05)
     y0 = -d / 2
     back: list[_Part] = []
-    if rng.random() < 0.5:
+    back_kind = str(rng.choice(["solid", "slats", "spindles"]))
+    if back_kind == "solid":
         back.append(_Part("back", _box([-w / 2, y0, h - 0.005], [w / 2, y0 + bt, h + bh]), 0))
     else:
         pw = rng.uniform(0.03, 0.05)
@@ -174,12 +219,20 @@ def _chair(rng: np.random.Generator, index: int) -> list[_Part]:
             x0 = sx * (w / 2 - pw / 2)
             post = _box([x0 - pw / 2, y0, h - t], [x0 + pw / 2, y0 + bt, h + bh])
             back.append(_Part(f"back_post{i}", post, 1))
-        slats = int(rng.integers(2, 6))
-        sh = rng.uniform(0.03, 0.07)
-        for i, z in enumerate(np.linspace(h + 0.12, h + bh - sh, slats)):
-            lo = [-w / 2 + pw * 0.5, y0 + bt * 0.2, z]
-            slat = _box(lo, [w / 2 - pw * 0.5, y0 + bt * 0.8, z + sh])
-            back.append(_Part(f"back_slat{i}", slat, 0))
+        if back_kind == "slats":
+            slats = int(rng.integers(2, 6))
+            sh = rng.uniform(0.03, 0.07)
+            for i, z in enumerate(np.linspace(h + 0.12, h + bh - sh, slats)):
+                lo = [-w / 2 + pw * 0.5, y0 + bt * 0.2, z]
+                slat = _box(lo, [w / 2 - pw * 0.5, y0 + bt * 0.8, z + sh])
+                back.append(_Part(f"back_slat{i}", slat, 0))
+        else:  # a top rail over vertical spindles
+            rail = rng.uniform(0.04, 0.08)
+            back.append(_Part("back_rail", _box([-w / 2 + pw * 0.5, y0, h + bh - rail], [w / 2 - pw * 0.5, y0 + bt, h + bh]), 0))
+            spindles = int(rng.integers(2, 7))
+            for i, x in enumerate(np.linspace(-w / 2 + pw * 1.5, w / 2 - pw * 1.5, spindles)):
+                sp = _rod(rng.uniform(0.006, 0.012), [x, y0 + bt / 2, h], [x, y0 + bt / 2, h + bh - rail + 0.005], 8)
+                back.append(_Part(f"back_spindle{i}", sp, 1))
     _tilt(back, rng.uniform(0.0, np.radians(12.0)), [0.0, y0, h])
     parts += back
 
@@ -306,10 +359,15 @@ def _bench(rng: np.random.Generator, index: int) -> list[_Part]:
 
 
 def _lamp(rng: np.random.Generator, index: int) -> list[_Part]:
+    """Lamps: a round or square base, a pole, and a globe, dome (smooth: even indices), cone or
+    drum shade; faceted-shade lamps may be desk lamps whose shade hangs from an angled arm."""
     smooth = index % 2 == 0
     globe = smooth and rng.random() < 0.5
     rb, hb = rng.uniform(0.08, 0.15), rng.uniform(0.02, 0.05)
-    base = _disc(rb, 0.0, hb, int(rng.integers(32, 49)))
+    if not smooth and rng.random() < 0.4:
+        base = _box([-rb, -rb * rng.uniform(0.7, 1.0), 0.0], [rb, rb, hb])
+    else:
+        base = _disc(rb, 0.0, hb, int(rng.integers(32, 49)))
     parts = [_Part("base", base, 1, max_level=2)]
     # A globe sits on a short pole so that it is a large part of the model.
     hp = rng.uniform(0.28, 0.42) if globe else rng.uniform(0.5, 0.75)
@@ -350,6 +408,15 @@ def _lamp(rng: np.random.Generator, index: int) -> list[_Part]:
             top = rs * rng.uniform(0.5, 0.95)
             profile = np.array([[rs, 0.0], [top, hs]])
             shade = _translate(creation.revolve(profile, sections=sections), [0.0, 0.0, z0])
+        if rng.random() < 0.4:
+            # Desk lamp: an arm from the pole's top reaches forward; the shade hangs at its end, tilted.
+            reach, rise = rng.uniform(0.2, 0.4), rng.uniform(-0.05, 0.15)
+            arm_r = rng.uniform(0.008, 0.014)
+            parts.append(_Part("arm", _rod(arm_r, [0.0, 0.0, hp], [0.0, reach, hp + rise], 12), 1, max_level=3))
+            shade.apply_translation([0.0, reach, rise + hs * 0.6 - hs * 0.2])
+            tilt = trimesh.transformations.rotation_matrix(rng.uniform(0.2, 0.7), [1.0, 0.0, 0.0],
+                                                           point=[0.0, reach, hp + rise])
+            shade.apply_transform(tilt)
         parts.append(_Part("shade", shade, 0, max_level=3))
     return parts
 
