@@ -3,7 +3,7 @@ writes OUT/table.md (the paper's Table 3 layout), OUT/grid.png (samples beside t
 training shapes) and OUT/summary.json, and prints that JSON on stdout (one object).
 
     python bench/mini_meshgpt.py OUT            # summarise a finished (or partial) run
-    python bench/mini_meshgpt.py OUT --run      # run the pipeline first (bash pipelines/mini_meshgpt.sh OUT)
+    python bench/mini_meshgpt.py OUT --run      # run the pipeline (bash pipelines/mini_meshgpt.sh OUT), which summarises
 
 Validity of a sample (the issue's definition): it decodes to at least 4 faces and the decoded
 triangle soup has no degenerate and no duplicate faces, counted on the raw decoded faces (the
@@ -143,7 +143,7 @@ def table(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def summarise(out: Path) -> dict:
+def summarise(out: Path, grid_rows: int = 8) -> dict:
     from meshgpt_data.tokenized import TokenizedDataset
 
     stages = {p.name: int(p.read_text() or 0) for p in sorted((out / ".done").glob("*"))} if (out / ".done").is_dir() else {}
@@ -193,28 +193,34 @@ def summarise(out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(table(summary))
     try:
-        path = grid(out)
+        path = grid(out, rows=grid_rows) if grid_rows else None
         summary["grid"] = str(path) if path else None
     except Exception as e:  # noqa: BLE001  (the figures matter more than the picture)
         summary["grid"] = f"failed: {type(e).__name__}: {e}"
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out / "summary.json").write_text(json.dumps(summary) + "\n")
     return summary
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out", type=Path)
-    p.add_argument("--run", action="store_true", help="run pipelines/mini_meshgpt.sh OUT first")
+    p.add_argument("--run", action="store_true", help="run pipelines/mini_meshgpt.sh OUT (it ends with this summary)")
+    p.add_argument("--grid-rows", type=int, default=8, help="samples in grid.png (0: no grid)")
+    p.add_argument("--quiet", action="store_true", help="write summary.json without printing it")
     args = p.parse_args()
     if args.run:
-        subprocess.run(["bash", str(ROOT / "pipelines" / "mini_meshgpt.sh"), str(args.out)], check=True,
-                       stdout=sys.stderr)
+        r = subprocess.run(["bash", str(ROOT / "pipelines" / "mini_meshgpt.sh"), str(args.out)], check=True,
+                           stdout=subprocess.PIPE, text=True)
+        print(r.stdout.strip().splitlines()[-1])
+        return
     sys.path.insert(0, str(ROOT))
     try:
         import bpy  # noqa: F401  (before anything that may load pymeshlab; the grid renders with it)
     except ImportError:
         pass
-    print(json.dumps(summarise(args.out)))
+    summary = summarise(args.out, args.grid_rows)
+    if not args.quiet:
+        print(json.dumps(summary))
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@
 #   test split -> train GPT (tiny) -> sample -> evaluate generation (test) + novelty (train)
 #   -> the same GPT budget with --tokens coordinates ("w/o learned tokens") -> sample -> evaluate
 #   -> OUT/table.md (Table 3 layout), OUT/grid.png (samples beside their nearest training
-#   shapes), OUT/summary.json (also printed on stdout by bench/mini_meshgpt.py).
+#   shapes), OUT/summary.json (one JSON line, printed on stdout at the end).
 #
 #   bash pipelines/mini_meshgpt.sh OUT
 #
@@ -12,7 +12,7 @@
 # (a coarse 12-angle sweep; the full default is 1-60), AE_MINUTES (16) and GPT_MINUTES (10, for
 # each GPT) of training wall clock, NUM_SAMPLES (64), SAMPLE_ARGS (extra `sample` options; empty:
 # the CLI's default sampling), TEST_FRACTION (0.2), DEVICE (cpu), BATCH_SIZE (empty: the tiny
-# preset's). Each finished stage leaves
+# preset's), GRID_ROWS (8 samples in grid.png). Each finished stage leaves
 # OUT/.done/<stage> holding its seconds; a rerun skips finished stages, and an interrupted
 # training stage continues from its checkpoint (--resume) with a fresh time budget.
 set -euo pipefail
@@ -77,4 +77,5 @@ stage train_gpt_coordinates train_gpt gpt_coordinates coordinates
 stage sample_coordinates meshgpt-model sample "$out/gpt_coordinates" --out "$out/samples_coordinates" --num "$num" \
     --seed 0 --device "$device" "${sample_args[@]}"
 stage evaluate_coordinates evaluate_samples coordinates
-"${PYTHON:-python}" "$here/../bench/mini_meshgpt.py" "$out"
+stage summary "${PYTHON:-python}" "$here/../bench/mini_meshgpt.py" "$out" --grid-rows "${GRID_ROWS:-8}" --quiet
+cat "$out/summary.json"

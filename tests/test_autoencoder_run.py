@@ -168,3 +168,28 @@ def test_autoencoder_ddp_on_cpu(tokenized, tmp_path):
     assert not [k for k in differ if "_codebook" in k], differ  # codebook statistics all-reduced
     assert all("running_" in k for k in differ), differ
     assert MeshAutoencoder.load(out / "checkpoint").config.codebook_size > 0
+
+
+def test_train_reports_final_figures_and_refuses_steps_with_epochs(run, tokenized, tmp_path):
+    import csv
+
+    last = list(csv.DictReader(open(run / "metrics.csv")))[-1]
+    assert int(last["step"]) == 6 and 0.0 <= float(last["train_triangle_accuracy"]) <= 1.0  # final evaluation
+    r = runner.invoke(app, ["train", "autoencoder", "--data", str(tokenized), "--out", str(tmp_path / "x"),
+                            "--max-steps", "2", "--epochs", "1", "--device", "cpu"])
+    assert r.exit_code == 2 and "give --max-steps or --epochs, not both" in r.output
+    assert not (tmp_path / "x").exists()
+
+
+def test_train_by_epochs_with_eval_every(tokenized, tmp_path):
+    import csv
+
+    out = tmp_path / "run"
+    r = runner.invoke(app, ["train", "autoencoder", "--data", str(tokenized), "--out", str(out), "--epochs", "1",
+                            "--batch-size", "2", "--device", "cpu", "--log-every", "1", "--eval-every", "1", "--no-augment"])
+    assert r.exit_code == 0, r.output
+    n = len(TokenizedDataset(tokenized, split=["train", "pretrain"]))
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert [int(x["step"]) for x in rows] == list(range(1, n // 2 + 1))  # one epoch = n // 2 steps
+    assert all(x["train_triangle_accuracy"] != "" for x in rows)  # evaluated every step
+    assert "(max_steps" in r.stderr and "final: " in r.stderr and "train_triangle_accuracy" in r.stderr

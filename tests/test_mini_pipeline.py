@@ -14,6 +14,7 @@ pytest.importorskip("torch")
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.timeout(1800)  # a dozen CLI processes: minutes on a loaded 2-core machine
 def test_mini_pipeline_runs_resumes_and_summarises(decimated, tmp_path):
     from meshgpt_data.tokenize import TokenizeConfig, tokenize_dataset
     from meshgpt_data.tokenized import TokenizedDataset
@@ -29,7 +30,7 @@ def test_mini_pipeline_runs_resumes_and_summarises(decimated, tmp_path):
         (out / ".done" / stage).write_text("0")
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
            "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}", "PYTHON": sys.executable,
-           "AE_MINUTES": "0.05", "GPT_MINUTES": "0.05", "NUM_SAMPLES": "2", "SAMPLE_ARGS": "--beam 0 --batch-size 2", "BATCH_SIZE": "1"}
+           "AE_MINUTES": "0.05", "GPT_MINUTES": "0.05", "NUM_SAMPLES": "2", "SAMPLE_ARGS": "--beam 0 --batch-size 2", "BATCH_SIZE": "1", "GRID_ROWS": "1"}
     r = subprocess.run(["bash", str(ROOT / "pipelines" / "mini_meshgpt.sh"), str(out)], env=env,
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -49,12 +50,17 @@ def test_mini_pipeline_runs_resumes_and_summarises(decimated, tmp_path):
     for name in ("codes", "coordinates"):
         m = summary["methods"][name]
         assert m["validity"]["samples"] == 2 and 0 <= m["validity"]["valid"] <= 2
-        assert m["generation"]["generated"] + len(json.loads((out / f"generation_{name}.json").read_text())["invalid_samples"]) == 2
-        assert m["copies"]["samples"] == m["generation"]["generated"]
+        if m["generation"] is None:  # an untrained model may write nothing measurable: recorded, not fatal
+            assert m["generation_error"]
+        else:
+            generation = json.loads((out / f"generation_{name}.json").read_text())
+            assert m["generation"]["generated"] + len(generation["invalid_samples"]) == 2
+            assert m["copies"]["samples"] == m["generation"]["generated"]
     table = (out / "table.md").read_text()
     assert "w/o Learned Tokens" in table and "MeshGPT (learned tokens)" in table
     # a rerun skips every finished stage
     r2 = subprocess.run(["bash", str(ROOT / "pipelines" / "mini_meshgpt.sh"), str(out)], env=env,
                         capture_output=True, text=True, timeout=600)
     assert r2.returncode == 0, r2.stderr[-3000:]
-    assert r2.stderr.count("done before") == len(summary["stages_seconds"])
+    assert r2.stderr.count("done before") == len(summary["stages_seconds"]) + 1  # + the summary itself
+    assert json.loads(r2.stdout.strip().splitlines()[-1]) == summary
