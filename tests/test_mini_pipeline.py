@@ -14,6 +14,7 @@ pytest.importorskip("torch")
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(1800)  # a dozen CLI processes: minutes on a loaded 2-core machine
 def test_mini_pipeline_runs_resumes_and_summarises(decimated, tmp_path):
     from meshgpt_data.tokenize import TokenizeConfig, tokenize_dataset
