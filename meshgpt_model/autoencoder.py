@@ -363,6 +363,17 @@ class MeshAutoencoder(nn.Module):
         coordinates = logits.argmax(-1).masked_fill(~face_mask[..., None], -1)  # (B, F, 9)
         return {"logits": logits, "coordinates": coordinates}
 
+    def compile_targets(self) -> list[nn.Module]:
+        """What ``--compile`` compiles: the graph encoder and the ResNet decoder (the quantizer's
+        shapes depend on the data: unique vertices per batch)."""
+        return [self.encoder, self.decoder]
+
+    def flops_per_face(self) -> float:
+        """Training FLOPs per face (forward + backward), estimated as 6 x parameters: every
+        encoder layer and every decoder convolution applies its weights once per face
+        (a kernel-3 conv's 3 taps are all in its weight count)."""
+        return 6.0 * self.num_parameters()
+
     def num_parameters(self) -> int:
         """Trained parameters (the EMA codebook is a buffer and not counted; it holds
         ``codebook_size * code_dim`` more numbers)."""

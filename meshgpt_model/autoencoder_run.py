@@ -19,7 +19,7 @@ from meshgpt_data.tokenized import TokenizedDataset
 
 from .autoencoder import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, AutoencoderConfig, MeshAutoencoder
 from .data import MeshTokenDataset, collate_meshes, mesh_item
-from .training import Evaluator, TrainConfig, Trainer, init_distributed, resolve_device
+from .training import Evaluator, TrainConfig, Trainer, autocast, init_distributed, resolve_device
 
 #: The autoencoder learns the vocabulary of every shape but the test split (paper: all 55
 #: ShapeNet categories; the fine-tuning categories' test models are held out).
@@ -105,16 +105,19 @@ class Evaluation:
 
 @torch.no_grad()
 def evaluate_autoencoder(
-    run: str | Path, data: str | Path, split: str | None = "test", batch_size: int = 16, device: str = "auto"
+    run: str | Path, data: str | Path, split: str | None = "test", batch_size: int = 16, device: str = "auto",
+    precision: str = "auto",
 ) -> Evaluation:
     """Triangle accuracy (all 9 coordinates of a face right), mean cross-entropy per coordinate
-    (plain, unsmoothed) and coordinate accuracy over a split, un-augmented, in eval mode."""
+    (plain, unsmoothed) and coordinate accuracy over a split, un-augmented, in eval mode, under
+    ``precision`` (:func:`~meshgpt_model.training.autocast`; the codes are fp32 either way)."""
     dev = resolve_device(device)
     model = MeshAutoencoder.load(checkpoint_of(run), dev)
     dataset = TokenizedDataset(data, split=split)
     if len(dataset) == 0:
         raise ValueError(f"{data} has no meshes in split {split!r}")
-    return evaluate_model(model, dataset, batch_size)
+    with autocast(dev, precision):
+        return evaluate_model(model, dataset, batch_size)
 
 
 #: Training meshes scored by the evaluator during training (the first ones, un-augmented).

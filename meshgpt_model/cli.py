@@ -51,6 +51,8 @@ app.add_typer(study_app, name="study")
 DataOpt = Annotated[Path, typer.Option("--data", exists=True, file_okay=False, help="A tokenized dataset (meshgpt-data tokenize).")]
 RunArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A training run directory (or its checkpoint/).")]
 DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when available), cpu, cuda or cuda:N.")]
+PrecisionOpt = Annotated[str, typer.Option(help="bf16 (autocast; batch norms, quantizer and losses stay fp32), fp32, or auto: bf16 on CUDA, fp32 on CPU.")]
+CompileOpt = Annotated[bool, typer.Option(help="torch.compile the model's dense parts (first steps are slow while it compiles); falls back to eager with a warning where compile is unavailable.")]
 
 
 LrOpt = Annotated[Optional[float], typer.Option(help="Peak AdamW learning rate (default: the preset's; paper 1e-4).")]
@@ -70,6 +72,12 @@ def _train_config(model: str, preset: str, **options):
         return train_config(model, preset, **options)
     except ValueError as e:
         _fail(str(e))
+
+
+def _precision(precision: str) -> str:
+    if precision not in ("auto", "bf16", "fp32"):
+        _fail("--precision must be auto, bf16 or fp32")
+    return precision
 
 
 def _fail(message: str) -> None:
@@ -134,6 +142,8 @@ def train_autoencoder_cmd(
     commitment_weight: Annotated[Optional[float], typer.Option(min=0.0, help="Weight of L_commit in the loss (default 1.0, the paper's).")] = None,
     commitment_reduction: Annotated[Optional[str], typer.Option(help="L_commit over the RQ levels: sum (the paper's appendix, default) or mean (the authors' code).")] = None,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = "auto",
+    compile: CompileOpt = False,
     seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation (scale, shift, decimation variants).")] = True,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
@@ -144,8 +154,8 @@ def train_autoencoder_cmd(
 ) -> None:
     """Train the graph-conv encoder, per-vertex residual VQ and ResNet decoder (paper Sec. 3.1).
 
-    Trains on the train and pretrain splits with online augmentation; bf16 autocast on CUDA; run
-    under torchrun for DDP. Checkpoints (safetensors + JSON) land in OUT/checkpoint; SIGINT /
+    Trains on the train and pretrain splits with online augmentation; bf16 autocast on CUDA
+    (--precision); run under torchrun for DDP. Checkpoints (safetensors + JSON) land in OUT/checkpoint; SIGINT /
     SIGTERM write one before exiting. Ends with the held-out figures on stderr and in metrics.csv.
     """
     from .autoencoder_run import train_autoencoder
@@ -160,7 +170,8 @@ def train_autoencoder_cmd(
                            batch_size=batch_size, grad_accum=grad_accum,
                            lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,
                            weight_decay=weight_decay, device=device, seed=seed,
-                           checkpoint_every=checkpoint_every, log_every=log_every)
+                           checkpoint_every=checkpoint_every, log_every=log_every,
+                           precision=_precision(precision), compile=compile)
     model_options = {"face_graph": face_graph, "commitment_weight": commitment_weight,
                      "commitment_reduction": commitment_reduction}
     try:
@@ -191,6 +202,8 @@ def train_gpt_cmd(
     min_lr: MinLrOpt = None,
     weight_decay: WeightDecayOpt = None,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = "auto",
+    compile: CompileOpt = False,
     seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation before encoding.")] = True,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
@@ -213,7 +226,8 @@ def train_gpt_cmd(
                            batch_size=batch_size, grad_accum=grad_accum,
                            lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,
                            weight_decay=weight_decay, device=device, seed=seed,
-                           checkpoint_every=checkpoint_every, log_every=log_every)
+                           checkpoint_every=checkpoint_every, log_every=log_every,
+                           precision=_precision(precision), compile=compile)
     try:
         trainer = train_gpt(data, autoencoder, out, preset, config, tokens=tokens, categories=category,
                             init_from=init_from, augment=augment, resume=resume, evaluate=evaluate)
@@ -236,6 +250,8 @@ def sample(
     merge_distance: MergeOpt = 0.01,
     max_faces: MaxFacesOpt = 0,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = "auto",
+    compile: CompileOpt = False,
 ) -> None:
     """Generate meshes: beam sampling of width 6 by default (the paper samples with beam search;
     width 6 is the authors'), or --beam 0 for plain sampling (the authors' alternative: --top-k
@@ -245,7 +261,8 @@ def sample(
 
     try:
         records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size,
-                                merge_distance=merge_distance, max_faces=max_faces)
+                                merge_distance=merge_distance, max_faces=max_faces,
+                                precision=_precision(precision), compile=compile)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"wrote {len(records)} meshes to {out}", err=True)
@@ -266,6 +283,7 @@ def complete(
     merge_distance: MergeOpt = 0.01,
     max_faces: MaxFacesOpt = 0,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = "auto",
 ) -> None:
     """Complete a partial mesh: normalise, order and encode it, use its codes as the prefix, then
     beam-sample (default width 6) or sample (--beam 0) the rest; close vertices merged."""
@@ -274,7 +292,8 @@ def complete(
     try:
         prefix = partial_prefix(run, partial, up_axis=up_axis, device=device)
         records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, prefix=prefix,
-                                stem="completion", merge_distance=merge_distance, max_faces=max_faces)
+                                stem="completion", merge_distance=merge_distance, max_faces=max_faces,
+                                precision=_precision(precision))
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"wrote {len(records)} completions of {partial} ({len(prefix)} prefix tokens) to {out}", err=True)
@@ -287,13 +306,15 @@ def evaluate_autoencoder_cmd(
     split: Annotated[str, typer.Option(help="train, test, pretrain or all.")] = "test",
     batch_size: Annotated[int, typer.Option(min=1)] = 16,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = "auto",
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Triangle accuracy and cross-entropy over a split, un-augmented."""
     from .autoencoder_run import evaluate_autoencoder
 
     try:
-        result = evaluate_autoencoder(run, data, None if split == "all" else split, batch_size, device).to_dict()
+        result = evaluate_autoencoder(run, data, None if split == "all" else split, batch_size, device,
+                                      precision=_precision(precision)).to_dict()
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(json.dumps(result) if as_json else "\n".join(f"{k}: {v}" for k, v in result.items()))

@@ -20,11 +20,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from meshgpt_model.encoder import one_row_batch_norm
+from meshgpt_model.encoder import fp32_batch_norm
 
 
 class MaskedBatchNorm1d(nn.BatchNorm1d):
     """BatchNorm over the real positions of a padded sequence batch; padded positions become 0.
+    The statistics are fp32 under bf16 autocast (:func:`~meshgpt_model.encoder.fp32_batch_norm`);
+    the output keeps the input's dtype.
 
     Shapes: x ``(B, C, L)``, mask ``(B, L)`` bool -> ``(B, C, L)``.
     """
@@ -33,10 +35,8 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
         x = x.transpose(1, 2)  # (B, L, C)
         out = torch.zeros_like(x)
         real = x[mask]  # (N, C)
-        if self.training and real.shape[0] == 1:  # one face: no batch statistics (see encoder)
-            normed = one_row_batch_norm(self, real)
-        else:
-            normed = super().forward(real)  # stats (train) or running stats (eval) over (N, C)
+        # Batch stats (train) or running stats (eval) over (N, C); one face: running stats.
+        normed = fp32_batch_norm(self, real)
         out[mask] = normed.to(out.dtype)
         return out.transpose(1, 2)  # (B, C, L)
 

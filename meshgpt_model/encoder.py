@@ -104,13 +104,25 @@ class BatchNorm1dAnySize(nn.BatchNorm1d):
     are undefined (torch raises "Expected more than 1 value per channel"), so such a batch is
     normalised with the running statistics, which it leaves unchanged, and a warning says so.
 
+    Runs in fp32 under bf16 autocast (:func:`fp32_batch_norm`) and returns fp32.
+
     Shapes: ``(N, C)`` -> ``(N, C)``.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.training and x.shape[0] == 1:
-            return one_row_batch_norm(self, x)
-        return super().forward(x)
+        return fp32_batch_norm(self, x)
+
+
+def fp32_batch_norm(norm: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
+    """``norm`` over ``(N, C)`` rows in float32, whatever the autocast: batch statistics summed
+    in bf16 (8-bit mantissa) over thousands of faces lose the variance, and the running
+    averages that eval mode uses would drift; the mean and variance are cheap, so they stay fp32
+    (under bf16 autocast the next layer casts the fp32 result back to bf16)."""
+    with torch.autocast(x.device.type, enabled=False):
+        x = x.float()
+        if norm.training and x.shape[0] == 1:
+            return one_row_batch_norm(norm, x)
+        return nn.BatchNorm1d.forward(norm, x)
 
 
 def one_row_batch_norm(norm: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:

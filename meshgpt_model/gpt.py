@@ -466,6 +466,12 @@ class GPT(nn.Module):
             self.code_embeddings.copy_(table.detach())
         self._code_embeddings_set = True
 
+    def sampling_compile_targets(self) -> list[nn.Module]:
+        """What ``sample --compile`` compiles: each block's MLP and the output head. Not the
+        attention: it writes into the Python-side :class:`KVCache`, whose growing ``length``
+        would be a guard and recompile the graph at every generated token."""
+        return [block.mlp for block in self.blocks] + [self.lm_head]
+
     def num_parameters(self) -> int:
         """Trained parameters (the frozen code table is a buffer and not counted)."""
         return sum(p.numel() for p in self.parameters())

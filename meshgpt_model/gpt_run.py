@@ -20,7 +20,7 @@ from .autoencoder import MeshAutoencoder
 from .autoencoder_run import MERGE_DISTANCE, checkpoint_of, soup_to_mesh
 from .data import MeshTokenDataset, collate_meshes, mesh_item
 from .gpt import GPT, GPTConfig, collate_examples, training_example, training_windows
-from .training import Evaluator, TrainConfig, Trainer, init_distributed, load_weights, resolve_device
+from .training import Evaluator, TrainConfig, Trainer, autocast, compile_model, init_distributed, load_weights, resolve_device
 
 RUN_FORMAT = "meshgpt-gpt-run"
 RUN_VERSION = 1
@@ -81,7 +81,19 @@ class MeshGPTRun(nn.Module):
         device = batch["faces"].device
         start = torch.tensor(starts, device=device)
         _, loss = self.gpt(tokens.to(device), targets.to(device), start_position=start)
-        return {"loss": loss}
+        # Counted on the CPU copy (no device sync): the predicted tokens, for tokens/s.
+        return {"loss": loss, "tokens": int((targets != -1).sum())}
+
+    def compile_targets(self) -> list[nn.Module]:
+        """What ``--compile`` compiles: the GPT (the frozen autoencoder runs eagerly)."""
+        return [self.gpt]
+
+    def flops_per_token(self) -> float:
+        """Training FLOPs per token (forward + backward), nanoGPT's estimate (PaLM appendix B):
+        6 N for the weights plus 12 L C T for attention at the full context T."""
+        c = self.gpt.config
+        n = sum(p.numel() for p in self.gpt.parameters() if p.requires_grad)
+        return 6.0 * n + 12.0 * c.n_layer * c.n_embd * c.context_length
 
     def config_json(self) -> dict:
         return {
@@ -255,7 +267,7 @@ def sample_meshes(
     run: str | Path, out: str | Path, num: int = 4, temperature: float = 1.0, top_k: int | None = None,
     top_p: float | None = None, beam: int = 0, seed: int = 0, device: str = "auto", batch_size: int = 8,
     prefix: list[int] | None = None, stem: str = "sample", progress: bool = True,
-    merge_distance: float = MERGE_DISTANCE, max_faces: int = 0,
+    merge_distance: float = MERGE_DISTANCE, max_faces: int = 0, precision: str = "auto", compile: bool = False,
 ) -> list[dict]:
     """Generate ``num`` meshes, write ``out/<stem>-<i>.obj`` and ``out/manifest.jsonl``.
 
@@ -269,11 +281,19 @@ def sample_meshes(
     another; ``temperature`` 0 is deterministic beam search, every mesh the same).
     Decoded meshes have their close vertices merged (``merge_distance``, a fraction of the
     bounding-box diagonal; 0: equal bins only).
+
+    ``precision``: the GPT and the decoder run under :func:`~meshgpt_model.training.autocast`
+    (auto: bf16 on CUDA; the KV cache then holds bf16). ``compile``: torch.compile the GPT
+    (:func:`~meshgpt_model.training.compile_model`; each new sequence length compiles once
+    more until dynamic shapes kick in, so it pays off for long runs only).
     """
     if beam and (top_k is not None or top_p is not None):
         raise ValueError("top-k/top-p apply to sampling; beam search (--beam > 0) does not use them (pass --beam 0)")
     dev = resolve_device(device)
     model = MeshGPTRun.load(run, dev)
+    if compile:
+        compile_model(model, dev, model.gpt.sampling_compile_targets())
+    amp = autocast(dev, precision)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     generator = torch.Generator(device=dev).manual_seed(seed)
@@ -296,15 +316,17 @@ def sample_meshes(
         while done < num:
             n = 1 if beam else min(batch_size, num - done)
             t = time.perf_counter()
-            if beam:
-                seqs = [model.gpt.beam_search(beam, max_new, prefix=prefix, temperature=temperature,
-                                              generator=generator)[0][0]]
-            else:
-                seqs = model.gpt.generate(n, max_new, temperature=temperature, top_k=top_k, top_p=top_p,
-                                          prefix=prefix, generator=generator)
+            with amp:
+                if beam:
+                    seqs = [model.gpt.beam_search(beam, max_new, prefix=prefix, temperature=temperature,
+                                                  generator=generator)[0][0]]
+                else:
+                    seqs = model.gpt.generate(n, max_new, temperature=temperature, top_k=top_k, top_p=top_p,
+                                              prefix=prefix, generator=generator)
             seconds = (time.perf_counter() - t) / len(seqs)
             for seq in seqs:
-                v, f = tokens_to_mesh(model, list(seq), merge_distance)
+                with amp:
+                    v, f = tokens_to_mesh(model, list(seq), merge_distance)
                 path = out / f"{stem}-{done:04d}.obj"
                 path.write_text(obj_text(v, f, f"meshgpt sample {done} from {run}"))
                 seq = list(seq)

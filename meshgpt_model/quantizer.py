@@ -85,6 +85,15 @@ class VertexResidualQuantizer(nn.Module):
     def forward(
         self, corner_features: torch.Tensor, corner_vertex_ids: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Always in float32, whatever the autocast (``quantized`` is float32): the nearest-code
+        search compares squared distances that differ in the 3rd-4th digit, which bf16 (8-bit
+        mantissa) would tie or swap, and the EMA codebook update must accumulate in fp32."""
+        with torch.autocast(corner_features.device.type, enabled=False):
+            return self._forward(corner_features.float(), corner_vertex_ids)
+
+    def _forward(
+        self, corner_features: torch.Tensor, corner_vertex_ids: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         n_faces = corner_features.shape[0]
         # Compact ids: only vertices some face uses get a feature (and a codebook update).
         _, corner_to_vertex = torch.unique(corner_vertex_ids.reshape(-1), return_inverse=True)  # (3N,)
@@ -136,4 +145,5 @@ class VertexResidualQuantizer(nn.Module):
         """
         lead = codes.shape[:-1]
         flat = codes.reshape(1, -1, self.depth)  # (1, M, depth)
-        return self.rvq.get_output_from_indices(flat).reshape(*lead, self.dim)
+        with torch.autocast(codes.device.type, enabled=False):  # a sum of fp32 codebook rows
+            return self.rvq.get_output_from_indices(flat).reshape(*lead, self.dim)

@@ -91,6 +91,10 @@ class TrainConfig:
     checkpoint_every: int = 500
     device: str = "auto"
     num_workers: int = 0
+    #: "auto" (bf16 on CUDA, fp32 elsewhere), "bf16" (autocast to bfloat16) or "fp32".
+    precision: str = "auto"
+    #: torch.compile the model's dense parts (:func:`compile_model`); falls back with a warning.
+    compile: bool = False
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
@@ -101,6 +105,8 @@ class TrainConfig:
             raise ValueError("weight_decay must be >= 0")
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"betas must be two numbers in [0, 1), not {self.betas}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, not {self.precision!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -120,8 +126,12 @@ class TrainConfig:
         return {k: v for k, v in self.to_dict().items() if k not in RUN_LENGTH_KEYS}
 
 
-#: TrainConfig fields that a resumed run may change (see :meth:`TrainConfig.trajectory`).
-RUN_LENGTH_KEYS = ("max_steps", "epochs", "time_limit", "eval_every")
+#: TrainConfig fields that a resumed run may change (see :meth:`TrainConfig.trajectory`): how
+#: long it runs and how it is executed (compiling does not change the arithmetic's meaning).
+RUN_LENGTH_KEYS = ("max_steps", "epochs", "time_limit", "eval_every", "compile")
+
+#: ``--precision`` values: "auto" is bf16 on CUDA, fp32 elsewhere.
+PRECISIONS = ("auto", "bf16", "fp32")
 
 #: ``TrainResult.stopped`` values besides ``signal <NAME>``.
 STOP_MAX_STEPS, STOP_TIME_LIMIT = "max_steps", "time_limit"
@@ -200,10 +210,114 @@ def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": plain, "weight_decay": 0.0}]
 
 
-def build_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.AdamW:
+def build_optimizer(model: nn.Module, config: TrainConfig, device: torch.device | None = None) -> torch.optim.AdamW:
+    """AdamW over :func:`parameter_groups`; on CUDA the fused kernel (one launch for all
+    parameters instead of a loop of small ones; same update rule)."""
+    fused = {"fused": True} if device is not None and device.type == "cuda" else {}
     return torch.optim.AdamW(
-        parameter_groups(model, config.weight_decay), lr=config.lr, betas=tuple(config.betas), amsgrad=config.amsgrad
+        parameter_groups(model, config.weight_decay), lr=config.lr, betas=tuple(config.betas), amsgrad=config.amsgrad,
+        **fused,
     )
+
+
+# -- precision and compilation ---------------------------------------------------------------------
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``"bf16"`` or ``"fp32"`` for ``--precision`` (``auto``: bf16 on CUDA, fp32 elsewhere).
+
+    bf16 on CPU works (it is what the tests run, as the stand-in for the GPU path) but is slower
+    than fp32 on most CPUs, hence fp32 as CPU default."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, not {precision!r}")
+    if precision == "auto":
+        return "bf16" if device.type == "cuda" else "fp32"
+    return precision
+
+
+def autocast(device: torch.device, precision: str):
+    """The context models run in: ``torch.autocast(device, bfloat16)`` for bf16, else nothing.
+
+    Under it matmuls, convolutions and attention run in bf16 and their outputs are bf16; the
+    parts whose statistics would suffer stay fp32 by their own ``autocast(enabled=False)``: the
+    batch norms (``encoder.BatchNorm1dAnySize``, ``decoder.MaskedBatchNorm1d``: batch means and
+    variances and the running averages), the vector quantizer (distances to the codebook and its
+    EMA update: bf16 moves codes), the losses (log-softmax / cross-entropy in fp32), and
+    ``MeshAutoencoder.encode`` as a whole (GPT tokens must not depend on the precision).
+    Parameters, gradients and optimizer state stay fp32 (autocast casts copies), so no loss
+    scaling is needed (bf16 has fp32's exponent range)."""
+    if resolve_precision(precision, device) == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return nullcontext()
+
+
+def enable_tf32(device: torch.device) -> None:
+    """On CUDA let fp32 matmuls and convolutions use TF32 tensor cores (the fp32 parts of a
+    bf16 run and fp32 runs; 10-bit mantissa inputs, fp32 accumulate). No effect elsewhere."""
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+
+
+#: Dense peak FLOP/s per GPU for the MFU estimate, by a substring of the CUDA device name:
+#: (bf16 tensor cores, TF32 tensor cores), from NVIDIA's datasheets (SXM parts, no sparsity).
+PEAK_FLOPS = {
+    "H200": (989e12, 494.5e12),
+    "H100": (989e12, 494.5e12),
+    "A100": (312e12, 156e12),
+}
+
+
+def peak_flops(device: torch.device, precision: str) -> float | None:
+    """The device's dense peak FLOP/s at ``precision`` ("bf16"/"fp32": TF32), or None where
+    unknown (CPUs, other GPUs): MFU is then left empty."""
+    if device.type != "cuda":
+        return None
+    name = torch.cuda.get_device_name(device)
+    for key, (bf16, tf32) in PEAK_FLOPS.items():
+        if key in name:
+            return bf16 if precision == "bf16" else tf32
+    return None
+
+
+def compile_unavailable(device: torch.device) -> str | None:
+    """Why ``torch.compile`` cannot run here, or None when it can."""
+    import shutil
+
+    try:
+        import torch._dynamo as dynamo
+    except Exception as e:  # pragma: no cover - torch builds without dynamo
+        return f"torch.compile is not available in this torch build ({e})"
+    if not dynamo.is_dynamo_supported():
+        return "torch.compile (dynamo) does not support this Python version"
+    if device.type == "cpu" and not any(shutil.which(c) for c in (os.environ.get("CXX", "g++"), "g++", "c++", "clang++")):
+        return "torch.compile on CPU needs a C++ compiler (g++ or clang++), none found on PATH"
+    if device.type == "cuda":
+        try:
+            import triton  # noqa: F401
+        except ImportError:
+            return "torch.compile on CUDA needs triton, which is not installed"
+    return None
+
+
+def compile_model(model: nn.Module, device: torch.device, targets: list[nn.Module] | None = None) -> bool:
+    """Compile ``model``'s dense parts in place (``nn.Module.compile``: state_dict keys and
+    checkpoints stay the same). A model may name those parts with ``compile_targets()`` (the
+    autoencoder: encoder and decoder, not the quantizer's data-dependent shapes; the GPT run:
+    the GPT, not the frozen autoencoder); otherwise the whole model is compiled. Returns False,
+    after a one-line warning on stderr, where compile is unavailable. ``targets`` overrides
+    the parts (sampling compiles :meth:`GPT.sampling_compile_targets`)."""
+    reason = compile_unavailable(device)
+    if reason is not None:
+        import sys
+
+        print(f"warning: --compile ignored: {reason}; running eagerly", file=sys.stderr)
+        return False
+    if targets is None:
+        targets = model.compile_targets() if hasattr(model, "compile_targets") else [model]
+    for part in targets:
+        part.compile(dynamic=None)
+    return True
 
 
 def build_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
@@ -414,7 +528,10 @@ class Trainer:
         self.model_config = model_config
         torch.manual_seed(config.seed)
         self.model = model.to(self.device)
-        self.optimizer = build_optimizer(self.model, config)
+        self.precision = resolve_precision(config.precision, self.device)
+        enable_tf32(self.device)
+        self.optimizer = build_optimizer(self.model, config, self.device)
+        self.compiled = compile_model(self.model, self.device) if config.compile else False
         # With --epochs the cosine spans the epochs' steps, not max_steps.
         schedule = replace(config, decay_steps=self.total_steps) if config.epochs and not config.decay_steps else config
         self.scheduler = build_scheduler(self.optimizer, schedule)
@@ -500,7 +617,7 @@ class Trainer:
         devices = [self.device] if self.device.type == "cuda" else []
         self.model.eval()
         try:
-            with torch.random.fork_rng(devices=devices), torch.no_grad():
+            with torch.random.fork_rng(devices=devices), torch.no_grad(), autocast(self.device, self.precision):
                 return {k: float(v) for k, v in self.evaluator(self.model).items()}
         finally:
             self.model.train()
@@ -533,6 +650,22 @@ class Trainer:
         td.all_reduce(flag, op=td.ReduceOp.MAX)
         return bool(flag.item())
 
+    def _throughput(self, seconds: float, faces: int, tokens: int) -> dict:
+        """This process's rates over one optimizer step: ``faces_per_s`` (faces in the step's
+        batches), ``tokens_per_s`` (predicted tokens, when the model reports ``tokens``: the GPT;
+        else empty) and ``mfu``, model FLOP/s over the device's peak (:func:`peak_flops`, from
+        the model's ``flops_per_token`` / ``flops_per_face``; empty where the peak is unknown,
+        e.g. on a CPU). An estimate: nanoGPT's 6N + attention FLOPs, not a measured count."""
+        seconds = max(seconds, 1e-9)
+        row = {"faces_per_s": faces / seconds, "tokens_per_s": tokens / seconds if tokens else "", "mfu": ""}
+        peak = peak_flops(self.device, self.precision)
+        if peak:
+            if tokens and hasattr(self.model, "flops_per_token"):
+                row["mfu"] = self.model.flops_per_token() * tokens / seconds / peak
+            elif not tokens and hasattr(self.model, "flops_per_face"):
+                row["mfu"] = self.model.flops_per_face() * faces / seconds / peak
+        return row
+
     def _to_device(self, batch: dict) -> dict:
         return {k: v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
@@ -553,9 +686,7 @@ class Trainer:
                 tb = SummaryWriter(str(self.out / "tensorboard"))
             except Exception:  # TensorBoard is optional
                 tb = None
-        autocast = (
-            torch.autocast("cuda", dtype=torch.bfloat16) if self.device.type == "cuda" else nullcontext()
-        )
+        amp = autocast(self.device, self.precision)
         bar = None
         if self.progress and self.dist.main:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -592,14 +723,19 @@ class Trainer:
             while self.step < total:
                 step_start = time.perf_counter()
                 sums: dict[str, float] = {}
+                faces = tokens = 0
                 for micro in range(cfg.grad_accum):
-                    batch = self._to_device(next(batches))
+                    batch = next(batches)
+                    if torch.is_tensor(batch.get("face_mask")):
+                        faces += int(batch["face_mask"].sum())  # on the CPU copy: no device sync
+                    batch = self._to_device(batch)
                     sync = micro == cfg.grad_accum - 1 or self.dist.world == 1
                     ctx = nullcontext() if sync else self.ddp.no_sync()
-                    with ctx, autocast:
+                    with ctx, amp:
                         out = self.ddp(batch)
                         loss = out["loss"] / cfg.grad_accum
                     loss.backward()
+                    tokens += int(out.get("tokens", 0)) if not torch.is_tensor(out.get("tokens")) else 0
                     for k, v in out.items():
                         if torch.is_tensor(v) and v.dim() == 0:
                             sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
@@ -609,8 +745,9 @@ class Trainer:
                 self.scheduler.step()
                 self.optimizer.zero_grad(set_to_none=True)
                 self.step += 1
-                row = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], **sums}
                 now = time.perf_counter()
+                row = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], **sums,
+                       **self._throughput(now - step_start, faces, tokens)}
                 # Stop when the next step (as long as this one) would end past the limit.
                 out_of_time = bool(limit) and (now - t0) + (now - step_start) > limit and self.step < total
                 stop = self._agree(out_of_time or bool(self._signal))
@@ -634,6 +771,9 @@ class Trainer:
                         write_row(row)
                     if bar:
                         info = " ".join(f"{k} {v:.4g}" for k, v in sums.items() if k in ("loss", "triangle_accuracy"))
+                        rate = f"{row['tokens_per_s']:.0f} tok/s" if tokens else f"{row['faces_per_s']:.0f} faces/s"
+                        mfu = f" MFU {100 * row['mfu']:.1f}%" if row["mfu"] != "" else ""
+                        info = f"{info} {rate}{mfu}"
                         bar.update(task, completed=self.step, info=info)
                 if self.step % cfg.checkpoint_every == 0 or ending:
                     self._save()

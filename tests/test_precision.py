@@ -1,0 +1,153 @@
+"""--precision bf16 on CPU, the stand-in for the CUDA path: training steps, evaluation, encoding
+and sampling under bf16 autocast run without dtype errors, losses stay finite and close to fp32,
+and the parts that must be fp32 (batch norms, quantizer, encode) are."""
+
+import csv
+import json
+import math
+
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("torch_geometric")
+
+from typer.testing import CliRunner  # noqa: E402
+
+from meshgpt_data.tokenized import TokenizedDataset  # noqa: E402
+from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder  # noqa: E402
+from meshgpt_model.cli import app  # noqa: E402
+from meshgpt_model.data import collate_meshes, mesh_item  # noqa: E402
+from meshgpt_model.training import autocast, resolve_precision  # noqa: E402
+
+runner = CliRunner()
+COMMON = ["--preset", "tiny", "--batch-size", "2", "--grad-accum", "1", "--lr", "1e-3", "--device", "cpu",
+          "--log-every", "1", "--no-evaluate"]
+#: bf16 keeps 8 mantissa bits (relative rounding 2^-9 ~ 0.2 %); through a few layers and 3 steps
+#: the tiny models' losses move by well under 5 %: the tolerance on |loss_bf16 / loss_fp32 - 1|.
+LOSS_TOLERANCE = 0.05
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _losses(run) -> list[float]:
+    return [float(r["loss"]) for r in csv.DictReader(open(run / "metrics.csv"))]
+
+
+@pytest.fixture(scope="module")
+def runs(tokenized, tmp_path_factory):
+    """Autoencoder and GPT runs of 3 steps each, fp32 and bf16 (the GPT on the fp32 autoencoder)."""
+    root = tmp_path_factory.mktemp("precision")
+    out = {}
+    for precision in ("fp32", "bf16"):
+        ae = root / f"ae-{precision}"
+        r = runner.invoke(app, ["train", "autoencoder", "--data", str(tokenized), "--out", str(ae), "--max-steps", "3",
+                                "--precision", precision, *COMMON])
+        assert r.exit_code == 0, r.output
+        out[("autoencoder", precision)] = ae
+    for precision in ("fp32", "bf16"):
+        gpt = root / f"gpt-{precision}"
+        r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--autoencoder", str(out[("autoencoder", "fp32")]),
+                                "--out", str(gpt), "--max-steps", "3", "--precision", precision, *COMMON])
+        assert r.exit_code == 0, r.output
+        out[("gpt", precision)] = gpt
+    return out
+
+
+def test_resolve_precision_defaults():
+    assert resolve_precision("auto", torch.device("cpu")) == "fp32"
+    assert resolve_precision("auto", torch.device("cuda")) == "bf16"
+    assert resolve_precision("bf16", torch.device("cpu")) == "bf16"
+    with pytest.raises(ValueError, match="precision must be one of"):
+        resolve_precision("fp16", torch.device("cpu"))
+
+
+@pytest.mark.parametrize("model", ["autoencoder", "gpt"])
+def test_bf16_training_losses_are_finite_and_near_fp32(runs, model):
+    fp32, bf16 = _losses(runs[(model, "fp32")]), _losses(runs[(model, "bf16")])
+    assert len(fp32) == len(bf16) == 3
+    assert all(math.isfinite(x) for x in bf16)
+    for a, b in zip(fp32, bf16):
+        assert abs(b / a - 1) < LOSS_TOLERANCE, (fp32, bf16)
+    assert fp32 != bf16  # the bf16 run really ran in bf16 (same seed, otherwise same numbers)
+    saved = json.loads((runs[(model, "bf16")] / "train_config.json").read_text())
+    assert saved["precision"] == "bf16"
+
+
+def test_bf16_autocast_keeps_norms_and_quantizer_fp32_and_codes_unchanged(runs, tokenized):
+    model = MeshAutoencoder.load(runs[("autoencoder", "fp32")] / "checkpoint").eval()
+    ds = TokenizedDataset(tokenized, split="train")
+    batch = collate_meshes([mesh_item(ds[i].vertices, ds[i].faces, ds[i].adjacency, i) for i in range(3)])
+    seen = {}
+
+    def record(name):
+        def hook(module, inputs, output):
+            out = output[0] if isinstance(output, tuple) else output
+            seen.setdefault(name, out.dtype)  # the first call: forward under bf16
+        return hook
+
+    model.encoder.norms[0].register_forward_hook(record("encoder_norm"))
+    model.encoder.convs[0].register_forward_hook(record("encoder_conv"))
+    model.quantizer.register_forward_hook(record("quantizer"))
+    with autocast(torch.device("cpu"), "bf16"):
+        out = model(batch)
+        codes_bf16, _ = model.encode(batch)
+    assert seen == {"encoder_conv": torch.bfloat16, "encoder_norm": torch.float32, "quantizer": torch.float32}
+    assert out["logits"].dtype == torch.bfloat16 and out["loss"].dtype == torch.float32
+    codes_fp32, _ = model.encode(batch)
+    assert torch.equal(codes_bf16, codes_fp32)  # encode is fp32 whatever the caller's autocast
+    # The decoder's masked batch norm computes fp32 statistics: its running stats stay fp32 and
+    # its eval output under bf16 matches the fp32 reference within bf16 rounding of the input.
+    norm = model.decoder.stem_bn
+    x = torch.randn(2, norm.num_features, 5)
+    mask = torch.tensor([[True] * 5, [True, True, False, False, False]])
+    ref = norm(x, mask)
+    with autocast(torch.device("cpu"), "bf16"):
+        low = norm(x.bfloat16(), mask)
+    assert low.dtype == torch.bfloat16 and norm.running_mean.dtype == torch.float32
+    assert torch.allclose(low.float(), ref, atol=0.05, rtol=0.02)
+
+
+def test_bf16_train_mode_batch_norm_statistics_are_fp32():
+    """Train-mode statistics over many rows: fp32 inside, so the running variance equals the
+    fp32 computation on the same (bf16-rounded) inputs."""
+    from meshgpt_model.encoder import BatchNorm1dAnySize
+
+    torch.manual_seed(0)
+    x = (torch.randn(4096, 8) * 0.01 + 100.0).bfloat16()  # large mean, small spread: bf16 sums fail here
+    a, b = BatchNorm1dAnySize(8), BatchNorm1dAnySize(8)
+    a(x.float())
+    with autocast(torch.device("cpu"), "bf16"):
+        y = b(x)
+    assert y.dtype == torch.float32
+    assert torch.allclose(a.running_var, b.running_var) and torch.allclose(a.running_mean, b.running_mean)
+
+
+def test_bf16_evaluate_and_sample(runs, tokenized, tmp_path):
+    ae = runs[("autoencoder", "fp32")]
+    results = {}
+    for precision in ("fp32", "bf16"):
+        r = runner.invoke(app, ["evaluate", "autoencoder", str(ae), "--data", str(tokenized), "--split", "all",
+                                "--device", "cpu", "--precision", precision, "--json"])
+        assert r.exit_code == 0, r.output
+        results[precision] = json.loads(r.stdout.strip().splitlines()[-1])
+    assert math.isfinite(results["bf16"]["cross_entropy"])
+    assert abs(results["bf16"]["cross_entropy"] / results["fp32"]["cross_entropy"] - 1) < LOSS_TOLERANCE
+    assert results["bf16"]["faces"] == results["fp32"]["faces"]
+    for beam in ("0", "2"):
+        out = tmp_path / f"samples-{beam}"
+        r = runner.invoke(app, ["sample", str(runs[("gpt", "fp32")]), "--out", str(out), "--num", "2", "--beam", beam,
+                                "--max-faces", "4", "--device", "cpu", "--precision", "bf16"])
+        assert r.exit_code == 0, r.output
+        records = [json.loads(line) for line in (out / "manifest.jsonl").read_text().splitlines()]
+        assert len(records) == 2 and all(rec["tokens"] > 0 for rec in records)
+
+
+def test_bad_precision_is_a_clear_error(runs, tmp_path):
+    r = runner.invoke(app, ["sample", str(runs[("gpt", "fp32")]), "--out", str(tmp_path / "s"), "--precision", "fp16"])
+    assert r.exit_code == 2 and "--precision must be auto, bf16 or fp32" in r.output
