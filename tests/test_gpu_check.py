@@ -1,0 +1,35 @@
+"""bench/gpu_check.sh --quick runs on the CPU and prints one complete JSON (so the device script
+cannot rot before a GPU is there)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("torch_geometric")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_gpu_check_quick_prints_and_writes_one_json(tmp_path):
+    env = {**os.environ, "PYTHON": sys.executable, "OUT": str(tmp_path)}
+    r = subprocess.run(["bash", str(ROOT / "bench" / "gpu_check.sh"), "--quick", "--skip-compile", "--device", "cpu"],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    report = json.loads(r.stdout.strip().splitlines()[-1])
+    assert report == json.loads((tmp_path / "gpu_check.json").read_text())
+    assert report["errors"] == [], {k: report[k] for k in report["errors"]}
+    assert report["env"]["torch"].split("+")[0] and report["env"]["device"] == "cpu"
+    ae = report["autoencoder"]
+    assert ae["bf16"]["faces_per_s"] > 0 and ae["loss_relative_difference"] < 0.05
+    gpt = report["gpt"]
+    assert gpt["eager"]["tokens_per_s"] > 0 and gpt["eager"]["mfu"] is None and "mfu_note" in gpt
+    assert gpt["compiled"] == {"skipped": "--skip-compile"}
+    assert report["sampling"]["batch_32"]["tokens"] > report["sampling"]["batch_1"]["tokens"]
+    assert set(report["chamfer"]["metrics_cpu"]) == {"mmd", "cov", "1nna"}
+    assert report["ddp"]["backend"] == "gloo" and report["ddp"]["all_reduce"] == 1.0
+    assert report["resume"]["bitwise_equal"] and report["resume"]["same_keys"]
