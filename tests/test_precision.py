@@ -151,3 +151,30 @@ def test_bf16_evaluate_and_sample(runs, tokenized, tmp_path):
 def test_bad_precision_is_a_clear_error(runs, tmp_path):
     r = runner.invoke(app, ["sample", str(runs[("gpt", "fp32")]), "--out", str(tmp_path / "s"), "--precision", "fp16"])
     assert r.exit_code == 2 and "--precision must be auto, bf16 or fp32" in r.output
+
+
+def test_throughput_columns_in_metrics(runs, tokenized, tmp_path, monkeypatch):
+    """faces/s (every model), tokens/s (the GPT), MFU empty on a CPU; with a known peak the MFU is
+    the model's FLOPs per token x tokens/s / peak."""
+    ae_rows = list(csv.DictReader(open(runs[("autoencoder", "fp32")] / "metrics.csv")))
+    gpt_rows = list(csv.DictReader(open(runs[("gpt", "fp32")] / "metrics.csv")))
+    assert all(float(r["faces_per_s"]) > 0 and r["tokens_per_s"] == "" and r["mfu"] == "" for r in ae_rows)
+    assert all(float(r["tokens_per_s"]) > 0 and r["mfu"] == "" for r in gpt_rows)
+    # Faces per step against the data: 2 meshes a step; at most the data's 2 largest meshes' faces.
+    ds = TokenizedDataset(tokenized)
+    faces = sorted(len(ds[i].faces) for i in range(len(ds)))
+    # tokens per step <= faces x 6 + 1 (END) per mesh: tokens/s / faces/s is at most 6 + 1/face.
+    for r in gpt_rows:
+        assert float(r["tokens_per_s"]) / float(r["faces_per_s"]) <= 6 + 1 / faces[0] + 1e-9
+    from meshgpt_model import training
+    from meshgpt_model.gpt_run import MeshGPTRun, train_gpt
+
+    monkeypatch.setattr(training, "peak_flops", lambda device, precision: 1e9)
+    cfg = training.train_config("gpt", "tiny", device="cpu", batch_size=2, max_steps=2, log_every=1)
+    trainer = train_gpt(tokenized, runs[("autoencoder", "fp32")], tmp_path / "g", "tiny", cfg, progress=False, evaluate=False)
+    run = MeshGPTRun.load(tmp_path / "g")
+    n = sum(p.numel() for p in run.gpt.parameters() if p.requires_grad)
+    c = run.gpt.config
+    flops = 6 * n + 12 * c.n_layer * c.n_embd * c.context_length
+    for row in trainer.result.metrics:
+        assert row["mfu"] == pytest.approx(flops * row["tokens_per_s"] / 1e9)
