@@ -52,6 +52,7 @@ DataOpt = Annotated[Path, typer.Option("--data", exists=True, file_okay=False, h
 RunArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A training run directory (or its checkpoint/).")]
 DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when available), cpu, cuda or cuda:N.")]
 PrecisionOpt = Annotated[str, typer.Option(help="bf16 (autocast; batch norms, quantizer and losses stay fp32), fp32, or auto: bf16 on CUDA, fp32 on CPU.")]
+WorkersOpt = Annotated[int, typer.Option(min=0, help="DataLoader worker processes building (augmenting) batches, persistent, pinned memory on CUDA; 0: in the main process. Same batches either way; may change on --resume.")]
 CompileOpt = Annotated[bool, typer.Option(help="torch.compile the model's dense parts (first steps are slow while it compiles); falls back to eager with a warning where compile is unavailable.")]
 
 
@@ -144,6 +145,7 @@ def train_autoencoder_cmd(
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "auto",
     compile: CompileOpt = False,
+    workers: WorkersOpt = 0,
     seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation (scale, shift, decimation variants).")] = True,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
@@ -171,7 +173,7 @@ def train_autoencoder_cmd(
                            lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,
                            weight_decay=weight_decay, device=device, seed=seed,
                            checkpoint_every=checkpoint_every, log_every=log_every,
-                           precision=_precision(precision), compile=compile)
+                           precision=_precision(precision), compile=compile, num_workers=workers)
     model_options = {"face_graph": face_graph, "commitment_weight": commitment_weight,
                      "commitment_reduction": commitment_reduction}
     try:
@@ -204,6 +206,7 @@ def train_gpt_cmd(
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "auto",
     compile: CompileOpt = False,
+    workers: WorkersOpt = 0,
     seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation before encoding.")] = True,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
@@ -227,7 +230,7 @@ def train_gpt_cmd(
                            lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,
                            weight_decay=weight_decay, device=device, seed=seed,
                            checkpoint_every=checkpoint_every, log_every=log_every,
-                           precision=_precision(precision), compile=compile)
+                           precision=_precision(precision), compile=compile, num_workers=workers)
     try:
         trainer = train_gpt(data, autoencoder, out, preset, config, tokens=tokens, categories=category,
                             init_from=init_from, augment=augment, resume=resume, evaluate=evaluate)

@@ -127,8 +127,9 @@ class TrainConfig:
 
 
 #: TrainConfig fields that a resumed run may change (see :meth:`TrainConfig.trajectory`): how
-#: long it runs and how it is executed (compiling does not change the arithmetic's meaning).
-RUN_LENGTH_KEYS = ("max_steps", "epochs", "time_limit", "eval_every", "compile")
+#: long it runs and how it is executed (compiling does not change the arithmetic's meaning; the
+#: loader's workers give the same batches as the main process, see :class:`EpochItems`).
+RUN_LENGTH_KEYS = ("max_steps", "epochs", "time_limit", "eval_every", "compile", "num_workers")
 
 #: ``--precision`` values: "auto" is bf16 on CUDA, fp32 elsewhere.
 PRECISIONS = ("auto", "bf16", "fp32")
@@ -487,6 +488,32 @@ class TrainResult:
     signal: int = 0
 
 
+class EpochItems:
+    """A map-style dataset addressed by ``(epoch, index)``, for DataLoader workers: each item
+    sets the dataset's epoch (``set_epoch``, when it has one: a worker holds its own copy, so
+    the main process's call would not reach it) and seeds the worker's numpy, Python and torch
+    RNGs from ``(seed, epoch, index)``. An item is then the same whichever worker builds it and
+    whether the run was resumed: the per-worker seed is per item, so ``--resume`` and any
+    ``--workers`` give the batches of the main-process loader (``MeshTokenDataset`` seeds its
+    augmentation the same way and draws from no global RNG)."""
+
+    def __init__(self, dataset, seed: int):
+        self.dataset, self.seed = dataset, seed
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int]):
+        epoch, index = key
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+        item_seed = int(np.random.SeedSequence((self.seed, epoch, index)).generate_state(1)[0])
+        random.seed(item_seed)
+        np.random.seed(item_seed)
+        torch.manual_seed(item_seed)
+        return self.dataset[index]
+
+
 class Evaluator:
     """Held-out figures for :class:`Trainer`: ``fields`` names the columns, ``__call__(model)``
     returns ``{field: float}`` (the trainer puts the model in eval mode and back)."""
@@ -584,7 +611,11 @@ class Trainer:
         save_checkpoint(self.checkpoint_dir, self.model, self.model_config, self.optimizer, self.scheduler, state)
 
     def _batches(self):
-        """Micro-batches from the current (epoch, offset), forever."""
+        """Micro-batches from the current (epoch, offset), forever; built in ``num_workers``
+        DataLoader processes when > 0 (the same batches: see :class:`EpochItems`)."""
+        if self.config.num_workers > 0:
+            yield from self._loader_batches()
+            return
         b = self.config.batch_size
         while True:
             order = epoch_indices(len(self.dataset), self.config.seed, self.epoch, self.dist)
@@ -599,6 +630,46 @@ class Trainer:
             self.offset = 0
             if len(order) < b:
                 raise RuntimeError(f"the dataset has {len(order)} items per rank, fewer than --batch-size {b}")
+
+    def _schedule(self, epoch: int, offset: int):
+        """``(epoch, start)`` of every micro-batch from ``(epoch, offset)``, forever."""
+        b = self.config.batch_size
+        while True:
+            n = len(epoch_indices(len(self.dataset), self.config.seed, epoch, self.dist))
+            if n < b:
+                raise RuntimeError(f"the dataset has {n} items per rank, fewer than --batch-size {b}")
+            for start in range(offset, n - b + 1, b):
+                yield epoch, start
+            epoch, offset = epoch + 1, 0
+
+    def _loader_batches(self):
+        """Micro-batches from a DataLoader: ``num_workers`` persistent worker processes, pinned
+        memory on CUDA (the trainer copies with ``non_blocking``), two batches prefetched per
+        worker. The batch sampler walks the same (epoch, offset) schedule as the main-process
+        path and the trainer follows it batch by batch, so a checkpoint's position is the
+        batch last consumed, never one merely prefetched."""
+        from torch.utils.data import DataLoader
+
+        cfg = self.config
+        b = cfg.batch_size
+        trainer, position = self, (self.epoch, self.offset)
+
+        class Sampler:
+            def __iter__(self):
+                cache = {}
+                for epoch, start in trainer._schedule(*position):
+                    if epoch not in cache:
+                        cache = {epoch: epoch_indices(len(trainer.dataset), cfg.seed, epoch, trainer.dist)}
+                    yield [(epoch, int(i)) for i in cache[epoch][start : start + b]]
+
+        loader = DataLoader(
+            EpochItems(self.dataset, cfg.seed), batch_sampler=Sampler(), num_workers=cfg.num_workers,
+            collate_fn=self.collate, pin_memory=self.device.type == "cuda", persistent_workers=True,
+            prefetch_factor=2, generator=torch.Generator().manual_seed(cfg.seed),  # no draw from the global RNG
+        )
+        for batch, (epoch, start) in zip(loader, self._schedule(*position)):
+            self.epoch, self.offset = epoch, start + b
+            yield batch
 
     @property
     def total_steps(self) -> int:

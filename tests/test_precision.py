@@ -46,8 +46,9 @@ def runs(tokenized, tmp_path_factory):
     out = {}
     for precision in ("fp32", "bf16"):
         ae = root / f"ae-{precision}"
+        workers = ["--workers", "1"] if precision == "bf16" else []  # the CLI's loader workers, once
         r = runner.invoke(app, ["train", "autoencoder", "--data", str(tokenized), "--out", str(ae), "--max-steps", "3",
-                                "--precision", precision, *COMMON])
+                                "--precision", precision, *workers, *COMMON])
         assert r.exit_code == 0, r.output
         out[("autoencoder", precision)] = ae
     for precision in ("fp32", "bf16"):
@@ -77,6 +78,7 @@ def test_bf16_training_losses_are_finite_and_near_fp32(runs, model):
     assert fp32 != bf16  # the bf16 run really ran in bf16 (same seed, otherwise same numbers)
     saved = json.loads((runs[(model, "bf16")] / "train_config.json").read_text())
     assert saved["precision"] == "bf16"
+    assert saved["num_workers"] == (1 if model == "autoencoder" else 0)
 
 
 def test_bf16_autocast_keeps_norms_and_quantizer_fp32_and_codes_unchanged(runs, tokenized):

@@ -247,3 +247,17 @@ def test_eval_every_writes_curves_and_leaves_training_unchanged(tokenized, tmp_p
     final_sum = float(sum(p.sum() for p in trainer.model.parameters()))
     assert result.final["test_weight_sum"] == pytest.approx(final_sum)
     assert_same_weights(plain, trainer)  # evaluation changed nothing in training
+
+
+def test_workers_give_the_same_run_and_resume_exactly(tokenized, tmp_path):
+    """--workers 2 (DataLoader processes, per-item seeds) trains exactly as the main-process
+    loader, across an epoch boundary, and a resume with workers continues exactly."""
+    straight, _ = train(tokenized, tmp_path / "a", 6)
+    workers, _ = train(tokenized, tmp_path / "w", 6, num_workers=2)
+    train(tokenized, tmp_path / "r", 3, num_workers=2)
+    resumed, _ = train(tokenized, tmp_path / "r", 6, resume=True, num_workers=1)  # workers may change on resume
+    assert straight.epoch >= 1  # the runs crossed an epoch boundary
+    for name, p in straight.model.state_dict().items():
+        assert torch.equal(p, workers.model.state_dict()[name]), name
+        assert torch.equal(p, resumed.model.state_dict()[name]), name
+    assert (straight.epoch, straight.offset) == (workers.epoch, workers.offset) == (resumed.epoch, resumed.offset)
