@@ -20,7 +20,9 @@ rest still run):
 - ``resume``: 2 training steps in one go against 1 + resume + 1, on the device: largest weight
   difference (0 where the kernels are deterministic; CUDA's atomics may leave float noise).
 
-On one H100 the whole check is sized for under 8 minutes; nothing reaches the network.
+On one H100 the whole check is sized for under 8 minutes (bench/gpu_check.sh stops it at 8);
+nothing reaches the network. The JSON file is rewritten after every section (``"partial": true``
+until the end), so a run cut short keeps the sections it finished.
 """
 
 from __future__ import annotations
@@ -335,6 +337,13 @@ def main() -> None:
         torch.set_num_threads(max(1, min(torch.get_num_threads(), 4)))
     report = {"check": "gpu_check", "quick": args.quick, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     t0 = time.perf_counter()
+    target = args.out or (Path(os.environ["OUT"]) / "gpu_check.json" if os.environ.get("OUT") else None)
+
+    def write(report: dict) -> None:  # after every section: a run cut short keeps what it measured
+        if target is not None:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_text(json.dumps(report, default=float) + "\n")
+
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         sections = {
@@ -360,14 +369,12 @@ def main() -> None:
                 report[name] = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=3)[-1500:]}
             report[name]["section_s"] = round(time.perf_counter() - t, 1)
             print(f"gpu_check: {name} done in {report[name]['section_s']} s", file=sys.stderr, flush=True)
+            write({**report, "partial": True})
     report["total_s"] = round(time.perf_counter() - t0, 1)
     report["errors"] = sorted(k for k, v in report.items() if isinstance(v, dict) and "error" in v)
     text = json.dumps(report, default=float)
     print(text, flush=True)
-    target = args.out or (Path(os.environ["OUT"]) / "gpu_check.json" if os.environ.get("OUT") else None)
-    if target is not None:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_text(text + "\n")
+    write(report)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ def test_compile_fallback_message(monkeypatch, capsys):
     assert compile_model(model, torch.device("cpu")) is False
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--compile ignored" in err and "C++ compiler" in err
-    assert model.forward.__func__ is torch.nn.Linear.forward  # left eager
+    assert getattr(model, "_compiled_call_impl", None) is None  # left eager (nn.Module.compile sets it)
 
 
 @pytest.mark.slow
