@@ -51,6 +51,9 @@ app.add_typer(study_app, name="study")
 DataOpt = Annotated[Path, typer.Option("--data", exists=True, file_okay=False, help="A tokenized dataset (meshgpt-data tokenize).")]
 RunArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A training run directory (or its checkpoint/).")]
 DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when available), cpu, cuda or cuda:N.")]
+PrecisionOpt = Annotated[str, typer.Option(help="bf16 (autocast; batch norms, quantizer and losses stay fp32), fp32, or auto: bf16 on CUDA, fp32 on CPU.")]
+WorkersOpt = Annotated[int, typer.Option(min=0, help="DataLoader worker processes building (augmenting) batches, persistent, pinned memory on CUDA; 0: in the main process. Same batches either way; may change on --resume.")]
+CompileOpt = Annotated[bool, typer.Option(help="torch.compile the model's dense parts (first steps are slow while it compiles); falls back to eager with a warning where compile is unavailable.")]
 
 
 LrOpt = Annotated[Optional[float], typer.Option(help="Peak AdamW learning rate (default: the preset's; paper 1e-4).")]
@@ -72,9 +75,46 @@ def _train_config(model: str, preset: str, **options):
         _fail(str(e))
 
 
+def _precision(precision: str) -> str:
+    if precision not in ("auto", "bf16", "fp32"):
+        _fail("--precision must be auto, bf16 or fp32")
+    return precision
+
+
 def _fail(message: str) -> None:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(2)
+
+
+MaxStepsOpt = Annotated[Optional[int], typer.Option(min=1, help="Optimizer steps (default 1000; or give --epochs).")]
+EpochsOpt = Annotated[Optional[int], typer.Option(min=1, help="Train this many passes over the training meshes instead of --max-steps.")]
+TimeLimitOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Minutes of wall clock for this invocation: stop cleanly after the last step that fits, write a checkpoint; continue later with --resume.")]
+EvalEveryOpt = Annotated[int, typer.Option(min=0, help="Steps between held-out evaluations (test split + first training meshes, un-augmented) written to metrics.csv; 0: only at the end.")]
+EvaluateOpt = Annotated[bool, typer.Option(help="Evaluate on the test split (and the first training meshes) at the end and every --eval-every steps.")]
+BatchSizeOpt = Annotated[Optional[int], typer.Option(min=1, help="Meshes per micro-batch per process (default: the preset's; meshgpt_model.training.TRAIN_PRESETS).")]
+GradAccumOpt = Annotated[Optional[int], typer.Option(min=1, help="Micro-batches per step (effective batch = batch-size x grad-accum x GPUs; paper: 64; default: the preset's).")]
+
+
+def _run_length(max_steps, epochs, time_limit, eval_every) -> dict:
+    """The run-length options of a train command, as TrainConfig fields."""
+    if max_steps is not None and epochs is not None:
+        _fail("give --max-steps or --epochs, not both")
+    return {"max_steps": max_steps, "epochs": epochs, "time_limit": time_limit, "eval_every": eval_every}
+
+
+def _report(trainer) -> None:
+    """Final figures on stderr; exit 128 + signal number after a SIGINT / SIGTERM."""
+    if not trainer.dist.main:
+        return
+    result = trainer.result
+    typer.echo(f"trained to step {trainer.step} ({result.stopped}, {result.seconds:.0f} s); "
+               f"checkpoint {trainer.checkpoint_dir}", err=True)
+    if result.final:
+        typer.echo("final: " + ", ".join(f"{k} {v:.4f}" for k, v in result.final.items()), err=True)
+    if result.stopped != "max_steps":
+        typer.echo("continue with the same command and --resume", err=True)
+    if result.signal:
+        raise typer.Exit(128 + result.signal)
 
 
 TemperatureOpt = Annotated[float, typer.Option(min=0.0, help="Sampling temperature (0 = greedy); with --beam, the scale of the beam sampling's Gumbel noise (0 = deterministic beam search).")]
@@ -89,9 +129,11 @@ def train_autoencoder_cmd(
     data: DataOpt,
     out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, curves.")],
     preset: Annotated[str, typer.Option(help="'tiny' (CPU in minutes) or 'paper' (the paper's sizes).")] = "tiny",
-    max_steps: Annotated[int, typer.Option(min=1, help="Optimizer steps.")] = 1000,
-    batch_size: Annotated[int, typer.Option(min=1, help="Meshes per micro-batch per process.")] = 8,
-    grad_accum: Annotated[int, typer.Option(min=1, help="Micro-batches per step (effective batch = batch-size x grad-accum x GPUs; paper: 64).")] = 8,
+    max_steps: MaxStepsOpt = None,
+    epochs: EpochsOpt = None,
+    time_limit: TimeLimitOpt = None,
+    batch_size: BatchSizeOpt = None,
+    grad_accum: GradAccumOpt = None,
     lr: LrOpt = None,
     warmup_steps: WarmupOpt = None,
     schedule: ScheduleOpt = None,
@@ -101,16 +143,22 @@ def train_autoencoder_cmd(
     commitment_weight: Annotated[Optional[float], typer.Option(min=0.0, help="Weight of L_commit in the loss (default 1.0, the paper's).")] = None,
     commitment_reduction: Annotated[Optional[str], typer.Option(help="L_commit over the RQ levels: sum (the paper's appendix, default) or mean (the authors' code).")] = None,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = "auto",
+    compile: CompileOpt = False,
+    workers: WorkersOpt = 0,
     seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation (scale, shift, decimation variants).")] = True,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
     log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics rows.")] = 10,
+    eval_every: EvalEveryOpt = 0,
+    evaluate: EvaluateOpt = True,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out exactly where it stopped.")] = False,
 ) -> None:
     """Train the graph-conv encoder, per-vertex residual VQ and ResNet decoder (paper Sec. 3.1).
 
-    Trains on the train and pretrain splits with online augmentation; bf16 autocast on CUDA; run
-    under torchrun for DDP. Checkpoints (safetensors + JSON) land in OUT/checkpoint.
+    Trains on the train and pretrain splits with online augmentation; bf16 autocast on CUDA
+    (--precision); run under torchrun for DDP. Checkpoints (safetensors + JSON) land in OUT/checkpoint; SIGINT /
+    SIGTERM write one before exiting. Ends with the held-out figures on stderr and in metrics.csv.
     """
     from .autoencoder_run import train_autoencoder
 
@@ -120,19 +168,20 @@ def train_autoencoder_cmd(
         _fail("--face-graph must be edge or vertex")
     if commitment_reduction not in (None, "sum", "mean"):
         _fail("--commitment-reduction must be sum or mean")
-    config = _train_config("autoencoder", preset, max_steps=max_steps, batch_size=batch_size, grad_accum=grad_accum,
+    config = _train_config("autoencoder", preset, **_run_length(max_steps, epochs, time_limit, eval_every),
+                           batch_size=batch_size, grad_accum=grad_accum,
                            lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,
                            weight_decay=weight_decay, device=device, seed=seed,
-                           checkpoint_every=checkpoint_every, log_every=log_every)
+                           checkpoint_every=checkpoint_every, log_every=log_every,
+                           precision=_precision(precision), compile=compile, num_workers=workers)
     model_options = {"face_graph": face_graph, "commitment_weight": commitment_weight,
                      "commitment_reduction": commitment_reduction}
     try:
-        trainer = train_autoencoder(data, out, preset, config, augment=augment, resume=resume,
+        trainer = train_autoencoder(data, out, preset, config, augment=augment, resume=resume, evaluate=evaluate,
                                     model_options={k: v for k, v in model_options.items() if v is not None})
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         _fail(str(e))
-    if trainer.dist.main:
-        typer.echo(f"trained to step {trainer.step}; checkpoint {trainer.checkpoint_dir}", err=True)
+    _report(trainer)
 
 
 @train_app.command("gpt")
@@ -144,41 +193,50 @@ def train_gpt_cmd(
     tokens: Annotated[str, typer.Option(help="'codes' (the paper) or 'coordinates' (the naive 9 tokens per face baseline).")] = "codes",
     category: Annotated[Optional[list[str]], typer.Option("--categories", help="Only these categories (fine-tuning; repeatable).")] = None,
     init_from: Annotated[Optional[Path], typer.Option(help="Start from this GPT run's weights (pretrain -> fine-tune).")] = None,
-    max_steps: Annotated[int, typer.Option(min=1)] = 1000,
-    batch_size: Annotated[int, typer.Option(min=1)] = 8,
-    grad_accum: Annotated[int, typer.Option(min=1, help="Effective batch = batch-size x grad-accum x GPUs; paper: 64.")] = 8,
+    max_steps: MaxStepsOpt = None,
+    epochs: EpochsOpt = None,
+    time_limit: TimeLimitOpt = None,
+    batch_size: BatchSizeOpt = None,
+    grad_accum: GradAccumOpt = None,
     lr: LrOpt = None,
     warmup_steps: WarmupOpt = None,
     schedule: ScheduleOpt = None,
     min_lr: MinLrOpt = None,
     weight_decay: WeightDecayOpt = None,
     device: DeviceOpt = "auto",
-    seed: Annotated[int, typer.Option()] = 0,
+    precision: PrecisionOpt = "auto",
+    compile: CompileOpt = False,
+    workers: WorkersOpt = 0,
+    seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation before encoding.")] = True,
-    checkpoint_every: Annotated[int, typer.Option(min=1)] = 500,
-    log_every: Annotated[int, typer.Option(min=1)] = 10,
+    checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
+    log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics rows.")] = 10,
+    eval_every: EvalEveryOpt = 0,
+    evaluate: EvaluateOpt = True,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out exactly.")] = False,
 ) -> None:
     """Train the decoder-only transformer on the frozen encoder's codes (paper Sec. 3.2).
 
     Sequences longer than the context train as windows of the context length starting every half
-    context (whole faces), one drawn per mesh and step.
+    context (whole faces), one drawn per mesh and step. SIGINT / SIGTERM write a checkpoint before
+    exiting; the run ends with held-out next-token loss and accuracy on stderr and in metrics.csv.
     """
     from .gpt_run import train_gpt
 
     if preset not in ("tiny", "paper", "paper-800") or tokens not in ("codes", "coordinates"):
         _fail("--preset must be tiny, paper or paper-800, --tokens codes or coordinates")
-    config = _train_config("gpt", preset, max_steps=max_steps, batch_size=batch_size, grad_accum=grad_accum,
+    config = _train_config("gpt", preset, **_run_length(max_steps, epochs, time_limit, eval_every),
+                           batch_size=batch_size, grad_accum=grad_accum,
                            lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,
                            weight_decay=weight_decay, device=device, seed=seed,
-                           checkpoint_every=checkpoint_every, log_every=log_every)
+                           checkpoint_every=checkpoint_every, log_every=log_every,
+                           precision=_precision(precision), compile=compile, num_workers=workers)
     try:
         trainer = train_gpt(data, autoencoder, out, preset, config, tokens=tokens, categories=category,
-                            init_from=init_from, augment=augment, resume=resume)
+                            init_from=init_from, augment=augment, resume=resume, evaluate=evaluate)
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         _fail(str(e))
-    if trainer.dist.main:
-        typer.echo(f"trained to step {trainer.step}; checkpoint {trainer.checkpoint_dir}", err=True)
+    _report(trainer)
 
 
 @app.command()
@@ -195,6 +253,8 @@ def sample(
     merge_distance: MergeOpt = 0.01,
     max_faces: MaxFacesOpt = 0,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = "auto",
+    compile: CompileOpt = False,
 ) -> None:
     """Generate meshes: beam sampling of width 6 by default (the paper samples with beam search;
     width 6 is the authors'), or --beam 0 for plain sampling (the authors' alternative: --top-k
@@ -204,7 +264,8 @@ def sample(
 
     try:
         records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size,
-                                merge_distance=merge_distance, max_faces=max_faces)
+                                merge_distance=merge_distance, max_faces=max_faces,
+                                precision=_precision(precision), compile=compile)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"wrote {len(records)} meshes to {out}", err=True)
@@ -225,6 +286,7 @@ def complete(
     merge_distance: MergeOpt = 0.01,
     max_faces: MaxFacesOpt = 0,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = "auto",
 ) -> None:
     """Complete a partial mesh: normalise, order and encode it, use its codes as the prefix, then
     beam-sample (default width 6) or sample (--beam 0) the rest; close vertices merged."""
@@ -233,7 +295,8 @@ def complete(
     try:
         prefix = partial_prefix(run, partial, up_axis=up_axis, device=device)
         records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, prefix=prefix,
-                                stem="completion", merge_distance=merge_distance, max_faces=max_faces)
+                                stem="completion", merge_distance=merge_distance, max_faces=max_faces,
+                                precision=_precision(precision))
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"wrote {len(records)} completions of {partial} ({len(prefix)} prefix tokens) to {out}", err=True)
@@ -246,13 +309,15 @@ def evaluate_autoencoder_cmd(
     split: Annotated[str, typer.Option(help="train, test, pretrain or all.")] = "test",
     batch_size: Annotated[int, typer.Option(min=1)] = 16,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = "auto",
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Triangle accuracy and cross-entropy over a split, un-augmented."""
     from .autoencoder_run import evaluate_autoencoder
 
     try:
-        result = evaluate_autoencoder(run, data, None if split == "all" else split, batch_size, device).to_dict()
+        result = evaluate_autoencoder(run, data, None if split == "all" else split, batch_size, device,
+                                      precision=_precision(precision)).to_dict()
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(json.dumps(result) if as_json else "\n".join(f"{k}: {v}" for k, v in result.items()))

@@ -9,6 +9,15 @@ restorable, so ``resume`` continues exactly where a run stopped:
 - model, optimizer (AdamW) and LR schedule state, the step, the epoch and the offset in it;
 - the torch, numpy and Python RNG states.
 
+How long a run lasts: ``max_steps``, or ``epochs`` (whole passes over this rank's data, turned
+into steps), cut short by ``time_limit`` (minutes of wall clock in this process: the run stops
+after the last step that is expected to fit, writes a checkpoint and can be resumed) or by SIGINT /
+SIGTERM (the current step finishes, a checkpoint is written, then the command exits 130 / 143).
+Under ``torchrun`` the ranks agree on the stop (one all-reduce per step). With an ``evaluator``
+the held-out figures are computed every ``eval_every`` steps and when the run ends, written into
+``metrics.csv`` beside the training columns; evaluation runs on a forked torch RNG, so a run with
+evaluation trains exactly as one without.
+
 Checkpoints are a directory: ``model.safetensors`` + ``config.json`` (the model's config, to
 rebuild it; the layout ``MeshAutoencoder.load`` reads), ``optimizer.safetensors`` +
 ``trainer.json`` (everything else). No pickles: a
@@ -25,10 +34,12 @@ import json
 import math
 import os
 import random
+import signal
+import threading
 import time
 from collections.abc import Callable
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +64,12 @@ class TrainConfig:
     """
 
     max_steps: int = 1000
+    #: When > 0, train this many epochs instead of ``max_steps`` (see :meth:`Trainer.total_steps`).
+    epochs: int = 0
+    #: Minutes of wall clock for this invocation (0: none); the run stops cleanly, resumable.
+    time_limit: float = 0.0
+    #: Steps between held-out evaluations (0: only at the end), when the run has an evaluator.
+    eval_every: int = 0
     #: Micro-batch per process; effective batch = batch_size * grad_accum * world size.
     batch_size: int = 8
     grad_accum: int = 8
@@ -74,6 +91,10 @@ class TrainConfig:
     checkpoint_every: int = 500
     device: str = "auto"
     num_workers: int = 0
+    #: "auto" (bf16 on CUDA, fp32 elsewhere), "bf16" (autocast to bfloat16) or "fp32".
+    precision: str = "auto"
+    #: torch.compile the model's dense parts (:func:`compile_model`); falls back with a warning.
+    compile: bool = False
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
@@ -84,6 +105,8 @@ class TrainConfig:
             raise ValueError("weight_decay must be >= 0")
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"betas must be two numbers in [0, 1), not {self.betas}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, not {self.precision!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -96,26 +119,46 @@ class TrainConfig:
         d["betas"] = tuple(d.get("betas", (0.9, 0.99)))
         return cls(**d)
 
+    def trajectory(self) -> dict:
+        """The settings that decide the weights step by step; a resumed run must match them.
+        How long it runs (``max_steps``, ``epochs``, ``time_limit``) and how often it evaluates
+        may change between invocations."""
+        return {k: v for k, v in self.to_dict().items() if k not in RUN_LENGTH_KEYS}
+
+
+#: TrainConfig fields that a resumed run may change (see :meth:`TrainConfig.trajectory`): how
+#: long it runs and how it is executed (compiling does not change the arithmetic's meaning; the
+#: loader's workers give the same batches as the main process, see :class:`EpochItems`).
+RUN_LENGTH_KEYS = ("max_steps", "epochs", "time_limit", "eval_every", "compile", "num_workers")
+
+#: ``--precision`` values: "auto" is bf16 on CUDA, fp32 elsewhere.
+PRECISIONS = ("auto", "bf16", "fp32")
+
+#: ``TrainResult.stopped`` values besides ``signal <NAME>``.
+STOP_MAX_STEPS, STOP_TIME_LIMIT = "max_steps", "time_limit"
+
 
 SCHEDULES = ("constant", "cosine")
 
 #: Optimiser defaults per (model, preset). ``paper``: lr 1e-4 (paper); AdamW weight decay 0.1,
 #: warm-up 2,000 steps, cosine decay to 6e-5 (the authors' code, both models); AdamW betas
 #: (0.9, 0.95) for the GPT and AMSGrad with torch's betas (0.9, 0.999) for the autoencoder (the
-#: authors' code). ``tiny``: the values this code used before schedules existed (constant lr
-#: 1e-4, weight decay 0.01), GPT betas (0.9, 0.95); set per preset so that a small model can
-#: learn at its own scale.
+#: authors' code); effective batch 64 in one process. ``tiny``: sized to learn on 2 CPU cores in
+#: minutes (the mini benchmark, pipelines/mini_meshgpt.sh): the paper's lr 1e-4 at batch 64 leaves
+#: the tiny autoencoder at 0 % triangle accuracy after 15 CPU minutes, so lr 2e-3 (autoencoder) /
+#: 1e-3 (GPT), batch 8 without accumulation (8x the optimizer steps per CPU minute), a 100-step
+#: warm-up, then constant (a --time-limit run does not know its last step).
 TRAIN_PRESETS: dict[tuple[str, str], dict] = {
     ("autoencoder", "paper"): dict(lr=1e-4, weight_decay=0.1, betas=(0.9, 0.999), amsgrad=True,
-                                   warmup_steps=2000, schedule="cosine", min_lr=6e-5),
-    ("autoencoder", "tiny"): dict(lr=1e-4, weight_decay=0.01, betas=(0.9, 0.99), amsgrad=False,
-                                  warmup_steps=0, schedule="constant", min_lr=0.0),
+                                   warmup_steps=2000, schedule="cosine", min_lr=6e-5, batch_size=8, grad_accum=8),
+    ("autoencoder", "tiny"): dict(lr=2e-3, weight_decay=0.01, betas=(0.9, 0.99), amsgrad=False,
+                                  warmup_steps=100, schedule="constant", min_lr=0.0, batch_size=8, grad_accum=1),
     ("gpt", "paper"): dict(lr=1e-4, weight_decay=0.1, betas=(0.9, 0.95), amsgrad=False,
-                           warmup_steps=2000, schedule="cosine", min_lr=6e-5),
+                           warmup_steps=2000, schedule="cosine", min_lr=6e-5, batch_size=8, grad_accum=8),
     ("gpt", "paper-800"): dict(lr=1e-4, weight_decay=0.1, betas=(0.9, 0.95), amsgrad=False,
-                               warmup_steps=2000, schedule="cosine", min_lr=6e-5),
-    ("gpt", "tiny"): dict(lr=1e-4, weight_decay=0.01, betas=(0.9, 0.95), amsgrad=False,
-                          warmup_steps=0, schedule="constant", min_lr=0.0),
+                               warmup_steps=2000, schedule="cosine", min_lr=6e-5, batch_size=8, grad_accum=8),
+    ("gpt", "tiny"): dict(lr=1e-3, weight_decay=0.01, betas=(0.9, 0.95), amsgrad=False,
+                          warmup_steps=100, schedule="constant", min_lr=0.0, batch_size=8, grad_accum=1),
 }
 
 
@@ -168,10 +211,114 @@ def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": plain, "weight_decay": 0.0}]
 
 
-def build_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.AdamW:
+def build_optimizer(model: nn.Module, config: TrainConfig, device: torch.device | None = None) -> torch.optim.AdamW:
+    """AdamW over :func:`parameter_groups`; on CUDA the fused kernel (one launch for all
+    parameters instead of a loop of small ones; same update rule)."""
+    fused = {"fused": True} if device is not None and device.type == "cuda" else {}
     return torch.optim.AdamW(
-        parameter_groups(model, config.weight_decay), lr=config.lr, betas=tuple(config.betas), amsgrad=config.amsgrad
+        parameter_groups(model, config.weight_decay), lr=config.lr, betas=tuple(config.betas), amsgrad=config.amsgrad,
+        **fused,
     )
+
+
+# -- precision and compilation ---------------------------------------------------------------------
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``"bf16"`` or ``"fp32"`` for ``--precision`` (``auto``: bf16 on CUDA, fp32 elsewhere).
+
+    bf16 on CPU works (it is what the tests run, as the stand-in for the GPU path) but is slower
+    than fp32 on most CPUs, hence fp32 as CPU default."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, not {precision!r}")
+    if precision == "auto":
+        return "bf16" if device.type == "cuda" else "fp32"
+    return precision
+
+
+def autocast(device: torch.device, precision: str):
+    """The context models run in: ``torch.autocast(device, bfloat16)`` for bf16, else nothing.
+
+    Under it matmuls, convolutions and attention run in bf16 and their outputs are bf16; the
+    parts whose statistics would suffer stay fp32 by their own ``autocast(enabled=False)``: the
+    batch norms (``encoder.BatchNorm1dAnySize``, ``decoder.MaskedBatchNorm1d``: batch means and
+    variances and the running averages), the vector quantizer (distances to the codebook and its
+    EMA update: bf16 moves codes), the losses (log-softmax / cross-entropy in fp32), and
+    ``MeshAutoencoder.encode`` as a whole (GPT tokens must not depend on the precision).
+    Parameters, gradients and optimizer state stay fp32 (autocast casts copies), so no loss
+    scaling is needed (bf16 has fp32's exponent range)."""
+    if resolve_precision(precision, device) == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return nullcontext()
+
+
+def enable_tf32(device: torch.device) -> None:
+    """On CUDA let fp32 matmuls and convolutions use TF32 tensor cores (the fp32 parts of a
+    bf16 run and fp32 runs; 10-bit mantissa inputs, fp32 accumulate). No effect elsewhere."""
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+
+
+#: Dense peak FLOP/s per GPU for the MFU estimate, by a substring of the CUDA device name:
+#: (bf16 tensor cores, TF32 tensor cores), from NVIDIA's datasheets (SXM parts, no sparsity).
+PEAK_FLOPS = {
+    "H200": (989e12, 494.5e12),
+    "H100": (989e12, 494.5e12),
+    "A100": (312e12, 156e12),
+}
+
+
+def peak_flops(device: torch.device, precision: str) -> float | None:
+    """The device's dense peak FLOP/s at ``precision`` ("bf16"/"fp32": TF32), or None where
+    unknown (CPUs, other GPUs): MFU is then left empty."""
+    if device.type != "cuda":
+        return None
+    name = torch.cuda.get_device_name(device)
+    for key, (bf16, tf32) in PEAK_FLOPS.items():
+        if key in name:
+            return bf16 if precision == "bf16" else tf32
+    return None
+
+
+def compile_unavailable(device: torch.device) -> str | None:
+    """Why ``torch.compile`` cannot run here, or None when it can."""
+    import shutil
+
+    try:
+        import torch._dynamo as dynamo
+    except Exception as e:  # pragma: no cover - torch builds without dynamo
+        return f"torch.compile is not available in this torch build ({e})"
+    if not dynamo.is_dynamo_supported():
+        return "torch.compile (dynamo) does not support this Python version"
+    if device.type == "cpu" and not any(shutil.which(c) for c in (os.environ.get("CXX", "g++"), "g++", "c++", "clang++")):
+        return "torch.compile on CPU needs a C++ compiler (g++ or clang++), none found on PATH"
+    if device.type == "cuda":
+        try:
+            import triton  # noqa: F401
+        except ImportError:
+            return "torch.compile on CUDA needs triton, which is not installed"
+    return None
+
+
+def compile_model(model: nn.Module, device: torch.device, targets: list[nn.Module] | None = None) -> bool:
+    """Compile ``model``'s dense parts in place (``nn.Module.compile``: state_dict keys and
+    checkpoints stay the same). A model may name those parts with ``compile_targets()`` (the
+    autoencoder: encoder and decoder, not the quantizer's data-dependent shapes; the GPT run:
+    the GPT, not the frozen autoencoder); otherwise the whole model is compiled. Returns False,
+    after a one-line warning on stderr, where compile is unavailable. ``targets`` overrides
+    the parts (sampling compiles :meth:`GPT.sampling_compile_targets`)."""
+    reason = compile_unavailable(device)
+    if reason is not None:
+        import sys
+
+        print(f"warning: --compile ignored: {reason}; running eagerly", file=sys.stderr)
+        return False
+    if targets is None:
+        targets = model.compile_targets() if hasattr(model, "compile_targets") else [model]
+    for part in targets:
+        part.compile(dynamic=None)
+    return True
 
 
 def build_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
@@ -333,6 +480,48 @@ class TrainResult:
     step: int
     metrics: list[dict] = field(default_factory=list)
     seconds: float = 0.0
+    #: Why the run ended: ``max_steps`` (also for ``epochs``), ``time_limit`` or ``signal SIGTERM``.
+    stopped: str = STOP_MAX_STEPS
+    #: The held-out figures at the end (empty without an evaluator or after a signal).
+    final: dict = field(default_factory=dict)
+    #: The signal number that stopped the run, else 0.
+    signal: int = 0
+
+
+class EpochItems:
+    """A map-style dataset addressed by ``(epoch, index)``, for DataLoader workers: each item
+    sets the dataset's epoch (``set_epoch``, when it has one: a worker holds its own copy, so
+    the main process's call would not reach it) and seeds the worker's numpy, Python and torch
+    RNGs from ``(seed, epoch, index)``. An item is then the same whichever worker builds it and
+    whether the run was resumed: the per-worker seed is per item, so ``--resume`` and any
+    ``--workers`` give the batches of the main-process loader (``MeshTokenDataset`` seeds its
+    augmentation the same way and draws from no global RNG)."""
+
+    def __init__(self, dataset, seed: int):
+        self.dataset, self.seed = dataset, seed
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int]):
+        epoch, index = key
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+        item_seed = int(np.random.SeedSequence((self.seed, epoch, index)).generate_state(1)[0])
+        random.seed(item_seed)
+        np.random.seed(item_seed)
+        torch.manual_seed(item_seed)
+        return self.dataset[index]
+
+
+class Evaluator:
+    """Held-out figures for :class:`Trainer`: ``fields`` names the columns, ``__call__(model)``
+    returns ``{field: float}`` (the trainer puts the model in eval mode and back)."""
+
+    fields: list[str] = []
+
+    def __call__(self, model: nn.Module) -> dict[str, float]:  # pragma: no cover - interface
+        raise NotImplementedError
 
 
 class Trainer:
@@ -352,8 +541,10 @@ class Trainer:
         out: str | Path,
         config: TrainConfig,
         progress: bool = True,
+        evaluator: Evaluator | None = None,
     ):
         self.config = config
+        self.evaluator = evaluator
         self.device = resolve_device(config.device)
         self.dist = init_distributed(self.device)
         if self.device.type == "cuda" and self.dist.world > 1:
@@ -364,10 +555,16 @@ class Trainer:
         self.model_config = model_config
         torch.manual_seed(config.seed)
         self.model = model.to(self.device)
-        self.optimizer = build_optimizer(self.model, config)
-        self.scheduler = build_scheduler(self.optimizer, config)
+        self.precision = resolve_precision(config.precision, self.device)
+        enable_tf32(self.device)
+        self.optimizer = build_optimizer(self.model, config, self.device)
+        self.compiled = compile_model(self.model, self.device) if config.compile else False
+        # With --epochs the cosine spans the epochs' steps, not max_steps.
+        schedule = replace(config, decay_steps=self.total_steps) if config.epochs and not config.decay_steps else config
+        self.scheduler = build_scheduler(self.optimizer, schedule)
         self.step, self.epoch, self.offset = 0, 0, 0
         self.progress = progress
+        self._signal = 0
         if self.dist.world > 1:
             from torch.nn.parallel import DistributedDataParallel
 
@@ -388,8 +585,10 @@ class Trainer:
         if not (ckpt / "trainer.json").is_file():
             return False
         state = json.loads((ckpt / "trainer.json").read_text())
-        if state["train_config"] != self.config.to_dict() | {"max_steps": state["train_config"]["max_steps"]}:
-            raise RuntimeError(f"{ckpt} was written with other training settings; use a new --out")
+        saved = TrainConfig.from_dict(state["train_config"]).trajectory()
+        if saved != self.config.trajectory():
+            changed = sorted(k for k in saved if saved[k] != self.config.trajectory().get(k))
+            raise RuntimeError(f"{ckpt} was written with other training settings ({', '.join(changed)}); use a new --out")
         load_weights(ckpt, self.model)
         saved = load_file(str(ckpt / "optimizer.safetensors"))
         opt = {k[4:]: v for k, v in saved.items() if k.startswith("opt.")}
@@ -412,7 +611,11 @@ class Trainer:
         save_checkpoint(self.checkpoint_dir, self.model, self.model_config, self.optimizer, self.scheduler, state)
 
     def _batches(self):
-        """Micro-batches from the current (epoch, offset), forever."""
+        """Micro-batches from the current (epoch, offset), forever; built in ``num_workers``
+        DataLoader processes when > 0 (the same batches: see :class:`EpochItems`)."""
+        if self.config.num_workers > 0:
+            yield from self._loader_batches()
+            return
         b = self.config.batch_size
         while True:
             # a dataset with a shard cache gives an order it can serve (a few shards at a time)
@@ -431,11 +634,118 @@ class Trainer:
             if len(order) < b:
                 raise RuntimeError(f"the dataset has {len(order)} items per rank, fewer than --batch-size {b}")
 
+    def _schedule(self, epoch: int, offset: int):
+        """``(epoch, start)`` of every micro-batch from ``(epoch, offset)``, forever."""
+        b = self.config.batch_size
+        while True:
+            n = len(epoch_indices(len(self.dataset), self.config.seed, epoch, self.dist))
+            if n < b:
+                raise RuntimeError(f"the dataset has {n} items per rank, fewer than --batch-size {b}")
+            for start in range(offset, n - b + 1, b):
+                yield epoch, start
+            epoch, offset = epoch + 1, 0
+
+    def _loader_batches(self):
+        """Micro-batches from a DataLoader: ``num_workers`` persistent worker processes, pinned
+        memory on CUDA (the trainer copies with ``non_blocking``), two batches prefetched per
+        worker. The batch sampler walks the same (epoch, offset) schedule as the main-process
+        path and the trainer follows it batch by batch, so a checkpoint's position is the
+        batch last consumed, never one merely prefetched."""
+        from torch.utils.data import DataLoader
+
+        cfg = self.config
+        b = cfg.batch_size
+        trainer, position = self, (self.epoch, self.offset)
+
+        class Sampler:
+            def __iter__(self):
+                cache = {}
+                for epoch, start in trainer._schedule(*position):
+                    if epoch not in cache:
+                        cache = {epoch: epoch_indices(len(trainer.dataset), cfg.seed, epoch, trainer.dist)}
+                    yield [(epoch, int(i)) for i in cache[epoch][start : start + b]]
+
+        loader = DataLoader(
+            EpochItems(self.dataset, cfg.seed), batch_sampler=Sampler(), num_workers=cfg.num_workers,
+            collate_fn=self.collate, pin_memory=self.device.type == "cuda", persistent_workers=True,
+            prefetch_factor=2, generator=torch.Generator().manual_seed(cfg.seed),  # no draw from the global RNG
+        )
+        for batch, (epoch, start) in zip(loader, self._schedule(*position)):
+            self.epoch, self.offset = epoch, start + b
+            yield batch
+
+    @property
+    def total_steps(self) -> int:
+        """``max_steps``, or with ``epochs`` the steps of that many passes over this rank's
+        data: ceil(epochs * micro-batches per epoch / grad_accum)."""
+        cfg = self.config
+        if cfg.epochs <= 0:
+            return cfg.max_steps
+        micro = (len(self.dataset) // self.dist.world) // cfg.batch_size
+        if micro == 0:
+            raise RuntimeError(f"the dataset has {len(self.dataset) // self.dist.world} items per rank, fewer than --batch-size {cfg.batch_size}")
+        return math.ceil(cfg.epochs * micro / cfg.grad_accum)
+
+    def _evaluate(self) -> dict:
+        """The evaluator's figures, in eval mode, on a forked torch RNG (training is unaffected)."""
+        devices = [self.device] if self.device.type == "cuda" else []
+        self.model.eval()
+        try:
+            with torch.random.fork_rng(devices=devices), torch.no_grad(), autocast(self.device, self.precision):
+                return {k: float(v) for k, v in self.evaluator(self.model).items()}
+        finally:
+            self.model.train()
+
+    def _install_signal_handlers(self):
+        """SIGINT / SIGTERM ask the loop to stop after the current step; a second one of the
+        same kind acts as usual. Returns the previous handlers (restored by :meth:`train`)."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+
+        def handler(signum, frame):
+            if self._signal:
+                signal.signal(signum, previous.get(signum, signal.SIG_DFL))
+                signal.raise_signal(signum)
+                return
+            self._signal = signum
+
+        previous = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, handler)
+        return previous
+
+    def _agree(self, stop: bool) -> bool:
+        """Whether any rank wants to stop (every rank must leave the loop at the same step)."""
+        if self.dist.world <= 1:
+            return stop
+        import torch.distributed as td
+
+        flag = torch.tensor([1.0 if stop else 0.0], device=self.device)
+        td.all_reduce(flag, op=td.ReduceOp.MAX)
+        return bool(flag.item())
+
+    def _throughput(self, seconds: float, faces: int, tokens: int) -> dict:
+        """This process's rates over one optimizer step: ``faces_per_s`` (faces in the step's
+        batches), ``tokens_per_s`` (predicted tokens, when the model reports ``tokens``: the GPT;
+        else empty) and ``mfu``, model FLOP/s over the device's peak (:func:`peak_flops`, from
+        the model's ``flops_per_token`` / ``flops_per_face``; empty where the peak is unknown,
+        e.g. on a CPU). An estimate: nanoGPT's 6N + attention FLOPs, not a measured count."""
+        seconds = max(seconds, 1e-9)
+        row = {"faces_per_s": faces / seconds, "tokens_per_s": tokens / seconds if tokens else "", "mfu": ""}
+        peak = peak_flops(self.device, self.precision)
+        if peak:
+            if tokens and hasattr(self.model, "flops_per_token"):
+                row["mfu"] = self.model.flops_per_token() * tokens / seconds / peak
+            elif not tokens and hasattr(self.model, "flops_per_face"):
+                row["mfu"] = self.model.flops_per_face() * faces / seconds / peak
+        return row
+
     def _to_device(self, batch: dict) -> dict:
         return {k: v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
     def train(self) -> TrainResult:
         cfg = self.config
+        total = self.total_steps
         self.out.mkdir(parents=True, exist_ok=True)
         if self.dist.main:
             (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
@@ -450,32 +760,56 @@ class Trainer:
                 tb = SummaryWriter(str(self.out / "tensorboard"))
             except Exception:  # TensorBoard is optional
                 tb = None
-        autocast = (
-            torch.autocast("cuda", dtype=torch.bfloat16) if self.device.type == "cuda" else nullcontext()
-        )
+        amp = autocast(self.device, self.precision)
         bar = None
         if self.progress and self.dist.main:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
             bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
                            TextColumn("{task.fields[info]}"), TimeRemainingColumn())
-            task = bar.add_task("train", total=cfg.max_steps, completed=self.step, info="")
+            task = bar.add_task("train", total=total, completed=self.step, info="")
             bar.start()
+        eval_fields = list(self.evaluator.fields) if self.evaluator is not None and self.dist.main else []
+
+        def write_row(row: dict) -> None:
+            nonlocal writer
+            if writer is None:
+                fields = [k for k in row if k not in eval_fields] + eval_fields
+                writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+                if metrics_path.stat().st_size == 0:
+                    writer.writeheader()
+            writer.writerow({k: row.get(k, "") for k in writer.fieldnames})
+            fh.flush()
+            if tb:
+                for k, v in row.items():
+                    if k != "step" and v != "":
+                        tb.add_scalar(k, v, self.step)
+
         result = TrainResult(self.step)
         t0 = time.perf_counter()
+        limit = cfg.time_limit * 60.0
         batches = self._batches()
         self.model.train()
+        self._signal = 0
+        previous = self._install_signal_handlers()
+        saved_at = -1
         try:
-            while self.step < cfg.max_steps:
+            while self.step < total:
+                step_start = time.perf_counter()
                 sums: dict[str, float] = {}
+                faces = tokens = 0
                 for micro in range(cfg.grad_accum):
-                    batch = self._to_device(next(batches))
+                    batch = next(batches)
+                    if torch.is_tensor(batch.get("face_mask")):
+                        faces += int(batch["face_mask"].sum())  # on the CPU copy: no device sync
+                    batch = self._to_device(batch)
                     sync = micro == cfg.grad_accum - 1 or self.dist.world == 1
                     ctx = nullcontext() if sync else self.ddp.no_sync()
-                    with ctx, autocast:
+                    with ctx, amp:
                         out = self.ddp(batch)
                         loss = out["loss"] / cfg.grad_accum
                     loss.backward()
+                    tokens += int(out.get("tokens", 0)) if not torch.is_tensor(out.get("tokens")) else 0
                     for k, v in out.items():
                         if torch.is_tensor(v) and v.dim() == 0:
                             sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
@@ -485,26 +819,49 @@ class Trainer:
                 self.scheduler.step()
                 self.optimizer.zero_grad(set_to_none=True)
                 self.step += 1
-                row = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], **sums}
+                now = time.perf_counter()
+                row = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], **sums,
+                       **self._throughput(now - step_start, faces, tokens)}
+                # Stop when the next step (as long as this one) would end past the limit.
+                out_of_time = bool(limit) and (now - t0) + (now - step_start) > limit and self.step < total
+                stop = self._agree(out_of_time or bool(self._signal))
+                if stop:
+                    if self._signal:
+                        result.stopped = f"signal {signal.Signals(self._signal).name}"
+                        result.signal = self._signal
+                    else:
+                        result.stopped = STOP_TIME_LIMIT
+                ending = stop or self.step == total
+                evaluated = {}
+                periodic = bool(cfg.eval_every) and self.step % cfg.eval_every == 0
+                if eval_fields and (periodic or (ending and not result.signal)):
+                    evaluated = self._evaluate()
+                    row.update(evaluated)
+                    if ending:
+                        result.final = evaluated
                 result.metrics.append(row)
                 if self.dist.main:
-                    if writer is None:
-                        writer = csv.DictWriter(fh, fieldnames=list(row))
-                        if metrics_path.stat().st_size == 0:
-                            writer.writeheader()
-                    if self.step % cfg.log_every == 0 or self.step == cfg.max_steps:
-                        writer.writerow({k: row.get(k, "") for k in writer.fieldnames})
-                        fh.flush()
-                        if tb:
-                            for k, v in row.items():
-                                if k != "step":
-                                    tb.add_scalar(k, v, self.step)
+                    if self.step % cfg.log_every == 0 or ending or evaluated:
+                        write_row(row)
                     if bar:
                         info = " ".join(f"{k} {v:.4g}" for k, v in sums.items() if k in ("loss", "triangle_accuracy"))
+                        rate = f"{row['tokens_per_s']:.0f} tok/s" if tokens else f"{row['faces_per_s']:.0f} faces/s"
+                        mfu = f" MFU {100 * row['mfu']:.1f}%" if row["mfu"] != "" else ""
+                        info = f"{info} {rate}{mfu}"
                         bar.update(task, completed=self.step, info=info)
-                if self.step % cfg.checkpoint_every == 0 or self.step == cfg.max_steps:
+                if self.step % cfg.checkpoint_every == 0 or ending:
                     self._save()
+                    saved_at = self.step
+                if stop:
+                    break
+            if saved_at != self.step:  # resumed at the end already: nothing trained
+                self._save()
+            if eval_fields and not result.final and not result.signal:
+                result.final = self._evaluate()
+                write_row({"step": self.step, **result.final})
         finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
             if bar:
                 bar.stop()
             if fh:
@@ -513,5 +870,5 @@ class Trainer:
                 tb.close()
         result.step = self.step
         result.seconds = time.perf_counter() - t0
+        self.result = result
         return result
-
