@@ -570,6 +570,9 @@ class Trainer:
             nonlocal writer
             if writer is None:
                 fields = [k for k in row if k not in eval_fields] + eval_fields
+                if metrics_path.stat().st_size:  # a resumed run keeps the file's columns
+                    with open(metrics_path, newline="") as existing:
+                        fields = next(csv.reader(existing), None) or fields
                 writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
                 if metrics_path.stat().st_size == 0:
                     writer.writeheader()

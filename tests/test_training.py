@@ -247,3 +247,13 @@ def test_eval_every_writes_curves_and_leaves_training_unchanged(tokenized, tmp_p
     final_sum = float(sum(p.sum() for p in trainer.model.parameters()))
     assert result.final["test_weight_sum"] == pytest.approx(final_sum)
     assert_same_weights(plain, trainer)  # evaluation changed nothing in training
+
+
+def test_resuming_a_finished_run_keeps_the_metric_columns(tokenized, tmp_path):
+    make_trainer(None, tokenized, tmp_path / "run", CountingEvaluator(), max_steps=2).train()
+    again = make_trainer(None, tokenized, tmp_path / "run", CountingEvaluator(), resume=True, max_steps=2)
+    result = again.train()  # nothing left to train: only the final evaluation
+    assert result.step == 2 and result.final["test_calls"] == 1
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert [r["step"] for r in rows] == ["1", "2", "2"]
+    assert rows[-1]["loss"] == "" and float(rows[-1]["test_calls"]) == 1.0  # under its own header
