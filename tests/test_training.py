@@ -261,3 +261,13 @@ def test_workers_give_the_same_run_and_resume_exactly(tokenized, tmp_path):
         assert torch.equal(p, workers.model.state_dict()[name]), name
         assert torch.equal(p, resumed.model.state_dict()[name]), name
     assert (straight.epoch, straight.offset) == (workers.epoch, workers.offset) == (resumed.epoch, resumed.offset)
+
+
+def test_resuming_a_finished_run_keeps_the_metric_columns(tokenized, tmp_path):
+    make_trainer(None, tokenized, tmp_path / "run", CountingEvaluator(), max_steps=2).train()
+    again = make_trainer(None, tokenized, tmp_path / "run", CountingEvaluator(), resume=True, max_steps=2)
+    result = again.train()  # nothing left to train: only the final evaluation
+    assert result.step == 2 and result.final["test_calls"] == 1
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert [r["step"] for r in rows] == ["1", "2", "2"]
+    assert rows[-1]["loss"] == "" and float(rows[-1]["test_calls"]) == 1.0  # under its own header
