@@ -618,10 +618,7 @@ class Trainer:
             return
         b = self.config.batch_size
         while True:
-            # a dataset with a shard cache gives an order it can serve (a few shards at a time)
-            epoch_order = getattr(self.dataset, "epoch_order", None)
-            perm = epoch_order(self.config.seed, self.epoch) if epoch_order else None
-            order = epoch_indices(len(self.dataset), self.config.seed, self.epoch, self.dist, perm)
+            order = self._epoch_order(self.epoch)
             if hasattr(self.dataset, "set_epoch"):
                 self.dataset.set_epoch(self.epoch)
             starts = range(self.offset, len(order) - b + 1, b)
@@ -633,6 +630,13 @@ class Trainer:
             self.offset = 0
             if len(order) < b:
                 raise RuntimeError(f"the dataset has {len(order)} items per rank, fewer than --batch-size {b}")
+
+    def _epoch_order(self, epoch: int) -> np.ndarray:
+        """This rank's item order for ``epoch``, the same for either loader path."""
+        # a dataset with a shard cache gives an order it can serve (a few shards at a time)
+        epoch_order = getattr(self.dataset, "epoch_order", None)
+        perm = epoch_order(self.config.seed, epoch) if epoch_order else None
+        return epoch_indices(len(self.dataset), self.config.seed, epoch, self.dist, perm)
 
     def _schedule(self, epoch: int, offset: int):
         """``(epoch, start)`` of every micro-batch from ``(epoch, offset)``, forever."""
@@ -662,7 +666,7 @@ class Trainer:
                 cache = {}
                 for epoch, start in trainer._schedule(*position):
                     if epoch not in cache:
-                        cache = {epoch: epoch_indices(len(trainer.dataset), cfg.seed, epoch, trainer.dist)}
+                        cache = {epoch: trainer._epoch_order(epoch)}
                     yield [(epoch, int(i)) for i in cache[epoch][start : start + b]]
 
         loader = DataLoader(
