@@ -84,3 +84,16 @@ def tokenized(decimated, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tokenized") / "tok"
     tokenize_dataset(decimated, out)
     return out
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny models gain nothing from intra-op threads; on a busy machine waiting OpenMP threads
+    make sampling many times slower (see tests/test_gpt.py). Modules opt in with
+    ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

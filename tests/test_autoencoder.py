@@ -15,7 +15,6 @@ import trimesh
 from safetensors import safe_open
 
 from meshgpt_data.quantize import dequantize as dequantize_numpy
-from meshgpt_data.quantize import face_adjacency, quantize_mesh
 from meshgpt_model.autoencoder import (
     CONFIG_FILE,
     WEIGHTS_FILE,
@@ -27,22 +26,9 @@ from meshgpt_model.autoencoder import (
 from meshgpt_model.data import collate_meshes
 from meshgpt_model.encoder import batch_face_graph
 from meshgpt_model.features import dequantize, face_feature_dim, face_features
+from train_helpers import trimesh_item as mesh_item
 
 TINY = AutoencoderConfig.preset("tiny")
-
-
-def mesh_item(mesh: trimesh.Trimesh, index: int = 0) -> dict:
-    """A dataset item made the way the tokenize stage makes one: canonical frame, quantized,
-    canonical order, edge adjacency."""
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    v = (v - (v.max(0) + v.min(0)) / 2) / (v.max(0) - v.min(0)).max()
-    q, f = quantize_mesh(v, mesh.faces)
-    return {
-        "vertices": torch.from_numpy(q.astype(np.int64)),
-        "faces": torch.from_numpy(f.astype(np.int64)),
-        "adjacency": torch.from_numpy(face_adjacency(f).astype(np.int64)),
-        "index": index,
-    }
 
 
 @pytest.fixture(scope="module")

@@ -16,14 +16,7 @@ from meshgpt_model.gpt_run import MeshGPTRun, tokens_to_mesh  # noqa: E402
 runner = CliRunner()
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models gain nothing from intra-op threads; on a busy machine waiting OpenMP threads
-    make sampling many times slower (see tests/test_gpt.py)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 COMMON = ["--preset", "tiny", "--batch-size", "2", "--grad-accum", "1", "--lr", "1e-3", "--device", "cpu", "--log-every", "1"]
 
 

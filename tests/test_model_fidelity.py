@@ -11,23 +11,11 @@ import pytest
 import torch
 import trimesh
 
-from meshgpt_data.quantize import face_adjacency, quantize_mesh
 from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
 from meshgpt_model.data import collate_meshes
+from train_helpers import trimesh_item as item
 
 TINY = AutoencoderConfig.preset("tiny")
-
-
-def item(mesh: trimesh.Trimesh, index: int = 0) -> dict:
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    v = (v - (v.max(0) + v.min(0)) / 2) / (v.max(0) - v.min(0)).max()
-    q, f = quantize_mesh(v, mesh.faces)
-    return {
-        "vertices": torch.from_numpy(q.astype(np.int64)),
-        "faces": torch.from_numpy(f.astype(np.int64)),
-        "adjacency": torch.from_numpy(face_adjacency(f).astype(np.int64)),
-        "index": index,
-    }
 
 
 @pytest.fixture(scope="module")
@@ -37,12 +25,7 @@ def batch():
     return collate_meshes([item(m, i) for i, m in enumerate(meshes)])
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def model_for(config: AutoencoderConfig = TINY, seed: int = 0) -> MeshAutoencoder:

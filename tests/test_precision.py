@@ -27,12 +27,7 @@ COMMON = ["--preset", "tiny", "--batch-size", "2", "--grad-accum", "1", "--lr", 
 LOSS_TOLERANCE = 0.05
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _losses(run) -> list[float]:

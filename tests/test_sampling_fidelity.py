@@ -25,12 +25,7 @@ CODES = GPTConfig(vocab_size=33, codes_per_face=6, code_dim=8, max_faces=12, con
                   n_layer=2, n_head=2, n_embd=32)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_model(config: GPTConfig = CODES, seed: int = 0) -> GPT:

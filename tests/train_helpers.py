@@ -1,9 +1,14 @@
 """A small stand-in model for testing the training machinery (the real models have their own
 tests): it predicts each face's 9 coordinates from its vertex tokens, with dropout so that the
-RNG state matters for exact resume."""
+RNG state matters for exact resume; and the dataset item the model tests build from a trimesh
+mesh."""
 
+import numpy as np
 import torch
+import trimesh
 from torch import nn
+
+from meshgpt_data.quantize import face_adjacency, quantize_mesh
 
 
 class CoordinateModel(nn.Module):
@@ -23,3 +28,17 @@ class CoordinateModel(nn.Module):
         loss = nn.functional.cross_entropy(logits[mask].reshape(-1, 128), target[mask].reshape(-1))
         hit = (logits.argmax(-1) == target).all(-1)[mask].float().mean()
         return {"loss": loss, "triangle_accuracy": hit}
+
+
+def trimesh_item(mesh: trimesh.Trimesh, index: int = 0) -> dict:
+    """A dataset item made the way the tokenize stage makes one: canonical frame, quantized,
+    canonical order, edge adjacency."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    v = (v - (v.max(0) + v.min(0)) / 2) / (v.max(0) - v.min(0)).max()
+    q, f = quantize_mesh(v, mesh.faces)
+    return {
+        "vertices": torch.from_numpy(q.astype(np.int64)),
+        "faces": torch.from_numpy(f.astype(np.int64)),
+        "adjacency": torch.from_numpy(face_adjacency(f).astype(np.int64)),
+        "index": index,
+    }
