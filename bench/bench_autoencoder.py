@@ -21,9 +21,9 @@ import torch
 
 
 def sample_tokenized(tmp: Path) -> Path:
-    from meshgpt_data.decimate import decimate_tree
-    from meshgpt_data.sample import write_sample_tree
-    from meshgpt_data.tokenize import tokenize_dataset
+    from meshgpt_data.decimate.stage import decimate_tree
+    from meshgpt_data.tokenize.stage import tokenize_dataset
+    from meshgpt_data.toolkit.sample import write_sample_tree
 
     write_sample_tree(tmp / "src", count=3)
     decimate_tree(tmp / "src", tmp / "dec")
@@ -32,8 +32,8 @@ def sample_tokenized(tmp: Path) -> Path:
 
 
 def batch_of(data: Path, n: int, device):
-    from meshgpt_data.tokenized import TokenizedDataset
-    from meshgpt_model.data import collate_meshes, mesh_item
+    from meshgpt_data.formats.tokenized import TokenizedDataset
+    from meshgpt_model.train.data import collate_meshes, mesh_item
 
     ds = TokenizedDataset(data)
     batch = collate_meshes([mesh_item(ds[i].vertices, ds[i].faces, ds[i].adjacency, i) for i in range(min(n, len(ds)))])
@@ -41,7 +41,7 @@ def batch_of(data: Path, n: int, device):
 
 
 def overfit(args, data: Path) -> dict:
-    from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
+    from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
 
     torch.manual_seed(0)
     device = torch.device(args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -73,7 +73,7 @@ def overfit(args, data: Path) -> dict:
 
 
 def throughput(args, data: Path) -> list[dict]:
-    from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
+    from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
 
     device = torch.device(args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
     batch = batch_of(data, args.meshes, device)

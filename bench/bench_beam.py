@@ -17,7 +17,7 @@ import time
 
 import torch
 
-from meshgpt_model.gpt import GPTConfig, KVCache
+from meshgpt_model.nn.gpt import GPTConfig, KVCache
 
 
 def old_reorder(cache: KVCache, index: torch.Tensor) -> None:

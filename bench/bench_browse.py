@@ -20,9 +20,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from meshgpt_data import format as fmt  # noqa: E402
-from meshgpt_data.results import ModelResult, Variant  # noqa: E402
-from meshgpt_data.storage import write_shard  # noqa: E402
+from meshgpt_data.formats import spec as fmt  # noqa: E402
+from meshgpt_data.formats.results import ModelResult, Variant  # noqa: E402
+from meshgpt_data.formats.writer import write_shard  # noqa: E402
 
 CATEGORIES = {"03001627": "chair", "04379243": "table", "02828884": "bench", "03636649": "lamp"}
 
@@ -79,7 +79,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--keep", type=Path, help="write the dataset here and keep it")
     args = ap.parse_args()
-    from meshgpt_data.browse import create_app, open_source
+    from meshgpt_data.toolkit.browse import create_app, open_source
 
     with tempfile.TemporaryDirectory() as tmp:
         out = args.keep or Path(tmp) / "synthetic"

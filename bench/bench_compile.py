@@ -1,5 +1,5 @@
 """CPU (or CUDA) speed-up of ``--compile``: training steps of the tiny (or given) presets, eager vs
-``nn.Module.compile`` of the parts :func:`meshgpt_model.training.compile_model` compiles.
+``nn.Module.compile`` of the parts :func:`meshgpt_model.train.loop.compile_model` compiles.
 
     python bench/bench_compile.py [--device cpu] [--gpt-preset tiny] [--ae-preset tiny] [--steps 8] [--warmup 3]
 
@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def timed(model, loss_fn, device, warmup: int, steps: int) -> tuple[float, float]:
-    from meshgpt_model.training import TrainConfig, build_optimizer
+    from meshgpt_model.train.loop import TrainConfig, build_optimizer
 
     opt = build_optimizer(model, TrainConfig(lr=1e-4), device)
     times = []
@@ -54,10 +54,10 @@ def main() -> None:
     args = p.parse_args()
     from gpu_check import synthetic_meshes
 
-    from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
-    from meshgpt_model.data import collate_meshes
-    from meshgpt_model.gpt import GPT, GPTConfig
-    from meshgpt_model.training import compile_model
+    from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
+    from meshgpt_model.nn.gpt import GPT, GPTConfig
+    from meshgpt_model.train.data import collate_meshes
+    from meshgpt_model.train.loop import compile_model
 
     device = torch.device(args.device)
     for name in args.models.split(","):

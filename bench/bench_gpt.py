@@ -16,7 +16,7 @@ import time
 
 import torch
 
-from meshgpt_model.gpt import GPT, GPTConfig
+from meshgpt_model.nn.gpt import GPT, GPTConfig
 
 
 def bench(preset: str, args) -> dict:

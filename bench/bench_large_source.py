@@ -57,9 +57,9 @@ def _before(path: str, n_angles: int) -> dict:
     import bpy  # noqa: F401
     import pymeshlab  # noqa: F401
 
-    from meshgpt_data import blender
-    from meshgpt_data.config import DecimateConfig
-    from meshgpt_data.reading import load_clean_mesh
+    from meshgpt_data.blender import dissolve
+    from meshgpt_data.decimate.config import DecimateConfig
+    from meshgpt_data.mesh.reading import load_clean_mesh
 
     base = _rss_mb()
     config = DecimateConfig()
@@ -68,7 +68,7 @@ def _before(path: str, n_angles: int) -> dict:
     load_s = time.perf_counter() - t
     load_rss = _rss_mb()
     t = time.perf_counter()
-    for _ in blender.dissolve_sweep(
+    for _ in dissolve.dissolve_sweep(
         v.astype("float32"), f.astype("int32"), config.angles[:n_angles], config.delimit,
         config.use_dissolve_boundaries, config.quad_method, config.ngon_method,
     ):
@@ -84,9 +84,9 @@ def _after(path: str) -> dict:
     import bpy  # noqa: F401
     import pymeshlab  # noqa: F401
 
-    from meshgpt_data.config import DecimateConfig
-    from meshgpt_data.discovery import ModelEntry
-    from meshgpt_data.process import process_model
+    from meshgpt_data.decimate.config import DecimateConfig
+    from meshgpt_data.decimate.discovery import ModelEntry
+    from meshgpt_data.decimate.process import process_model
 
     base = _rss_mb()
     config = DecimateConfig()

@@ -27,8 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def measure(data: Path, workers: int, batches: int, batch_size: int) -> dict:
-    from meshgpt_model.data import MeshTokenDataset, collate_meshes
-    from meshgpt_model.training import TrainConfig, Trainer
+    from meshgpt_model.train.data import MeshTokenDataset, collate_meshes
+    from meshgpt_model.train.loop import TrainConfig, Trainer
 
     dataset = MeshTokenDataset(data, augment=True, seed=0)
     cfg = TrainConfig(batch_size=batch_size, grad_accum=1, device="cpu", num_workers=workers)
@@ -49,8 +49,8 @@ def measure(data: Path, workers: int, batches: int, batch_size: int) -> dict:
 
 
 def projection(faces: int, mfu: float, peak: float = 989e12) -> dict:
-    from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
-    from meshgpt_model.gpt import GPT, GPTConfig
+    from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
+    from meshgpt_model.nn.gpt import GPT, GPTConfig
 
     ae = MeshAutoencoder(AutoencoderConfig.preset("paper"))
     ae_flops = 6.0 * ae.num_parameters() * faces  # per mesh

@@ -51,10 +51,10 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    from meshgpt_data.geometry import to_canonical_frame
-    from meshgpt_data.reading import load_clean_mesh
-    from meshgpt_data.sample import write_sample_tree
-    from meshgpt_model import shape_metrics as sm
+    from meshgpt_data.mesh.geometry import to_canonical_frame
+    from meshgpt_data.mesh.reading import load_clean_mesh
+    from meshgpt_data.toolkit.sample import write_sample_tree
+    from meshgpt_model.evaluate import shape_metrics as sm
 
     with tempfile.TemporaryDirectory() as tmp:
         write_sample_tree(Path(tmp), count=4, seed=0)
@@ -96,7 +96,7 @@ def main() -> None:
 def inception_rate(count: int, device: str) -> None:
     from PIL import Image
 
-    from meshgpt_model.fid import image_features, random_inception
+    from meshgpt_model.evaluate.fid import image_features, random_inception
 
     rng = np.random.default_rng(0)
     model = random_inception(0).to(device)

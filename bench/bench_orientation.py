@@ -58,7 +58,7 @@ def default_tree(tmp: Path) -> Path:
     import bmesh
     import trimesh
 
-    from meshgpt_data.bench import default_bench_tree
+    from meshgpt_data.toolkit.bench import default_bench_tree
 
     root = default_bench_tree(tmp)
     bm = bmesh.new()
@@ -76,7 +76,7 @@ def flipped_copy(src: Path, dst: Path, share: float, seed: int = 0) -> None:
     """``dst``: the mesh of ``src`` (triangles as read) with ``share`` of its faces reversed."""
     import trimesh
 
-    from meshgpt_data.reading import read_mesh
+    from meshgpt_data.mesh.reading import read_mesh
 
     v, f = read_mesh(src)
     rng = np.random.default_rng(seed)
@@ -88,12 +88,12 @@ def flipped_copy(src: Path, dst: Path, share: float, seed: int = 0) -> None:
 
 
 def measure(root: Path, flip: float, lift: int = 0) -> list[dict]:
-    from meshgpt_data import blender
-    from meshgpt_data.config import DecimateConfig
-    from meshgpt_data.discovery import discover
-    from meshgpt_data.geometry import clean_mesh, make_winding_consistent
-    from meshgpt_data.process import process_model
-    from meshgpt_data.reading import load_clean_mesh
+    from meshgpt_data.blender import dissolve
+    from meshgpt_data.decimate.config import DecimateConfig
+    from meshgpt_data.decimate.discovery import discover
+    from meshgpt_data.decimate.process import process_model
+    from meshgpt_data.mesh.geometry import clean_mesh, make_winding_consistent
+    from meshgpt_data.mesh.reading import load_clean_mesh
 
     rows = []
     with tempfile.TemporaryDirectory(prefix="meshgpt-orient-") as tmp:
@@ -112,7 +112,7 @@ def measure(root: Path, flip: float, lift: int = 0) -> list[dict]:
                     v, f, _ = load_clean_mesh(tree / path)
                     if kw["reorient_source"]:
                         f, _ = make_winding_consistent(v, f)
-                    [(_, dv, df)] = blender.dissolve_sweep(
+                    [(_, dv, df)] = dissolve.dissolve_sweep(
                         v.astype("float32"), f.astype("int32"), [5.0], delimit=kw["delimit"]
                     )
                     row["faces_at_5deg"] = int(len(clean_mesh(dv, df, 0.0, 1e-12)[1]))

@@ -1,4 +1,4 @@
-"""Benchmark of meshgpt_data.quantize: canonical ordering and face adjacency, one core.
+"""Benchmark of meshgpt_data.mesh.quantize: canonical ordering and face adjacency, one core.
 
 Run: ``python bench/bench_quantize.py [--json] [--repeat N]``. Prints what it measured:
 
@@ -24,7 +24,7 @@ import time
 import numpy as np
 import trimesh
 
-from meshgpt_data.quantize import face_adjacency, quantize_mesh
+from meshgpt_data.mesh.quantize import face_adjacency, quantize_mesh
 
 SIZES = (100, 1_000, 10_000, 100_000)
 

@@ -16,7 +16,7 @@ import json
 
 import torch
 
-from meshgpt_model.quantizer import VertexResidualQuantizer
+from meshgpt_model.nn.quantizer import VertexResidualQuantizer
 
 
 def main() -> None:

@@ -19,9 +19,9 @@ import numpy as np
 
 
 def build(tmp: Path) -> Path:
-    from meshgpt_data.decimate import decimate_tree
-    from meshgpt_data.sample import write_sample_tree
-    from meshgpt_data.tokenize import tokenize_dataset
+    from meshgpt_data.decimate.stage import decimate_tree
+    from meshgpt_data.tokenize.stage import tokenize_dataset
+    from meshgpt_data.toolkit.sample import write_sample_tree
 
     write_sample_tree(tmp / "src", count=3)
     decimate_tree(tmp / "src", tmp / "dec")
@@ -46,8 +46,8 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
-    from meshgpt_data.augment import augmented_tokens
-    from meshgpt_data.tokenized import TokenizedDataset
+    from meshgpt_data.formats.tokenized import TokenizedDataset
+    from meshgpt_data.mesh.augment import augmented_tokens
 
     with tempfile.TemporaryDirectory() as tmp:
         path = args.tokenized or build(Path(tmp))

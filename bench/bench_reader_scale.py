@@ -51,10 +51,10 @@ def write_dataset(root: Path, models: int, variants: int, faces: int, shard_mode
                   compression: str = "none") -> dict:
     """A tokenized dataset of synthetic meshes; every mesh differs (jittered, randomly rotated
     bumpy grid, quantized and ordered by the canonical code)."""
-    from meshgpt_data import format as fmt
-    from meshgpt_data.quantize import face_adjacency, quantize_mesh
-    from meshgpt_data.storage import write_group
-    from meshgpt_data.tokenize import tokenized_compressors
+    from meshgpt_data.formats import spec as fmt
+    from meshgpt_data.formats.writer import write_group
+    from meshgpt_data.mesh.quantize import face_adjacency, quantize_mesh
+    from meshgpt_data.tokenize.stage import tokenized_compressors
 
     rng = np.random.default_rng(0)
     v0, f0 = base_mesh(faces)
@@ -114,7 +114,7 @@ FIELDS = ("vertices", "faces", "adjacency", "float_vertices", "float_faces")
 
 
 def _case(path: str, case: str, cache_mb: int, seconds: float) -> dict:
-    from meshgpt_data.tokenized import TokenizedDataset
+    from meshgpt_data.formats.tokenized import TokenizedDataset
 
     budget = (1 << 50) if case == "unbounded" else cache_mb << 20
     t = time.perf_counter()

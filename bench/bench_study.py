@@ -31,7 +31,7 @@ import trimesh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from meshgpt_model.study import create_study  # noqa: E402
+from meshgpt_model.evaluate.study import create_study  # noqa: E402
 
 
 def make_methods(root: Path, n: int) -> tuple[Path, Path]:

@@ -53,7 +53,7 @@ def run_one(args) -> None:
     import torch
 
     if args.impl == "ours":
-        from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
+        from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
     else:
         from meshgpt_pytorch import MeshAutoencoder as Lucid
     # peak RSS after the imports (lucidrains' package imports transformers and open_clip too):

@@ -84,9 +84,9 @@ def env(device: torch.device) -> dict:
 def synthetic_meshes(n: int, seed: int = 0, small: bool = False) -> list[dict]:
     """``n`` tori of 200-800 faces (``small``: 32-128) as dataset items (quantized, z-y-x ordered, face adjacency),
     built with numpy alone: no Blender or dataset files needed on the device machine."""
-    from meshgpt_data.quantize import face_adjacency, quantize_mesh
+    from meshgpt_data.mesh.quantize import face_adjacency, quantize_mesh
 
-    from meshgpt_model.data import mesh_item
+    from meshgpt_model.train.data import mesh_item
 
     rng = np.random.default_rng(seed)
     items = []
@@ -106,7 +106,7 @@ def synthetic_meshes(n: int, seed: int = 0, small: bool = False) -> list[dict]:
 
 def _train_steps(model, loss_fn, device, precision, steps, lr=1e-4):
     """``steps`` AdamW steps (the first untimed) -> (seconds per timed step list, last loss)."""
-    from meshgpt_model.training import autocast, build_optimizer, TrainConfig
+    from meshgpt_model.train.loop import autocast, build_optimizer, TrainConfig
 
     opt = build_optimizer(model, TrainConfig(lr=lr), device)
     amp = autocast(device, precision)
@@ -127,9 +127,9 @@ def _train_steps(model, loss_fn, device, precision, steps, lr=1e-4):
 
 
 def autoencoder(device: torch.device, quick: bool) -> dict:
-    from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
-    from meshgpt_model.data import collate_meshes
-    from meshgpt_model.training import enable_tf32
+    from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
+    from meshgpt_model.train.data import collate_meshes
+    from meshgpt_model.train.loop import enable_tf32
 
     preset = "tiny" if quick else "paper"
     batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in collate_meshes(synthetic_meshes(8, small=quick)).items()}
@@ -151,8 +151,8 @@ def autoencoder(device: torch.device, quick: bool) -> dict:
 
 
 def gpt(device: torch.device, quick: bool, budget_s: float, compile: bool = True) -> dict:
-    from meshgpt_model.gpt import GPT, GPTConfig
-    from meshgpt_model.training import compile_unavailable, enable_tf32, peak_flops, resolve_precision
+    from meshgpt_model.nn.gpt import GPT, GPTConfig
+    from meshgpt_model.train.loop import compile_unavailable, enable_tf32, peak_flops, resolve_precision
 
     preset = "tiny" if quick else "paper"
     config = GPTConfig.preset(preset)
@@ -206,8 +206,8 @@ def gpt(device: torch.device, quick: bool, budget_s: float, compile: bool = True
 
 
 def sampling(device: torch.device, quick: bool) -> dict:
-    from meshgpt_model.gpt import GPT, GPTConfig
-    from meshgpt_model.training import autocast, resolve_precision
+    from meshgpt_model.nn.gpt import GPT, GPTConfig
+    from meshgpt_model.train.loop import autocast, resolve_precision
 
     preset = "tiny" if quick else "paper"
     config = GPTConfig.preset(preset)
@@ -231,7 +231,7 @@ def sampling(device: torch.device, quick: bool) -> dict:
 
 
 def chamfer(device: torch.device, quick: bool) -> dict:
-    from meshgpt_model.shape_metrics import chamfer_matrix, metrics_from_distances
+    from meshgpt_model.evaluate.shape_metrics import chamfer_matrix, metrics_from_distances
 
     n, points = (8, 256) if quick else (200, 1024)
     rng = np.random.default_rng(0)
@@ -297,9 +297,9 @@ def resume(device: torch.device, work: Path) -> dict:
     """The Trainer's checkpoint round trip on the device: 2 steps straight vs 1 + resume + 1."""
     from safetensors.torch import load_file
 
-    from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
-    from meshgpt_model.data import collate_meshes
-    from meshgpt_model.training import Trainer, train_config
+    from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
+    from meshgpt_model.train.data import collate_meshes
+    from meshgpt_model.train.loop import Trainer, train_config
 
     items = synthetic_meshes(6, seed=1, small=True)
     config = AutoencoderConfig.preset("tiny")
@@ -330,7 +330,7 @@ def main() -> None:
     parser.add_argument("--skip-compile", action="store_true", help="Leave out the compiled GPT (compiling takes about a minute on 2 CPU cores).")
     parser.add_argument("--only", default="", help="Comma-separated sections to run (default: all).")
     args = parser.parse_args()
-    from meshgpt_model.training import resolve_device
+    from meshgpt_model.train.loop import resolve_device
 
     device = resolve_device(args.device)
     if device.type == "cpu":

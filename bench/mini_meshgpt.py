@@ -66,7 +66,7 @@ def validity(out: Path, name: str) -> dict | None:
 
 def train_median_nn(data: Path, queries: int = 128, seed: int = 0, points: int = 2048) -> float:
     """Median Chamfer distance from a training shape to its nearest other training shape."""
-    from meshgpt_model.shape_metrics import build_point_set, chamfer_matrix, dataset_items
+    from meshgpt_model.evaluate.shape_metrics import build_point_set, chamfer_matrix, dataset_items
 
     ref = build_point_set(list(dataset_items(data, "train")), points, "per-axis", seed, False, "train")
     rng = np.random.default_rng(seed)
@@ -93,10 +93,10 @@ def grid(out: Path, name: str = "codes", rows: int = 8) -> Path | None:
         return None
     import bpy  # noqa: F401  (before pymeshlab, which render may pull in)
 
-    from meshgpt_data.geometry import to_canonical_frame
-    from meshgpt_data.reading import read_mesh
-    from meshgpt_data.render import render_grid
-    from meshgpt_model.shape_metrics import dataset_items
+    from meshgpt_data.blender.preview import render_grid
+    from meshgpt_data.mesh.geometry import to_canonical_frame
+    from meshgpt_data.mesh.reading import read_mesh
+    from meshgpt_model.evaluate.shape_metrics import dataset_items
 
     train = {item[0]: item for item in dataset_items(out / "tokenized", "train")}
     cells = []
@@ -144,7 +144,7 @@ def table(summary: dict) -> str:
 
 
 def summarise(out: Path, grid_rows: int = 8) -> dict:
-    from meshgpt_data.tokenized import TokenizedDataset
+    from meshgpt_data.formats.tokenized import TokenizedDataset
 
     stages = {p.name: int(p.read_text() or 0) for p in sorted((out / ".done").glob("*"))} if (out / ".done").is_dir() else {}
     summary: dict = {"out": str(out), "stages_seconds": stages, "total_seconds": sum(stages.values()),

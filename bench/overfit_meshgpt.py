@@ -36,12 +36,12 @@ def main() -> None:
 
     from bench_autoencoder import sample_tokenized
 
-    from meshgpt_data.quantize import dequantize
-    from meshgpt_data.tokenized import TokenizedDataset
-    from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
-    from meshgpt_model.autoencoder_run import soup_to_mesh
-    from meshgpt_model.data import collate_meshes, mesh_item
-    from meshgpt_model.gpt import GPT, GPTConfig, collate_examples, training_example
+    from meshgpt_data.formats.tokenized import TokenizedDataset
+    from meshgpt_data.mesh.quantize import dequantize
+    from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
+    from meshgpt_model.nn.gpt import GPT, GPTConfig, collate_examples, training_example
+    from meshgpt_model.train.autoencoder_run import soup_to_mesh
+    from meshgpt_model.train.data import collate_meshes, mesh_item
 
     with tempfile.TemporaryDirectory() as tmp:
         ds = TokenizedDataset(sample_tokenized(Path(tmp)))

@@ -52,7 +52,7 @@ def user_errors():
         warnings.showwarning = lambda message, *args, **kwargs: err.print(
             f"[yellow]warning:[/] {message}", soft_wrap=True
         )
-        from .format import FormatError
+        from .formats.spec import FormatError
 
         try:
             yield
@@ -108,7 +108,7 @@ def sample(
     Y-up OBJ files with materials, UVs and seams split, like ShapeNet's, in the paper's four
     fine-tuning categories. Some models stay above 800 faces after decimation, on purpose.
     """
-    from .sample import write_sample_tree
+    from .toolkit.sample import write_sample_tree
 
     with user_errors():
         ids = write_sample_tree(out, count=count, seed=seed)
@@ -197,9 +197,9 @@ def decimate(
     --max-faces faces are rejected with a reason. Rerunning the same command resumes an
     interrupted run, and the result equals an uninterrupted run for any worker count.
     """
-    from .config import DecimateConfig
-    from .decimate import DecimateError, decimate_tree
-    from .discovery import DiscoveryError
+    from .decimate.config import DecimateConfig
+    from .decimate.discovery import DiscoveryError
+    from .decimate.stage import DecimateError, decimate_tree
 
     try:
         config = DecimateConfig(
@@ -263,8 +263,8 @@ def tokenize(
 ) -> None:
     """Order and discretize every kept mesh (z-y-x vertices, PolyGen face order, 7 bits), with
     face adjacency and the paper's 9:1 split, into sharded zarr."""
-    from .format import FormatError
-    from .tokenize import FINETUNE_SYNSETS, TokenizeConfig, TokenizeError, tokenize_dataset
+    from .formats.spec import FormatError
+    from .tokenize.stage import FINETUNE_SYNSETS, TokenizeConfig, TokenizeError, tokenize_dataset
 
     try:
         config = TokenizeConfig(levels, max_faces, test_fraction, split_seed, tuple(finetune_category or FINETUNE_SYNSETS), compression)
@@ -287,7 +287,7 @@ def tokenize(
 
 
 def _open_or_fail(dataset: Path):
-    from .format import FormatError, read_index
+    from .formats.spec import FormatError, read_index
 
     try:
         return read_index(dataset)
@@ -301,7 +301,7 @@ def info(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Counts, splits, categories, face-count quantiles and provenance of a dataset."""
-    from .toolkit import info as dataset_info
+    from .toolkit.info import info as dataset_info
 
     _open_or_fail(dataset)
     with user_errors():
@@ -337,7 +337,7 @@ def stats(
 ) -> None:
     """Histograms per category: faces and vertices per mesh, chosen angle, Hausdorff distance, and
     faces before vs after decimation."""
-    from .toolkit import plot_stats
+    from .toolkit.info import plot_stats
 
     _open_or_fail(dataset)
     with user_errors():
@@ -354,7 +354,7 @@ def verify(
 
     Exit code 0 if the dataset passes, 1 if it does not.
     """
-    from .toolkit import verify as verify_dataset
+    from .toolkit.info import verify as verify_dataset
 
     report = verify_dataset(dataset, deep=not quick)
     if as_json:
@@ -376,7 +376,7 @@ def preview(
     cell_size: Annotated[int, typer.Option(min=64, help="Pixels per cell.")] = 256,
 ) -> None:
     """Render a grid: original beside decimated beside quantized, with visible edges (Blender)."""
-    from .toolkit import preview as render_preview
+    from .toolkit.info import preview as render_preview
 
     _open_or_fail(dataset)
     try:
@@ -395,13 +395,13 @@ def export(
     format: Annotated[str, typer.Option("--format", help="obj or ply (canonical frame, dequantized), or npz (arrays as stored).")] = "obj",
 ) -> None:
     """Write the kept meshes as OBJ/PLY (for MeshLab/Blender) or NPZ, plus a manifest.jsonl."""
-    from .export import export_dataset
+    from .toolkit.export import export_dataset
 
     if variants not in ("selected", "all"):
         _fail("--variants must be 'selected' or 'all'")
     if format not in ("obj", "ply", "npz"):
         _fail("--format must be obj, ply or npz")
-    from .format import FormatError
+    from .formats.spec import FormatError
 
     _open_or_fail(dataset)
     try:
@@ -428,8 +428,8 @@ def bench(
     Per model (one worker): bare sweep vs the whole stage, split into load, dissolve, variant
     cleaning, Hausdorff and the rest. End to end: decimate wall time per worker count.
     """
-    from .bench import run_benchmark
-    from .config import DecimateConfig
+    from .decimate.config import DecimateConfig
+    from .toolkit.bench import run_benchmark
 
     counts = tuple(int(w) for w in workers.split(",") if w.strip())
     report = run_benchmark(src, counts, DecimateConfig(hausdorff_samples=hausdorff_samples), limit).to_dict()
@@ -462,8 +462,8 @@ def browse(
     """A local web app listing the models with filters and paging; a model page shows the
     original, decimated and quantized meshes side by side in interactive 3D (three.js, bundled:
     works offline), with their figures and rejections. Meshes are read straight from the shards."""
-    from .browse import create_app, open_source, serve
-    from .format import FormatError
+    from .formats.spec import FormatError
+    from .toolkit.browse import create_app, open_source, serve
 
     try:
         opened = open_source(source, up_axis=up_axis)

@@ -44,7 +44,7 @@ train_app = typer.Typer(help="Train a model.", no_args_is_help=True)
 evaluate_app = typer.Typer(help="Evaluate a trained model.", no_args_is_help=True)
 app.add_typer(train_app, name="train")
 app.add_typer(evaluate_app, name="evaluate")
-from .study.cli import study_app  # noqa: E402  (light: torch and Flask load inside the commands)
+from .evaluate.study.cli import study_app  # noqa: E402  (light: torch and Flask load inside the commands)
 
 app.add_typer(study_app, name="study")
 
@@ -65,7 +65,7 @@ MergeOpt = Annotated[float, typer.Option(min=0.0, help="Merge decoded vertices c
 
 
 def _train_config(model: str, preset: str, **options):
-    from .training import train_config
+    from .train.loop import train_config
 
     if options.get("schedule") not in (None, "constant", "cosine"):
         _fail("--schedule must be constant or cosine")
@@ -91,7 +91,7 @@ EpochsOpt = Annotated[Optional[int], typer.Option(min=1, help="Train this many p
 TimeLimitOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Minutes of wall clock for this invocation: stop cleanly after the last step that fits, write a checkpoint; continue later with --resume.")]
 EvalEveryOpt = Annotated[int, typer.Option(min=0, help="Steps between held-out evaluations (test split + first training meshes, un-augmented) written to metrics.csv; 0: only at the end.")]
 EvaluateOpt = Annotated[bool, typer.Option(help="Evaluate on the test split (and the first training meshes) at the end and every --eval-every steps.")]
-BatchSizeOpt = Annotated[Optional[int], typer.Option(min=1, help="Meshes per micro-batch per process (default: the preset's; meshgpt_model.training.TRAIN_PRESETS).")]
+BatchSizeOpt = Annotated[Optional[int], typer.Option(min=1, help="Meshes per micro-batch per process (default: the preset's; meshgpt_model.train.loop.TRAIN_PRESETS).")]
 GradAccumOpt = Annotated[Optional[int], typer.Option(min=1, help="Micro-batches per step (effective batch = batch-size x grad-accum x GPUs; paper: 64; default: the preset's).")]
 
 
@@ -160,7 +160,7 @@ def train_autoencoder_cmd(
     (--precision); run under torchrun for DDP. Checkpoints (safetensors + JSON) land in OUT/checkpoint; SIGINT /
     SIGTERM write one before exiting. Ends with the held-out figures on stderr and in metrics.csv.
     """
-    from .autoencoder_run import train_autoencoder
+    from .train.autoencoder_run import train_autoencoder
 
     if preset not in ("tiny", "paper"):
         _fail("--preset must be tiny or paper")
@@ -221,7 +221,7 @@ def train_gpt_cmd(
     context (whole faces), one drawn per mesh and step. SIGINT / SIGTERM write a checkpoint before
     exiting; the run ends with held-out next-token loss and accuracy on stderr and in metrics.csv.
     """
-    from .gpt_run import train_gpt
+    from .train.gpt_run import train_gpt
 
     if preset not in ("tiny", "paper", "paper-800") or tokens not in ("codes", "coordinates"):
         _fail("--preset must be tiny, paper or paper-800, --tokens codes or coordinates")
@@ -260,7 +260,7 @@ def sample(
     width 6 is the authors'), or --beam 0 for plain sampling (the authors' alternative: --top-k
     200 --top-p 0.95); codes with a KV cache until END (only at a face boundary) or the context
     limit, decoded by the VQ decoder, close vertices merged; writes OBJ + manifest.jsonl."""
-    from .gpt_run import sample_meshes
+    from .train.gpt_run import sample_meshes
 
     try:
         records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size,
@@ -290,7 +290,7 @@ def complete(
 ) -> None:
     """Complete a partial mesh: normalise, order and encode it, use its codes as the prefix, then
     beam-sample (default width 6) or sample (--beam 0) the rest; close vertices merged."""
-    from .gpt_run import partial_prefix, sample_meshes
+    from .train.gpt_run import partial_prefix, sample_meshes
 
     try:
         prefix = partial_prefix(run, partial, up_axis=up_axis, device=device)
@@ -313,7 +313,7 @@ def evaluate_autoencoder_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Triangle accuracy and cross-entropy over a split, un-augmented."""
-    from .autoencoder_run import evaluate_autoencoder
+    from .train.autoencoder_run import evaluate_autoencoder
 
     try:
         result = evaluate_autoencoder(run, data, None if split == "all" else split, batch_size, device,
@@ -359,7 +359,7 @@ def evaluate_generation_cmd(
     is computed once in torch (tiled to bound memory) and sliced per category. Meshes that cannot
     be sampled (no faces, zero area, unreadable) are listed under invalid_samples and left out.
     """
-    from .shape_metrics import NORMALIZATIONS, evaluate_generation, markdown_table
+    from .evaluate.shape_metrics import NORMALIZATIONS, evaluate_generation, markdown_table
 
     if normalization not in NORMALIZATIONS:
         _fail(f"--normalization must be one of {', '.join(NORMALIZATIONS)}")
@@ -402,7 +402,7 @@ def evaluate_novelty_cmd(
     Both sets are normalised into [0,1]^3 per axis, as the paper does to discount the scale
     augmentation of generated shapes. Low distances mean retrieved-looking shapes, high ones novel.
     """
-    from .shape_metrics import novelty
+    from .evaluate.shape_metrics import novelty
 
     split_name = _split_arg(split)
     try:
@@ -439,7 +439,7 @@ def evaluate_fid_cmd(
     images are composited over white (pytorch-fid drops alpha; this project's renders are RGB). FID in float64 from the features' means and covariances; KID: unbiased MMD^2
     with the cubic polynomial kernel, mean and std over subsets.
     """
-    from .fid import evaluate_fid
+    from .evaluate.fid import evaluate_fid
 
     try:
         result = evaluate_fid(generated, reference, features, batch_size, device, kid_subsets, kid_subset_size, seed)
@@ -463,7 +463,7 @@ def reconstruct(
     device: DeviceOpt = "auto",
 ) -> None:
     """Encode and decode meshes; write the reconstruction (close vertices merged) beside the original."""
-    from .autoencoder_run import reconstruct as run_reconstruct
+    from .train.autoencoder_run import reconstruct as run_reconstruct
 
     try:
         n = run_reconstruct(run, data, out, None if split == "all" else split, limit, device=device,
@@ -482,9 +482,9 @@ def encode(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing codes dataset.")] = False,
 ) -> None:
     """Write each mesh's code sequence (faces x 6) to a sharded zarr dataset (meshgpt-codes)."""
-    from meshgpt_data.storage import OutputError
+    from meshgpt_data.formats.writer import OutputError
 
-    from .autoencoder_run import encode_dataset
+    from .train.autoencoder_run import encode_dataset
 
     try:
         totals = encode_dataset(run, data, out, device=device, overwrite=overwrite)
@@ -513,7 +513,7 @@ def render(
     rendered are listed in render_failures.jsonl and the run goes on. Render the generated and the
     reference meshes with the same settings.
     """
-    import meshgpt_data.views as views  # bpy first in this process
+    import meshgpt_data.blender.fid_views as views  # bpy first in this process
 
     if engine not in ("cycles", "workbench"):
         _fail("--engine must be cycles or workbench")
@@ -541,7 +541,7 @@ def plot(
     out: Annotated[Optional[Path], typer.Option(help="PNG to write (default RUN/curves.png).")] = None,
 ) -> None:
     """Draw the loss and triangle-accuracy curves of a run to PNG."""
-    from .plots import plot_run
+    from .train.plots import plot_run
 
     try:
         path = plot_run(run, out)

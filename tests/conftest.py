@@ -7,9 +7,9 @@ from pathlib import Path
 import pymeshlab
 import pytest
 
-from meshgpt_data.config import DecimateConfig
-from meshgpt_data.decimate import decimate_tree
-from meshgpt_data.sample import write_sample_tree
+from meshgpt_data.decimate.config import DecimateConfig
+from meshgpt_data.decimate.stage import decimate_tree
+from meshgpt_data.toolkit.sample import write_sample_tree
 
 PYMESHLAB_MESHES = Path(pymeshlab.__file__).parent / "tests" / "sample_meshes"
 #: Real meshes shipped in pymeshlab's wheel, small enough for a test run (cube, bone, cow).
@@ -79,7 +79,7 @@ def fingerprint(dataset: Path) -> dict:
 @pytest.fixture(scope="session")
 def tokenized(decimated, tmp_path_factory) -> Path:
     """The reference decimated dataset, tokenized with the default (paper) settings."""
-    from meshgpt_data.tokenize import tokenize_dataset
+    from meshgpt_data.tokenize.stage import tokenize_dataset
 
     out = tmp_path_factory.mktemp("tokenized") / "tok"
     tokenize_dataset(decimated, out)

@@ -6,7 +6,7 @@ import signal
 import time
 from pathlib import Path
 
-from meshgpt_data.worker import process_entry
+from meshgpt_data.decimate.worker import process_entry
 
 #: Substrings of model ids that trigger a fault; ids are chosen by the tests.
 CRASH_MARK = "crash"

@@ -1,4 +1,4 @@
-"""MeshGPT's encoder-decoder (meshgpt_model.autoencoder) on tiny meshes, tiny preset, CPU.
+"""MeshGPT's encoder-decoder (meshgpt_model.nn.autoencoder) on tiny meshes, tiny preset, CPU.
 
 Invariants first: the graph encoder is equivariant to face order, vertex averaging shares codes
 between faces at a vertex, padding does not leak into a mesh's result, eval mode leaves the
@@ -14,8 +14,8 @@ import torch
 import trimesh
 from safetensors import safe_open
 
-from meshgpt_data.quantize import dequantize as dequantize_numpy
-from meshgpt_model.autoencoder import (
+from meshgpt_data.mesh.quantize import dequantize as dequantize_numpy
+from meshgpt_model.nn.autoencoder import (
     CONFIG_FILE,
     WEIGHTS_FILE,
     AutoencoderConfig,
@@ -23,9 +23,9 @@ from meshgpt_model.autoencoder import (
     face_coordinates,
     smoothing_matrix,
 )
-from meshgpt_model.data import collate_meshes
-from meshgpt_model.encoder import batch_face_graph
-from meshgpt_model.features import dequantize, face_feature_dim, face_features
+from meshgpt_model.nn.encoder import batch_face_graph
+from meshgpt_model.nn.features import dequantize, face_feature_dim, face_features
+from meshgpt_model.train.data import collate_meshes
 from train_helpers import trimesh_item as mesh_item
 
 TINY = AutoencoderConfig.preset("tiny")

@@ -10,10 +10,10 @@ pytest.importorskip("torch_geometric")
 
 from typer.testing import CliRunner  # noqa: E402
 
-from meshgpt_data.tokenized import TokenizedDataset  # noqa: E402
-from meshgpt_model.autoencoder import MeshAutoencoder  # noqa: E402
-from meshgpt_model.autoencoder_run import read_codes, soup_to_mesh  # noqa: E402
+from meshgpt_data.formats.tokenized import TokenizedDataset  # noqa: E402
 from meshgpt_model.cli import app  # noqa: E402
+from meshgpt_model.nn.autoencoder import MeshAutoencoder  # noqa: E402
+from meshgpt_model.train.autoencoder_run import read_codes, soup_to_mesh  # noqa: E402
 
 runner = CliRunner()
 
@@ -95,8 +95,8 @@ def test_errors_are_clear(tokenized, tmp_path):
 RESUME_SCRIPT = """
 import sys, torch
 torch.set_num_threads(1)
-from meshgpt_model.autoencoder_run import train_autoencoder
-from meshgpt_model.training import TrainConfig
+from meshgpt_model.train.autoencoder_run import train_autoencoder
+from meshgpt_model.train.loop import TrainConfig
 steps, resume = int(sys.argv[3]), sys.argv[4] == "resume"
 config = TrainConfig(max_steps=steps, batch_size=2, grad_accum=2, lr=1e-3, device="cpu", log_every=1, checkpoint_every=100)
 train_autoencoder(sys.argv[1], sys.argv[2], "tiny", config, resume=resume, progress=False)
@@ -133,8 +133,8 @@ def test_autoencoder_resume_is_exact(tokenized, tmp_path):
 
 DDP_SCRIPT = """
 import hashlib, sys, torch
-from meshgpt_model.autoencoder_run import train_autoencoder
-from meshgpt_model.training import TrainConfig
+from meshgpt_model.train.autoencoder_run import train_autoencoder
+from meshgpt_model.train.loop import TrainConfig
 config = TrainConfig(max_steps=2, batch_size=2, grad_accum=2, lr=1e-3, log_every=1, device="cpu")
 trainer = train_autoencoder(sys.argv[1], sys.argv[2], "tiny", config, progress=False)
 import json

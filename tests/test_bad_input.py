@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from meshgpt_data.config import DecimateConfig
-from meshgpt_data.discovery import discover
-from meshgpt_data.process import process_model
-from meshgpt_data.reading import read_mesh
+from meshgpt_data.decimate.config import DecimateConfig
+from meshgpt_data.decimate.discovery import discover
+from meshgpt_data.decimate.process import process_model
+from meshgpt_data.mesh.reading import read_mesh
 
 SYNSET = "03001627"
 CUBE_QUADS = """# a cube of quads

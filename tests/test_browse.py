@@ -10,12 +10,12 @@ from typer.testing import CliRunner
 
 pytest.importorskip("flask")
 
-from meshgpt_data.browse import create_app, decode_mesh, encode_mesh, open_source  # noqa: E402
-from meshgpt_data.browse.catalog import Catalog  # noqa: E402
 from meshgpt_data.cli import app as data_cli  # noqa: E402
-from meshgpt_data.dataset import DecimatedDataset  # noqa: E402
-from meshgpt_data.quantize import dequantize  # noqa: E402
-from meshgpt_data.tokenized import TokenizedDataset  # noqa: E402
+from meshgpt_data.formats.decimated import DecimatedDataset  # noqa: E402
+from meshgpt_data.formats.tokenized import TokenizedDataset  # noqa: E402
+from meshgpt_data.mesh.quantize import dequantize  # noqa: E402
+from meshgpt_data.toolkit.browse import create_app, decode_mesh, encode_mesh, open_source  # noqa: E402
+from meshgpt_data.toolkit.browse.catalog import Catalog  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -175,7 +175,7 @@ def test_folder_source_with_manifest_and_a_bad_file(tmp_path):
 
 
 def test_browse_cli(tokenized, tmp_path, monkeypatch):
-    import meshgpt_data.browse as browse
+    import meshgpt_data.toolkit.browse as browse
 
     calls = {}
     monkeypatch.setattr(browse, "serve", lambda app, host, port, announce: calls.update(app=app, host=host, port=port))

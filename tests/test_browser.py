@@ -80,7 +80,7 @@ def canvas_pixels(element) -> np.ndarray:
 
 
 def test_browse_list_and_model_page_draw(browser, tokenized):
-    from meshgpt_data.browse import create_app, open_source
+    from meshgpt_data.toolkit.browse import create_app, open_source
 
     source = open_source(tokenized)
     server, base = served(create_app(source))
@@ -116,8 +116,8 @@ def test_browse_list_and_model_page_draw(browser, tokenized):
 
 def test_study_session_by_clicking(browser, tmp_path):
     from meshgpt_model.cli import app as model_cli
-    from meshgpt_model.study import create_study, study_report
-    from meshgpt_model.study.server import create_study_app
+    from meshgpt_model.evaluate.study import create_study, study_report
+    from meshgpt_model.evaluate.study.server import create_study_app
 
     for name, make in (("ours", lambda i: trimesh.creation.box(extents=(1, 0.6, 0.3 + 0.1 * i))),
                        ("baseline", lambda i: trimesh.creation.cylinder(0.4, 1.0, sections=6 + i))):

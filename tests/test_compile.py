@@ -13,7 +13,7 @@ pytest.importorskip("torch_geometric")
 from typer.testing import CliRunner  # noqa: E402
 
 from meshgpt_model.cli import app  # noqa: E402
-from meshgpt_model.training import compile_model, compile_unavailable  # noqa: E402
+from meshgpt_model.train.loop import compile_model, compile_unavailable  # noqa: E402
 
 runner = CliRunner()
 COMMON = ["--preset", "tiny", "--batch-size", "2", "--grad-accum", "1", "--lr", "1e-3", "--device", "cpu",

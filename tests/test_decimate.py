@@ -13,10 +13,10 @@ from typer.testing import CliRunner
 
 from conftest import copy_without_last_shard, fingerprint
 from meshgpt_data.cli import app
-from meshgpt_data.config import DecimateConfig
-from meshgpt_data.dataset import DecimatedDataset, read_model
-from meshgpt_data.decimate import DecimateError, decimate_tree
-from meshgpt_data.format import REJECTION_REASONS, FormatError
+from meshgpt_data.decimate.config import DecimateConfig
+from meshgpt_data.decimate.stage import DecimateError, decimate_tree
+from meshgpt_data.formats.decimated import DecimatedDataset, read_model
+from meshgpt_data.formats.spec import REJECTION_REASONS, FormatError
 
 runner = CliRunner()
 

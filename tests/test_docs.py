@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from meshgpt_data.format import (
+from meshgpt_data.formats.spec import (
     FORMAT_NAME,
     FORMAT_VERSION,
     REJECTION_REASONS,
@@ -72,7 +72,7 @@ def test_reading_snippet_runs(decimated, capsys):
     snippet = re.search(r"### Reading one mesh.*?```python\n(.*?)```", DOC, re.S).group(1)
     scope = {"DATASET": str(decimated)}
     exec(compile(snippet, "datasets.md", "exec"), scope)
-    from meshgpt_data.dataset import DecimatedDataset
+    from meshgpt_data.formats.decimated import DecimatedDataset
 
     model = DecimatedDataset(decimated)[scope["model_id"]]
     assert np.array_equal(scope["vertices"], model.selected.vertices)
@@ -84,7 +84,7 @@ def test_tokenized_reading_snippet_runs(tokenized, capsys):
     snippet = re.search(r"### Reading one tokenized mesh.*?```python\n(.*?)```", DOC, re.S).group(1)
     scope = {"TOKENIZED": str(tokenized)}
     exec(compile(snippet, "datasets.md", "exec"), scope)
-    from meshgpt_data.tokenized import TokenizedDataset
+    from meshgpt_data.formats.tokenized import TokenizedDataset
 
     mesh = TokenizedDataset(tokenized)[scope["model_id"]]
     assert np.array_equal(scope["tokens"], mesh.vertices) and np.array_equal(scope["faces"], mesh.faces)

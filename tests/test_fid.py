@@ -19,7 +19,7 @@ import torch
 from PIL import Image
 from safetensors.torch import save_file
 
-from meshgpt_model.fid import (
+from meshgpt_model.evaluate.fid import (
     FEATURES_NAME,
     InceptionV3Features,
     _avg_pool_3x3,

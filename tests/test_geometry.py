@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from meshgpt_data.geometry import (
+from meshgpt_data.mesh.geometry import (
     UP_AXIS_PERMUTATIONS,
     GeometryError,
     clean_mesh,

@@ -1,4 +1,4 @@
-"""MeshGPT's transformer (meshgpt_model.gpt) at toy sizes on the CPU.
+"""MeshGPT's transformer (meshgpt_model.nn.gpt) at toy sizes on the CPU.
 
 What is checked: the sequence layout and the loss's padding rule; the frozen code table (no
 gradient, saved, loaded); the generation rules (END only at face boundaries, forced END at the
@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from safetensors import safe_open
 
-from meshgpt_model.gpt import (
+from meshgpt_model.nn.gpt import (
     CONFIG_FILE,
     GPT,
     WEIGHTS_FILE,
@@ -176,7 +176,7 @@ def test_code_table_is_frozen_and_saved(tmp_path):
 
 
 def test_from_autoencoder_copies_the_codebook():
-    from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
+    from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
 
     torch.manual_seed(0)
     autoencoder = MeshAutoencoder(AutoencoderConfig.preset("tiny"))

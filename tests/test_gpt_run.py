@@ -9,9 +9,9 @@ pytest.importorskip("torch_geometric")
 
 from typer.testing import CliRunner  # noqa: E402
 
-from meshgpt_data.tokenized import TokenizedDataset  # noqa: E402
+from meshgpt_data.formats.tokenized import TokenizedDataset  # noqa: E402
 from meshgpt_model.cli import app  # noqa: E402
-from meshgpt_model.gpt_run import MeshGPTRun, tokens_to_mesh  # noqa: E402
+from meshgpt_model.train.gpt_run import MeshGPTRun, tokens_to_mesh  # noqa: E402
 
 runner = CliRunner()
 
@@ -37,7 +37,7 @@ def gpt(tokenized, autoencoder, tmp_path_factory):
 
 
 def test_gpt_run_holds_the_frozen_autoencoder(gpt, autoencoder):
-    from meshgpt_model.autoencoder import MeshAutoencoder
+    from meshgpt_model.nn.autoencoder import MeshAutoencoder
 
     run = MeshGPTRun.load(gpt)
     ae = MeshAutoencoder.load(autoencoder / "checkpoint")
@@ -67,9 +67,9 @@ def test_sample_writes_meshes_and_manifest(gpt, tmp_path):
 
 
 def test_complete_keeps_the_partial_mesh(gpt, tokenized, tmp_path):
-    from meshgpt_data.export import obj_text
-    from meshgpt_data.quantize import dequantize
-    from meshgpt_model.gpt_run import partial_prefix
+    from meshgpt_data.mesh.quantize import dequantize
+    from meshgpt_data.toolkit.export import obj_text
+    from meshgpt_model.train.gpt_run import partial_prefix
 
     mesh = TokenizedDataset(tokenized)[0]
     half = mesh.faces[: len(mesh.faces) // 2]
@@ -108,8 +108,8 @@ def test_sampler_decodes_codes_like_the_autoencoder(gpt, tokenized):
     bench/overfit_meshgpt.py shows the full round trip regenerating the mesh itself.)"""
     import numpy as np
 
-    from meshgpt_model.autoencoder_run import soup_to_mesh
-    from meshgpt_model.data import collate_meshes, mesh_item
+    from meshgpt_model.train.autoencoder_run import soup_to_mesh
+    from meshgpt_model.train.data import collate_meshes, mesh_item
 
     run = MeshGPTRun.load(gpt)
     mesh = TokenizedDataset(tokenized)[0]
@@ -126,9 +126,9 @@ def test_long_sequences_train_as_windows(autoencoder, tokenized):
     """A mesh longer than the context trains on one window of it, at its absolute positions."""
     import dataclasses
 
-    from meshgpt_model.autoencoder import MeshAutoencoder
-    from meshgpt_model.data import collate_meshes, mesh_item
-    from meshgpt_model.gpt import GPTConfig
+    from meshgpt_model.nn.autoencoder import MeshAutoencoder
+    from meshgpt_model.nn.gpt import GPTConfig
+    from meshgpt_model.train.data import collate_meshes, mesh_item
 
     ae = MeshAutoencoder.load(autoencoder / "checkpoint")
     config = dataclasses.replace(GPTConfig.preset("tiny").with_autoencoder(ae.config), context_length=61)
@@ -159,7 +159,7 @@ def test_long_sequences_train_as_windows(autoencoder, tokenized):
 def test_beam_samples_with_one_seed_differ_and_repeat(gpt, tmp_path, monkeypatch):
     # Issue 13, bug 2: `--beam N --num M` wrote M identical meshes. The token sequences are
     # compared (a 4-step autoencoder decodes many sequences to the same few faces).
-    import meshgpt_model.gpt_run as gpt_run
+    import meshgpt_model.train.gpt_run as gpt_run
 
     seen = []
     decode = gpt_run.tokens_to_mesh

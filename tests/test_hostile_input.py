@@ -17,16 +17,16 @@ import trimesh
 import zarr
 from typer.testing import CliRunner
 
-from meshgpt_data import format as fmt
 from meshgpt_data.cli import app
-from meshgpt_data.config import DecimateConfig
-from meshgpt_data.dataset import DecimatedDataset
-from meshgpt_data.decimate import DecimateError, decimate_tree
-from meshgpt_data.discovery import SourceWarning, discover
-from meshgpt_data.format import FormatError, category_problem, id_problem
-from meshgpt_data.geometry import GeometryError
-from meshgpt_data.reading import count_faces, read_mesh
-from meshgpt_data.tokenize import TokenizeError, tokenize_dataset
+from meshgpt_data.decimate.config import DecimateConfig
+from meshgpt_data.decimate.discovery import SourceWarning, discover
+from meshgpt_data.decimate.stage import DecimateError, decimate_tree
+from meshgpt_data.formats import spec as fmt
+from meshgpt_data.formats.decimated import DecimatedDataset
+from meshgpt_data.formats.spec import FormatError, category_problem, id_problem
+from meshgpt_data.mesh.geometry import GeometryError
+from meshgpt_data.mesh.reading import count_faces, read_mesh
+from meshgpt_data.tokenize.stage import TokenizeError, tokenize_dataset
 
 from conftest import PYMESHLAB_MESHES, REAL_MESHES
 from test_bad_input import CUBE_QUADS
@@ -203,7 +203,7 @@ def test_an_edited_id_cannot_make_export_write_outside_out(decimated, tmp_path):
     assert r.exit_code == 2 and "../escape/pwned" in one_line_error(r)
     assert not (tmp_path / "export" / "escape").exists()
     assert not list(tmp_path.rglob("pwned*"))
-    from meshgpt_data.toolkit import verify
+    from meshgpt_data.toolkit.info import verify
 
     assert any("'../escape/pwned' is invalid" in p for p in verify(copy).problems)
     r = runner.invoke(app, ["info", str(copy)])
@@ -217,7 +217,7 @@ def test_writer_refuses_an_invalid_id(tmp_path):
     arrays = {"a": np.zeros(3, np.int32)}
     with pytest.raises(FormatError, match="invalid"):
         fmt_dir = tmp_path / "s.zarr"
-        from meshgpt_data.storage import write_group
+        from meshgpt_data.formats.writer import write_group
 
         write_group(fmt_dir, arrays, {"model_ids": ["a/../b"], "model_categories": ["a"]})
     assert not (tmp_path / "s.zarr").exists()
@@ -239,7 +239,7 @@ def test_tokenize_stops_at_a_damaged_source_shard(decimated, tmp_path):
 
 
 def test_files_get_the_users_umask(tmp_path):
-    from meshgpt_data.storage import write_group
+    from meshgpt_data.formats.writer import write_group
 
     old = os.umask(0o027)
     try:
@@ -284,7 +284,7 @@ def test_out_naming_a_tokenized_dataset_or_a_damaged_index(tokenized, decimated,
 
 
 def test_disk_full_during_tokenize_keeps_finished_shards(decimated, tmp_path, monkeypatch):
-    import meshgpt_data.tokenize as tok
+    import meshgpt_data.tokenize.stage as tok
 
     real, calls = tok.write_group, []
 
@@ -303,7 +303,7 @@ def test_disk_full_during_tokenize_keeps_finished_shards(decimated, tmp_path, mo
 
 
 def test_disk_full_during_decimate_then_resume(sample_tree, tmp_path, monkeypatch):
-    import meshgpt_data.decimate as dec
+    import meshgpt_data.decimate.stage as dec
 
     real, calls = dec.stage_result, []
 

@@ -17,8 +17,8 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.mark.slow
 @pytest.mark.timeout(1800)  # a dozen CLI processes: minutes on a loaded 2-core machine
 def test_mini_pipeline_runs_resumes_and_summarises(decimated, tmp_path):
-    from meshgpt_data.tokenize import TokenizeConfig, tokenize_dataset
-    from meshgpt_data.tokenized import TokenizedDataset
+    from meshgpt_data.formats.tokenized import TokenizedDataset
+    from meshgpt_data.tokenize.stage import TokenizeConfig, tokenize_dataset
 
     out = tmp_path / "mini"
     # The first three stages are the data pipeline's own (tested elsewhere): reuse the session's

@@ -11,8 +11,8 @@ import pytest
 import torch
 import trimesh
 
-from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
-from meshgpt_model.data import collate_meshes
+from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
+from meshgpt_model.train.data import collate_meshes
 from train_helpers import trimesh_item as item
 
 TINY = AutoencoderConfig.preset("tiny")
@@ -114,7 +114,7 @@ def test_encode_under_bf16_autocast_gives_the_fp32_codes(batch):
 
 
 def test_vertex_face_graph_matches_trimesh_face_neighborhood():
-    from meshgpt_model.encoder import batch_vertex_face_graph, vertex_face_pairs
+    from meshgpt_model.nn.encoder import batch_vertex_face_graph, vertex_face_pairs
 
     sphere = trimesh.creation.icosphere(subdivisions=1)  # 80 faces
     pairs = vertex_face_pairs(torch.from_numpy(sphere.faces.astype(np.int64)))
@@ -169,7 +169,7 @@ def test_train_autoencoder_cli_takes_face_graph_commitment_and_schedule(tokenize
     from typer.testing import CliRunner
 
     from meshgpt_model.cli import app
-    from meshgpt_model.training import TrainConfig, lr_factor
+    from meshgpt_model.train.loop import TrainConfig, lr_factor
 
     runner = CliRunner()
     out = tmp_path / "ae"

@@ -10,14 +10,15 @@ from trimesh.proximity import closest_point
 from typer.testing import CliRunner
 
 from conftest import PYMESHLAB_MESHES
-from meshgpt_data import blender, process
+from meshgpt_data.blender import dissolve
 from meshgpt_data.cli import app
-from meshgpt_data.config import DecimateConfig
-from meshgpt_data.dataset import DecimatedDataset
-from meshgpt_data.discovery import discover
-from meshgpt_data.geometry import clean_mesh, make_winding_consistent
-from meshgpt_data.process import process_model
-from meshgpt_data.reading import load_clean_mesh
+from meshgpt_data.decimate import process
+from meshgpt_data.decimate.config import DecimateConfig
+from meshgpt_data.decimate.discovery import discover
+from meshgpt_data.decimate.process import process_model
+from meshgpt_data.formats.decimated import DecimatedDataset
+from meshgpt_data.mesh.geometry import clean_mesh, make_winding_consistent
+from meshgpt_data.mesh.reading import load_clean_mesh
 
 #: Where the checker looks under each face: centroid, near each corner, between (not the points
 #: the code under test uses).
@@ -67,7 +68,7 @@ def suzanne():
 
 
 def sweep(v, f, angles):
-    for angle, dv, df in blender.dissolve_sweep(v.astype("float32"), f.astype("int32"), angles):
+    for angle, dv, df in dissolve.dissolve_sweep(v.astype("float32"), f.astype("int32"), angles):
         dv, df = clean_mesh(dv, df, 0.0, 1e-12)
         yield angle, dv, df
 
@@ -134,7 +135,7 @@ def test_blender_flips_faces_and_orient_restores_them(name):
         v, f = suzanne()
     else:
         v, f, _ = load_clean_mesh(PYMESHLAB_MESHES / name)
-    surface = blender.SourceSurface(v, f)
+    surface = dissolve.SourceSurface(v, f)
     before, after = [], []
     for _, dv, df in sweep(v, f, [45.0, 60.0]):
         oriented, n = surface.orient(dv, df)
@@ -149,7 +150,7 @@ def test_blender_flips_faces_and_orient_restores_them(name):
 def test_orient_follows_the_near_side_of_a_thin_board():
     board = trimesh.creation.box((1.0, 0.6, 0.002)).subdivide().subdivide()
     v, f = board.vertices, board.faces
-    surface = blender.SourceSurface(v, f)
+    surface = dissolve.SourceSurface(v, f)
     [(_, dv, df)] = sweep(v, f, [5.0])
     assert len(df) == 12  # six sides, two triangles each
     fixed, n = surface.orient(dv, df)
@@ -170,12 +171,12 @@ def test_orient_keeps_either_winding_on_a_double_sided_source():
     up = np.r_[np.c_[a, b, c], np.c_[a, c, d]]
     down = np.r_[np.c_[a, d, b], np.c_[b, d, c]]  # the other diagonal, facing -z
     f = np.r_[up, down]
-    surface = blender.SourceSurface(v, f)
+    surface = dissolve.SourceSurface(v, f)
     for faces in (up, down):
         same, n = surface.orient(v, faces)
         assert n == 0 and np.array_equal(same, faces)
     # one-sided source: the same query does reverse the wrong way round
-    one_sided = blender.SourceSurface(v, up)
+    one_sided = dissolve.SourceSurface(v, up)
     _, n = one_sided.orient(v, down)
     assert n == len(down)
 

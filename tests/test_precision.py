@@ -13,11 +13,11 @@ pytest.importorskip("torch_geometric")
 
 from typer.testing import CliRunner  # noqa: E402
 
-from meshgpt_data.tokenized import TokenizedDataset  # noqa: E402
-from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder  # noqa: E402
+from meshgpt_data.formats.tokenized import TokenizedDataset  # noqa: E402
 from meshgpt_model.cli import app  # noqa: E402
-from meshgpt_model.data import collate_meshes, mesh_item  # noqa: E402
-from meshgpt_model.training import autocast, resolve_precision  # noqa: E402
+from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder  # noqa: E402
+from meshgpt_model.train.data import collate_meshes, mesh_item  # noqa: E402
+from meshgpt_model.train.loop import autocast, resolve_precision  # noqa: E402
 
 runner = CliRunner()
 COMMON = ["--preset", "tiny", "--batch-size", "2", "--grad-accum", "1", "--lr", "1e-3", "--device", "cpu",
@@ -113,7 +113,7 @@ def test_bf16_autocast_keeps_norms_and_quantizer_fp32_and_codes_unchanged(runs, 
 def test_bf16_train_mode_batch_norm_statistics_are_fp32():
     """Train-mode statistics over many rows: fp32 inside, so the running variance equals the
     fp32 computation on the same (bf16-rounded) inputs."""
-    from meshgpt_model.encoder import BatchNorm1dAnySize
+    from meshgpt_model.nn.encoder import BatchNorm1dAnySize
 
     torch.manual_seed(0)
     x = (torch.randn(4096, 8) * 0.01 + 100.0).bfloat16()  # large mean, small spread: bf16 sums fail here
@@ -163,8 +163,8 @@ def test_throughput_columns_in_metrics(runs, tokenized, tmp_path, monkeypatch):
     # tokens per step <= faces x 6 + 1 (END) per mesh: tokens/s / faces/s is at most 6 + 1/face.
     for r in gpt_rows:
         assert float(r["tokens_per_s"]) / float(r["faces_per_s"]) <= 6 + 1 / faces[0] + 1e-9
-    from meshgpt_model import training
-    from meshgpt_model.gpt_run import MeshGPTRun, train_gpt
+    from meshgpt_model.train import loop as training
+    from meshgpt_model.train.gpt_run import MeshGPTRun, train_gpt
 
     monkeypatch.setattr(training, "peak_flops", lambda device, precision: 1e9)
     cfg = training.train_config("gpt", "tiny", device="cpu", batch_size=2, max_steps=2, log_every=1)

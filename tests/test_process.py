@@ -6,13 +6,13 @@ import trimesh
 from trimesh.proximity import closest_point
 
 from conftest import PYMESHLAB_MESHES, REAL_MESHES
-from meshgpt_data import blender
-from meshgpt_data.config import DecimateConfig
-from meshgpt_data.dataset import DecimatedDataset
-from meshgpt_data.discovery import discover
-from meshgpt_data.hausdorff import HausdorffMeter, surface_samples
-from meshgpt_data.process import decimation_variants, process_model, select_variants
-from meshgpt_data.reading import load_clean_mesh
+from meshgpt_data.blender import dissolve
+from meshgpt_data.decimate.config import DecimateConfig
+from meshgpt_data.decimate.discovery import discover
+from meshgpt_data.decimate.process import decimation_variants, process_model, select_variants
+from meshgpt_data.formats.decimated import DecimatedDataset
+from meshgpt_data.mesh.hausdorff import HausdorffMeter, surface_samples
+from meshgpt_data.mesh.reading import load_clean_mesh
 
 CONFIG = DecimateConfig()
 
@@ -43,7 +43,7 @@ def independent_hausdorff(va, fa, vb, fb, n=3000, seed=7):
 
 def test_sweep_dissolves_a_flat_grid_to_two_triangles():
     v, f = grid_plane(8)
-    [(angle, dv, df)] = list(blender.dissolve_sweep(v, f, [1.0]))
+    [(angle, dv, df)] = list(dissolve.dissolve_sweep(v, f, [1.0]))
     assert angle == 1.0 and df.shape == (2, 3)
     # every surviving vertex is an original one, not moved
     assert all(np.isclose(v, p, atol=1e-6).all(1).any() for p in dv)
@@ -54,7 +54,7 @@ def test_sweep_dissolves_a_flat_grid_to_two_triangles():
 
 def test_sweep_yields_every_angle_in_order_and_keeps_curvature_at_small_angles():
     cyl = trimesh.creation.cylinder(radius=0.3, height=1.0, sections=32)  # 11.25 deg between sides
-    out = list(blender.dissolve_sweep(cyl.vertices, cyl.faces, [1.0, 5.0, 20.0]))
+    out = list(dissolve.dissolve_sweep(cyl.vertices, cyl.faces, [1.0, 5.0, 20.0]))
     assert [a for a, _, _ in out] == [1.0, 5.0, 20.0]
     faces = [len(f) for _, _, f in out]
     assert faces[0] == faces[1] == 2 * 32 + 2 * 30  # caps dissolve, the 11.25 deg sides cannot

@@ -1,4 +1,4 @@
-"""Discretization, canonical ordering and face adjacency (meshgpt_data.quantize).
+"""Discretization, canonical ordering and face adjacency (meshgpt_data.mesh.quantize).
 
 Hand-made meshes with exact expected arrays, then Hypothesis properties checked against
 independent brute-force references (Python sets over coordinate tuples, all-pairs adjacency).
@@ -13,7 +13,7 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from meshgpt_data.quantize import (
+from meshgpt_data.mesh.quantize import (
     DEFAULT_LEVELS,
     adjacency_csr,
     dequantize,
@@ -571,7 +571,7 @@ def test_adjacency_csr_hand_made_and_validation():
 @given(integer_meshes(max_coord=127))
 def test_lexsort_fallback_agrees_with_packed_keys(mesh):
     """Keys too wide for 62 bits (huge meshes, wide coordinates) take np.lexsort instead."""
-    from meshgpt_data import quantize
+    from meshgpt_data.mesh import quantize
 
     qv, f = mesh
     packed = order_mesh(qv, f), face_adjacency(f)
@@ -590,7 +590,7 @@ def test_lexsort_fallback_agrees_with_packed_keys(mesh):
 @given(integer_meshes())
 def test_presence_table_agrees_with_sort(mesh):
     """Dense vertex sets are ranked with a presence table: same result as the sort."""
-    from meshgpt_data import quantize
+    from meshgpt_data.mesh import quantize
 
     qv, f = mesh
     original = quantize._TABLE_RATIO

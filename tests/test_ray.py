@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from conftest import fingerprint
-from meshgpt_data.config import DecimateConfig
-from meshgpt_data.decimate import decimate_tree
+from meshgpt_data.decimate.config import DecimateConfig
+from meshgpt_data.decimate.stage import decimate_tree
 
 ray = pytest.importorskip("ray")
 TESTS = Path(__file__).parent

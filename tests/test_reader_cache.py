@@ -5,7 +5,7 @@ import pickle
 import numpy as np
 import pytest
 
-from meshgpt_data.tokenized import ShardCache, TokenizedDataset
+from meshgpt_data.formats.tokenized import ShardCache, TokenizedDataset
 
 FIELDS = ("vertices", "faces", "adjacency", "float_vertices", "float_faces")
 
@@ -94,8 +94,8 @@ def test_views_share_the_cache_and_pickles_carry_no_arrays(tokenized):
 def test_mapped_shards_equal_zarr_reads_and_compressed_shards_fall_back(tokenized, decimated, tmp_path):
     import zarr
 
-    from meshgpt_data.tokenize import TokenizeConfig, tokenize_dataset
-    from meshgpt_data.tokenized import mapped_arrays
+    from meshgpt_data.formats.tokenized import mapped_arrays
+    from meshgpt_data.tokenize.stage import TokenizeConfig, tokenize_dataset
 
     ds = TokenizedDataset(tokenized, variant="all")
     for shard in ds._shards:
@@ -119,7 +119,7 @@ def test_mapped_shards_equal_zarr_reads_and_compressed_shards_fall_back(tokenize
 
 
 def test_training_order_reads_each_shard_once_per_epoch(tokenized):
-    from meshgpt_model.data import MeshTokenDataset
+    from meshgpt_model.train.data import MeshTokenDataset
 
     data = MeshTokenDataset(TokenizedDataset(tokenized, cache_bytes=1), variant="all")
     order = data.epoch_order(0, 1)

@@ -1,4 +1,4 @@
-"""Grid rendering (meshgpt_data.render): image size, content, visible edges, determinism, labels."""
+"""Grid rendering (meshgpt_data.blender.preview): image size, content, visible edges, determinism, labels."""
 
 import bpy  # noqa: I001  (must precede any pymeshlab import in this process)
 import ctypes
@@ -8,7 +8,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from meshgpt_data.render import (
+from meshgpt_data.blender.preview import (
     BACKGROUND_RGB,
     CYCLES,
     WORKBENCH,
@@ -187,7 +187,7 @@ def test_sliver_edges_stay_on_the_surface(decimated, tmp_path):
     slivers show as slivers, not as spikes shooting out of the model. The decimated sample
     lamps have slivers on a thin pole and dissolved caps; the Wireframe modifier used before
     drew their edges far out of the model (this test fails on it)."""
-    from meshgpt_data.dataset import DecimatedDataset
+    from meshgpt_data.formats.decimated import DecimatedDataset
 
     ds = DecimatedDataset(decimated)
     meshes = [ds[i].selected for i in ds.ids if i.startswith("03636649/")]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from meshgpt_data.sample import SAMPLE_CATEGORIES, write_sample_tree
+from meshgpt_data.toolkit.sample import SAMPLE_CATEGORIES, write_sample_tree
 
 COUNT = 3
 FILES = {"model_normalized.obj", "model_normalized.mtl", "model_normalized.json"}

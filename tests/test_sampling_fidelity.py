@@ -13,10 +13,10 @@ import torch
 import trimesh
 from torch import nn
 
-from meshgpt_data.quantize import quantize_mesh
-from meshgpt_model.autoencoder_run import soup_to_mesh
-from meshgpt_model import training
-from meshgpt_model.gpt import GPT, GPTConfig, KVCache
+from meshgpt_data.mesh.quantize import quantize_mesh
+from meshgpt_model.nn.gpt import GPT, GPTConfig, KVCache
+from meshgpt_model.train import loop as training
+from meshgpt_model.train.autoencoder_run import soup_to_mesh
 
 TrainConfig = training.TrainConfig
 
@@ -153,7 +153,7 @@ def test_presets_follow_the_authors_and_cli_options_override():
 
 
 def test_no_weight_decay_on_biases_norms_and_embeddings():
-    from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
+    from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
 
     for model in (make_model(), MeshAutoencoder(AutoencoderConfig.preset("tiny"))):
         decay, plain = training.parameter_groups(model, 0.1)

@@ -9,11 +9,11 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from meshgpt_data.export import obj_text
-from meshgpt_data.quantize import dequantize
-from meshgpt_data.tokenized import TokenizedDataset
-from meshgpt_model import shape_metrics as sm
+from meshgpt_data.formats.tokenized import TokenizedDataset
+from meshgpt_data.mesh.quantize import dequantize
+from meshgpt_data.toolkit.export import obj_text
 from meshgpt_model.cli import app
+from meshgpt_model.evaluate import shape_metrics as sm
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 

@@ -19,10 +19,10 @@ from typer.testing import CliRunner
 
 pytest.importorskip("flask")
 
-from meshgpt_data.browse import decode_mesh  # noqa: E402
+from meshgpt_data.toolkit.browse import decode_mesh  # noqa: E402
 from meshgpt_model.cli import app as model_cli  # noqa: E402
-from meshgpt_model.study import StudyError, create_study, report_table, study_report, wilson_interval  # noqa: E402
-from meshgpt_model.study.server import create_study_app  # noqa: E402
+from meshgpt_model.evaluate.study import StudyError, create_study, report_table, study_report, wilson_interval  # noqa: E402
+from meshgpt_model.evaluate.study.server import create_study_app  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

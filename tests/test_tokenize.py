@@ -9,11 +9,11 @@ from typer.testing import CliRunner
 
 from conftest import copy_without_last_shard, fingerprint
 from meshgpt_data.cli import app
-from meshgpt_data.dataset import DecimatedDataset
-from meshgpt_data.quantize import dequantize, face_adjacency, order_mesh, quantize_mesh
-from meshgpt_data.tokenize import FINETUNE_SYNSETS, TokenizeConfig, TokenizeError, split_of, tokenize_dataset
-from meshgpt_data.tokenized import TokenizedDataset
-from meshgpt_data.toolkit import verify
+from meshgpt_data.formats.decimated import DecimatedDataset
+from meshgpt_data.formats.tokenized import TokenizedDataset
+from meshgpt_data.mesh.quantize import dequantize, face_adjacency, order_mesh, quantize_mesh
+from meshgpt_data.tokenize.stage import FINETUNE_SYNSETS, TokenizeConfig, TokenizeError, split_of, tokenize_dataset
+from meshgpt_data.toolkit.info import verify
 
 runner = CliRunner()
 
@@ -106,7 +106,7 @@ def test_resume_and_determinism(decimated, tokenized, tmp_path):
 
 def test_torch_adapter_and_collate(tokenized):
     torch = pytest.importorskip("torch")
-    from meshgpt_model.data import MeshTokenDataset, collate_meshes
+    from meshgpt_model.train.data import MeshTokenDataset, collate_meshes
 
     ds = MeshTokenDataset(tokenized, split="train")
     batch = collate_meshes([ds[0], ds[1], ds[2]])
@@ -126,7 +126,7 @@ def test_torch_adapter_and_collate(tokenized):
 
 def test_online_augmentation(tokenized):
     pytest.importorskip("torch")
-    from meshgpt_model.data import MeshTokenDataset
+    from meshgpt_model.train.data import MeshTokenDataset
 
     ds = MeshTokenDataset(tokenized, augment=True, seed=1)
     a, b = ds[0], ds[0]
@@ -250,7 +250,7 @@ def test_tokenize_cli(decimated, tmp_path):
 def test_preview_grid(tokenized, decimated, tmp_path):
     from PIL import Image
 
-    from meshgpt_data.render import grid_size
+    from meshgpt_data.blender.preview import grid_size
 
     ids = TokenizedDataset(tokenized).model_ids[:2]
     png = tmp_path / "preview.png"

@@ -12,8 +12,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from meshgpt_model.data import MeshTokenDataset, collate_meshes  # noqa: E402
-from meshgpt_model.training import TrainConfig, Trainer, epoch_indices, Dist  # noqa: E402
+from meshgpt_model.train.data import MeshTokenDataset, collate_meshes  # noqa: E402
+from meshgpt_model.train.loop import TrainConfig, Trainer, epoch_indices, Dist  # noqa: E402
 from train_helpers import CoordinateModel  # noqa: E402
 
 TESTS = Path(__file__).parent
@@ -79,8 +79,8 @@ def test_epoch_order_is_a_partition_across_ranks():
 DDP_SCRIPT = '''
 import hashlib, sys, torch
 sys.path.insert(0, {tests!r})
-from meshgpt_model.data import MeshTokenDataset, collate_meshes
-from meshgpt_model.training import TrainConfig, Trainer
+from meshgpt_model.train.data import MeshTokenDataset, collate_meshes
+from meshgpt_model.train.loop import TrainConfig, Trainer
 from train_helpers import CoordinateModel
 out = sys.argv[2]
 config = TrainConfig(max_steps=3, batch_size=2, grad_accum=2, lr=1e-2, log_every=1, device="cpu")

@@ -1,4 +1,4 @@
-"""Eight-view metallic renders (meshgpt_data.views): cameras, shading, normalisation,
+"""Eight-view metallic renders (meshgpt_data.blender.fid_views): cameras, shading, normalisation,
 determinism, the folder layout with resume and recorded failures, the mesh sources."""
 
 import bpy  # noqa: I001  (must precede any pymeshlab import in this process)
@@ -15,9 +15,8 @@ import pytest
 import trimesh
 from PIL import Image
 
-from meshgpt_data import views
-from meshgpt_data.geometry import GeometryError
-from meshgpt_data.views import (
+from meshgpt_data.blender import fid_views as views
+from meshgpt_data.blender.fid_views import (
     CAMERA_FOV,
     FAILURES_NAME,
     FRAME_MARGIN,
@@ -33,6 +32,7 @@ from meshgpt_data.views import (
     render_views,
     view_cameras,
 )
+from meshgpt_data.mesh.geometry import GeometryError
 
 SIZE = 64  # small images and few samples: the whole file runs in well under a minute
 SAMPLES = 4
@@ -167,7 +167,7 @@ def test_deterministic_scene_reuse_and_normalisation(asym_views):
 _FRESH = """
 import bpy, hashlib, sys
 import numpy as np
-from meshgpt_data.views import render_views
+from meshgpt_data.blender.fid_views import render_views
 data = np.load(sys.argv[1])
 images = render_views(data["v"], data["f"], size=64, samples=4)
 sys.stdout.write(hashlib.sha256(np.stack(images).tobytes()).hexdigest())
@@ -298,7 +298,7 @@ def test_render_folder_layout_resume_and_failures(tmp_path, capfd):
 
 def test_dataset_items(monkeypatch):
     """Names are <category>/<id with '/' replaced>; vertices are dequantized bin centres."""
-    from meshgpt_data import tokenized
+    from meshgpt_data.formats import tokenized
 
     class Mesh:
         def __init__(self, model_id, category, q):
@@ -347,7 +347,7 @@ def test_cli_render_dataset_and_folder(tokenized, tmp_path):
     """`meshgpt-model render` on a tokenized dataset (a split) and on a folder with a bad file."""
     from typer.testing import CliRunner
 
-    from meshgpt_data.tokenized import TokenizedDataset
+    from meshgpt_data.formats.tokenized import TokenizedDataset
     from meshgpt_model.cli import app
 
     out = tmp_path / "ref"

@@ -8,7 +8,7 @@ import torch
 import trimesh
 from torch import nn
 
-from meshgpt_data.quantize import face_adjacency, quantize_mesh
+from meshgpt_data.mesh.quantize import face_adjacency, quantize_mesh
 
 
 class CoordinateModel(nn.Module):

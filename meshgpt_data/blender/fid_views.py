@@ -9,7 +9,7 @@ Normalisation
 -------------
 Every mesh is normalised before rendering, whatever its source: the bounding box of the vertices
 that faces use is centred at the origin and its longest side scaled to 1 (uniform scale, no
-rotation), as :func:`meshgpt_data.geometry.to_canonical_frame` does for z-up input. Generated
+rotation), as :func:`meshgpt_data.mesh.geometry.to_canonical_frame` does for z-up input. Generated
 meshes (dequantized tokens, slightly inside the unit box) and reference meshes therefore fill the
 frame alike. Input is expected in the canonical frame's orientation: z up (see
 :func:`mesh_items_from_folder` for y-up files).
@@ -59,7 +59,7 @@ levels at 64 samples, 4.5 at 48 and 5.3 at 32 (visible on flat faces that reflec
 (the bundled :data:`WORKBENCH_MATCAP` matcap, converted to grey) on the same flat-shaded mesh,
 about 0.06 s per view at 256 px. A matcap lights by the view-space normal, so it is
 view-relative too; it has no self-reflections and no sun. It needs an OpenGL context (headless EGL;
-see :mod:`meshgpt_data.render`); where none can be made Blender aborts the process, so its first
+see :mod:`meshgpt_data.blender.preview`); where none can be made Blender aborts the process, so its first
 use in a process is probed in a subprocess and raises a ``RuntimeError`` if the probe fails.
 Workbench images are not interchangeable with Cycles ones: score a generated set and its
 reference set with the same engine and settings (the manifest records them).
@@ -96,13 +96,13 @@ import numpy as np
 from mathutils import Vector
 from PIL import Image
 
-from .geometry import (
+from ..mesh.geometry import (
     GeometryError,
     remove_unreferenced_vertices,
     to_canonical_frame,
     validate,
 )
-from .render import (
+from .preview import (
     CYCLES,
     WORKBENCH,
     _probe_workbench,
@@ -242,7 +242,7 @@ def normalise_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     faces : (F, 3) int64
         Re-indexed.
 
-    Raises :class:`~meshgpt_data.geometry.GeometryError` for no faces, NaN/inf coordinates, an
+    Raises :class:`~meshgpt_data.mesh.geometry.GeometryError` for no faces, NaN/inf coordinates, an
     index out of range, a mesh of zero extent or zero surface area.
     """
     vertices = np.asarray(vertices, dtype=np.float64)
@@ -298,7 +298,7 @@ class ViewRenderer:
     ----------
     size : side of the square images in pixels.
     engine : ``"cycles"`` (default), ``"workbench"`` or ``"auto"`` (see
-        :func:`meshgpt_data.render.render_engine`).
+        :func:`meshgpt_data.blender.preview.render_engine`).
     samples : Cycles samples per pixel (ignored by workbench).
     """
 
@@ -455,7 +455,7 @@ class ViewRenderer:
         list of :data:`VIEW_COUNT` arrays ``(size, size, 3) uint8``, sRGB on white, in the order
         of :func:`view_cameras`.
 
-        Raises :class:`~meshgpt_data.geometry.GeometryError` for an unusable mesh.
+        Raises :class:`~meshgpt_data.mesh.geometry.GeometryError` for an unusable mesh.
         """
         if self.scene is None:
             raise RuntimeError("the renderer is closed")
@@ -594,7 +594,7 @@ def render_views(
     Returns
     -------
     list of :data:`VIEW_COUNT` arrays ``(size, size, 3) uint8``, in the order of
-    :func:`view_cameras`. Raises :class:`~meshgpt_data.geometry.GeometryError` for a bad mesh.
+    :func:`view_cameras`. Raises :class:`~meshgpt_data.mesh.geometry.GeometryError` for a bad mesh.
     """
     with ViewRenderer(size, engine, samples) as renderer:
         return renderer.render(vertices, faces)
@@ -848,20 +848,20 @@ def _check_settings(manifest_path: Path, settings: dict[str, Any], out: Path) ->
 def mesh_items_from_folder(folder: str | os.PathLike, up_axis: str = "z") -> list[MeshItem]:
     """The mesh files under ``folder`` as lazy :data:`MeshItem` ``(name, load)``.
 
-    Files whose suffix (any case) is one of :data:`meshgpt_data.reading.MESH_SUFFIXES` (.obj,
+    Files whose suffix (any case) is one of :data:`meshgpt_data.mesh.reading.MESH_SUFFIXES` (.obj,
     .ply, .off, .stl, .glb) are found recursively and listed sorted by relative path; ``name`` is
     that path without its suffix (``chair/sample-0001.obj`` -> ``chair/sample-0001``). A list,
     so that ``len()`` sizes the progress bar; nothing is read until ``load()``.
 
-    ``load()`` reads the file with :func:`meshgpt_data.reading.read_mesh` (which raises
-    :class:`~meshgpt_data.geometry.GeometryError` for a missing, empty or unreadable file:
+    ``load()`` reads the file with :func:`meshgpt_data.mesh.reading.read_mesh` (which raises
+    :class:`~meshgpt_data.mesh.geometry.GeometryError` for a missing, empty or unreadable file:
     :func:`render_folder` records it) and turns ``up_axis`` onto z with the project's proper
     rotation, a cyclic permutation of the axes (``vertices[:, [2, 0, 1]]`` for ``"y"``, see
-    :data:`meshgpt_data.geometry.UP_AXIS_PERMUTATIONS`). It returns ``vertices (V, 3) float64``
+    :data:`meshgpt_data.mesh.geometry.UP_AXIS_PERMUTATIONS`). It returns ``vertices (V, 3) float64``
     (not yet normalised: rendering does that) and ``faces (F, 3) int64``.
     """
-    from .geometry import UP_AXIS_PERMUTATIONS
-    from .reading import mesh_files, read_mesh
+    from ..mesh.geometry import UP_AXIS_PERMUTATIONS
+    from ..mesh.reading import mesh_files, read_mesh
 
     if up_axis not in UP_AXIS_PERMUTATIONS:
         raise ValueError(f"up_axis must be one of x, y, z, not {up_axis!r}")
@@ -889,13 +889,13 @@ def mesh_items_from_dataset(
     """The meshes of a tokenized dataset as lazy :data:`MeshItem` ``(name, load)``.
 
     One mesh per model (its selected variant), filtered by ``split`` and ``category`` as
-    :class:`meshgpt_data.tokenized.TokenizedDataset` does, in the dataset's order. ``name`` is
+    :class:`meshgpt_data.formats.tokenized.TokenizedDataset` does, in the dataset's order. ``name`` is
     ``"<category>/<model id>"`` with every ``/`` of the id replaced by ``_`` (ids are
     ``<synset>/<model>``). ``load()`` returns the discretized vertices dequantized to their bin
     centres, ``(V, 3) float32``, and the faces, ``(F, 3) int32``.
     """
-    from .quantize import dequantize
-    from .tokenized import TokenizedDataset
+    from ..formats.tokenized import TokenizedDataset
+    from ..mesh.quantize import dequantize
 
     dataset = TokenizedDataset(path, split=split, category=category)
     levels = dataset.levels

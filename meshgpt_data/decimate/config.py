@@ -34,7 +34,7 @@ class DecimateConfig:
     min_face_area: float = 1e-12
     #: Make the cleaned source's winding consistent (per patch, the winding of more area wins)
     #: before decimating it; a consistently wound source is unchanged. See
-    #: :func:`meshgpt_data.geometry.make_winding_consistent`.
+    #: :func:`meshgpt_data.mesh.geometry.make_winding_consistent`.
     reorient_source: bool = True
     #: Blender limited dissolve (bmesh.ops.dissolve_limit). The Decimate modifier's defaults in
     #: bpy 4.5 (empty ``delimit``; only the ``mesh.dissolve_limited`` operator defaults to

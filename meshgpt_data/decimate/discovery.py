@@ -16,8 +16,8 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from .format import category_problem, id_problem
-from .reading import MESH_SUFFIXES
+from ..formats.spec import category_problem, id_problem
+from ..mesh.reading import MESH_SUFFIXES
 
 SYNSET_RE = re.compile(r"^\d{8}$")
 SHAPENET_MODEL_FILE = Path("models") / "model_normalized.obj"

@@ -1,7 +1,7 @@
 """Processing one model: read, clean, planar-decimation sweep, Hausdorff selection, face filter.
 
 This is the paper's data selection (appendix, "Data / Selection") for a single shape. It imports
-bpy (before pymeshlab), so it runs in worker processes; see :mod:`meshgpt_data.worker`.
+bpy (before pymeshlab), so it runs in worker processes; see :mod:`meshgpt_data.decimate.worker`.
 """
 
 from __future__ import annotations
@@ -9,13 +9,13 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from . import blender  # noqa: I001  (bpy must be imported before pymeshlab)
-from . import hausdorff
+from ..blender import dissolve  # noqa: I001  (bpy must be imported before pymeshlab)
+from ..formats.results import ModelResult, Variant
+from ..mesh import hausdorff
+from ..mesh.geometry import GeometryError, clean_mesh, make_winding_consistent, mesh_digest
+from ..mesh.reading import load_clean_mesh
 from .config import DecimateConfig
 from .discovery import ModelEntry
-from .geometry import GeometryError, clean_mesh, make_winding_consistent, mesh_digest
-from .reading import load_clean_mesh
-from .results import ModelResult, Variant
 
 
 def decimation_variants(vertices, faces, config: DecimateConfig, timings: dict | None = None):
@@ -38,7 +38,7 @@ def decimation_variants(vertices, faces, config: DecimateConfig, timings: dict |
     seen = {mesh_digest(v32, f32)}
     cleaning = 0.0
     t0 = time.perf_counter()
-    for angle, v, f in blender.dissolve_sweep(
+    for angle, v, f in dissolve.dissolve_sweep(
         v32,
         f32,
         config.angles,
@@ -86,9 +86,9 @@ def orient_variants(vertices, faces, chosen):
     faces : (F, 3) int
     chosen : ``(angle, distance, vertices, faces)`` tuples, the selected variant first.
 
-    Blender's dissolve does not keep orientation (see :func:`blender.dissolve_sweep`), so each
+    Blender's dissolve does not keep orientation (see :func:`dissolve.dissolve_sweep`), so each
     face of a decimated variant is compared with the nearest source faces
-    (:class:`blender.SourceSurface`) and reversed where they face the other way. The original
+    (:class:`dissolve.SourceSurface`) and reversed where they face the other way. The original
     (angle 0) is the source itself and stays as it is. Winding changes neither distance nor
     face count, so this runs after selection, on what is stored only; a variant that becomes
     equal to an earlier one is dropped. Returns ``(oriented tuples, faces reversed)``.
@@ -98,7 +98,7 @@ def orient_variants(vertices, faces, chosen):
     for angle, distance, v, f in chosen:
         if angle > 0:
             if surface is None:
-                surface = blender.SourceSurface(vertices, faces)
+                surface = dissolve.SourceSurface(vertices, faces)
             f, n = surface.orient(v, f)
             reversed_total += n
         key = mesh_digest(v, f)

@@ -1,6 +1,6 @@
 """Running the decimate stage's models as Ray core tasks on an existing cluster.
 
-Each task processes one model through :func:`meshgpt_data.worker.run_isolated`: inside the Ray
+Each task processes one model through :func:`meshgpt_data.decimate.worker.run_isolated`: inside the Ray
 worker a private one-process pebble pool runs Blender, so a segfault or a hang costs that model
 (``crashed`` / ``timeout``) exactly as in a local run, and Ray itself retries a task whose Ray
 worker or node died (``max_retries``). Results come back to the driver, which alone writes the
@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from ..formats.results import ModelResult
 from .config import DecimateConfig
 from .discovery import ModelEntry
-from .results import ModelResult
 from .worker import WorkerFn, run_isolated, windowed
 
 #: Ray retries a task this many times when its worker process or node dies.
@@ -61,7 +61,7 @@ def run_on_ray(
 ) -> None:
     import ray
 
-    from .decimate import DecimateError
+    from .errors import DecimateError
 
     started_here = connect(address)
     try:
@@ -95,10 +95,10 @@ def run_on_ray(
 def connect(address: str | None) -> bool:
     """Join the Ray cluster at ``address`` unless this process already has; True if it joined.
 
-    Raises :class:`~meshgpt_data.decimate.DecimateError` with a one-line reason when Ray is
+    Raises :class:`~meshgpt_data.decimate.errors.DecimateError` with a one-line reason when Ray is
     missing or the cluster cannot be reached or refuses the driver's authentication.
     """
-    from .decimate import DecimateError
+    from .errors import DecimateError
 
     try:
         import ray

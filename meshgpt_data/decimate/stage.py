@@ -22,17 +22,13 @@ from importlib import metadata
 from pathlib import Path
 from typing import Protocol
 
-from . import format as fmt
+from ..formats import spec as fmt
+from ..formats.results import ModelResult
+from ..formats.writer import DatasetDir, OutputError, load_staged, stage_result, write_shard
+from ..mesh.reading import MESH_SUFFIXES
 from .config import DecimateConfig
 from .discovery import ModelEntry, discover
-from .reading import MESH_SUFFIXES
-from .results import ModelResult
-from .storage import DatasetDir, OutputError, load_staged, stage_result, write_shard
 from .worker import WorkerFn, make_pool, memory_text, outcome, probe, process_entry, windowed
-
-
-class DecimateError(OutputError):
-    """A run that cannot start (bad output directory, config mismatch on resume, ...)."""
 
 
 class ProgressHook(Protocol):
@@ -275,7 +271,7 @@ def decimate_tree(
         if joined_ray:
             disconnect()
 
-    from .dataset import Shard
+    from ..formats.decimated import Shard
 
     rejections: list[dict[str, str]] = []
     for entry in run.index["shards"]:

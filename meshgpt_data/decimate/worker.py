@@ -23,9 +23,9 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import TypeVar
 
+from ..formats.results import ModelResult
 from .config import DecimateConfig
 from .discovery import ModelEntry
-from .results import ModelResult
 
 #: Recycle a worker after this many models: bounds any leak in Blender or pymeshlab.
 TASKS_PER_WORKER = 500
@@ -36,7 +36,7 @@ H = TypeVar("H")
 
 
 def process_entry(entry: ModelEntry, source_root: str, config: DecimateConfig) -> ModelResult:
-    """The default worker function: :func:`meshgpt_data.process.process_model`."""
+    """The default worker function: :func:`meshgpt_data.decimate.process.process_model`."""
     from .process import process_model
 
     return process_model(entry, source_root, config)
@@ -64,7 +64,7 @@ def init_worker(log_path: str | None, memory: int = 0) -> None:
     # A parent that imported bpy itself (tests, notebooks) has Blender's script folders on
     # sys.path, which spawn copies; there "bpy" is Blender's inner package and the import fails.
     sys.path[:] = [p for p in sys.path if not _is_blender_script_path(p)]
-    import bpy  # noqa: F401
+    from .. import blender  # noqa: F401, I001  (the package imports bpy: before pymeshlab)
     import pymeshlab  # noqa: F401
 
 
@@ -77,14 +77,14 @@ def probe() -> dict[str, str]:
     """Runs in a fresh worker before any model: proves bpy and pymeshlab load, gives versions."""
     from importlib import metadata
 
-    import bpy
+    from ..blender.dissolve import BLENDER_VERSION  # noqa: I001  (bpy first)
     import pymeshlab
 
     try:  # pymeshlab has no __version__; its wheel's metadata has the release
         pymeshlab_version = metadata.version("pymeshlab")
     except metadata.PackageNotFoundError:
         pymeshlab_version = getattr(pymeshlab, "__version__", "unknown")
-    return {"blender": bpy.app.version_string, "pymeshlab": pymeshlab_version}
+    return {"blender": BLENDER_VERSION, "pymeshlab": pymeshlab_version}
 
 
 def make_pool(workers: int, log_path: str | None, memory: int = 0):

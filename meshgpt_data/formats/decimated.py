@@ -1,4 +1,4 @@
-"""Reading a decimated dataset; the reader half of :mod:`meshgpt_data.format`.
+"""Reading a decimated dataset; the reader half of :mod:`meshgpt_data.formats.spec`.
 
 Shards are read whole (one zarr call per array) and sliced in memory: a zarr call costs about a
 millisecond, a numpy slice under a microsecond.
@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import zarr
 
-from .format import (
+from .spec import (
     FORMAT_NAME,
     SHARD_ARRAYS,
     TOKENIZED_ARRAYS,

@@ -31,7 +31,7 @@ FORMAT_NAME = "meshgpt-decimated"
 FORMAT_VERSION = 1
 TOKENIZED_FORMAT_NAME = "meshgpt-tokenized"
 TOKENIZED_FORMAT_VERSION = 1
-#: Code sequences written by ``meshgpt-model encode`` (see meshgpt_model.autoencoder_run).
+#: Code sequences written by ``meshgpt-model encode`` (see meshgpt_model.train.autoencoder_run).
 CODES_FORMAT_NAME = "meshgpt-codes"
 CODES_FORMAT_VERSION = 1
 #: Every format this code reads, with the one version it reads.

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset import Shard
-from .format import SPLITS, TOKENIZED_FORMAT_NAME, VARIANT_KINDS, read_index
+from .decimated import Shard
+from .spec import SPLITS, TOKENIZED_FORMAT_NAME, VARIANT_KINDS, read_index
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Writing shards and staged per-model results; the writer half of :mod:`meshgpt_data.format`.
+"""Writing shards and staged per-model results; the writer half of :mod:`meshgpt_data.formats.spec`.
 
 Durability rules: a shard is assembled in a temporary directory and renamed into place, so a
 reader sees a whole shard or none; each shard has exactly one writer (the run's main process);
@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from .format import (
+from .results import ModelResult, Variant
+from .spec import (
     FORMAT_NAME,
     FORMAT_VERSION,
     INDEX_FILE,
@@ -34,7 +35,6 @@ from .format import (
     current_umask,
     read_index,
 )
-from .results import ModelResult, Variant
 
 
 def shard_arrays(results: list[ModelResult]) -> dict[str, np.ndarray]:

@@ -3,7 +3,7 @@
 Per-axis scale U(0.75, 1.25), back to the canonical frame (bbox centred, longest side 1), then a
 jitter shift U(-0.1, 0.1) per axis, limited so that the mesh stays inside the unit box around
 the origin. Decimation augmentation (another stored variant below delta) is chosen by the
-loader; re-discretization is :func:`meshgpt_data.quantize.quantize_mesh`, the one canonical
+loader; re-discretization is :func:`meshgpt_data.mesh.quantize.quantize_mesh`, the one canonical
 implementation.
 """
 

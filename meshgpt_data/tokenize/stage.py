@@ -1,8 +1,8 @@
 """The tokenize stage: decimated meshes -> ordered, discretized training shards with splits.
 
 Every kept model's selected variant and augmentation variants go through the one canonical
-:func:`meshgpt_data.quantize.quantize_mesh` (7-bit by default) and
-:func:`meshgpt_data.quantize.face_adjacency`. Tokenized shard k holds the models of decimated shard
+:func:`meshgpt_data.mesh.quantize.quantize_mesh` (7-bit by default) and
+:func:`meshgpt_data.mesh.quantize.face_adjacency`. Tokenized shard k holds the models of decimated shard
 k, in the same order, so the output is deterministic and a rerun resumes shard by shard; each
 shard is written once, by this process, atomically.
 """
@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from . import format as fmt
-from .dataset import Shard
-from .quantize import DEFAULT_LEVELS, face_adjacency, quantize_mesh
-from .storage import DatasetDir, OutputError, write_group
+from ..formats import spec as fmt
+from ..formats.decimated import Shard
+from ..formats.writer import DatasetDir, OutputError, write_group
+from ..mesh.quantize import DEFAULT_LEVELS, face_adjacency, quantize_mesh
 
 #: The paper's fine-tuning categories: chair, table, bench, lamp.
 FINETUNE_SYNSETS: tuple[str, ...] = ("03001627", "04379243", "02828884", "03636649")
@@ -127,7 +127,7 @@ def tokenize_shard(shard: Shard, config: TokenizeConfig) -> tuple[dict[str, np.n
     """Arrays and attributes of the tokenized version of one decimated shard.
 
     The shard's arrays are checked against their stored checksums first: a damaged source shard
-    raises :class:`meshgpt_data.format.FormatError` naming it, rather than being tokenized.
+    raises :class:`meshgpt_data.formats.spec.FormatError` naming it, rather than being tokenized.
     """
     shard.load(verify=True)
     model_rows, mesh_rows = [], []

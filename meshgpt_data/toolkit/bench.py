@@ -2,9 +2,9 @@
 
 Two measurements, both printed as they were seen:
 
-1. Per model, in one worker process: the bare sweep (``blender.dissolve_sweep`` over every
+1. Per model, in one worker process: the bare sweep (``dissolve.dissolve_sweep`` over every
    angle, arrays out, nothing else) against the whole per-model stage
-   (:func:`meshgpt_data.process.process_model`: read, clean, sweep, clean and de-duplicate the
+   (:func:`meshgpt_data.decimate.process.process_model`: read, clean, sweep, clean and de-duplicate the
    variants, Hausdorff, selection), with the stage split into its steps.
 2. End to end: ``decimate_tree`` wall time for each worker count (process start, staging and
    shard writing included), and its speed-up.
@@ -19,8 +19,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .config import DecimateConfig
-from .discovery import ModelEntry, discover
+from ..decimate.config import DecimateConfig
+from ..decimate.discovery import ModelEntry, discover
 
 
 @dataclass
@@ -75,9 +75,9 @@ class BenchReport:
 
 def _time_models(entries: list[ModelEntry], root: str, config: DecimateConfig) -> list[ModelTiming]:
     """Runs inside a worker process (bpy and pymeshlab loaded by the worker initializer)."""
-    from . import blender
-    from .process import process_model
-    from .reading import load_clean_mesh
+    from ..blender import dissolve
+    from ..decimate.process import process_model
+    from ..mesh.reading import load_clean_mesh
 
     timings = []
     for entry in entries:
@@ -90,7 +90,7 @@ def _time_models(entries: list[ModelEntry], root: str, config: DecimateConfig) -
         except Exception:
             continue  # unreadable input: nothing to compare
         t = time.perf_counter()
-        for _ in blender.dissolve_sweep(
+        for _ in dissolve.dissolve_sweep(
             v.astype("float32"), f.astype("int32"), config.angles, config.delimit,
             config.use_dissolve_boundaries, config.quad_method, config.ngon_method,
         ):
@@ -127,8 +127,8 @@ def run_benchmark(
     config: DecimateConfig = DecimateConfig(),
     limit: int = 0,
 ) -> BenchReport:
-    from .decimate import decimate_tree
-    from .worker import make_pool
+    from ..decimate.stage import decimate_tree
+    from ..decimate.worker import make_pool
 
     with tempfile.TemporaryDirectory(prefix="meshgpt-bench-") as tmp:
         root = Path(source) if source else default_bench_tree(Path(tmp))

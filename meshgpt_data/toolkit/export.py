@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset import DecimatedDataset
-from .format import TOKENIZED_FORMAT_NAME, FormatError, id_problem, read_index
-from .quantize import dequantize
-from .tokenized import TokenizedDataset
+from ..formats.decimated import DecimatedDataset
+from ..formats.spec import TOKENIZED_FORMAT_NAME, FormatError, id_problem, read_index
+from ..formats.tokenized import TokenizedDataset
+from ..mesh.quantize import dequantize
 
 
 def obj_text(vertices: np.ndarray, faces: np.ndarray, header: str = "") -> str:

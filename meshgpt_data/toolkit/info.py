@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from . import format as fmt
-from .dataset import Shard
+from ..formats import spec as fmt
+from ..formats.decimated import Shard
 
 
 def dataset_format(path: str | Path) -> str:
@@ -196,7 +196,7 @@ def verify(path: str | Path, deep: bool = True) -> VerifyReport:
 
     ``deep``: also re-run the per-mesh checks (canonical order, adjacency, face ranges, delta).
     """
-    from .quantize import face_adjacency, order_mesh
+    from ..mesh.quantize import face_adjacency, order_mesh
 
     path = Path(path)
     report = VerifyReport(str(path))
@@ -295,7 +295,7 @@ def _verify_decimated(where: str, a: dict, config: dict, problems: list[str], de
 
 
 def _verify_tokenized(where, a, attrs, index, problems, deep, order_mesh, face_adjacency) -> None:
-    from .tokenize import TokenizeConfig, split_of
+    from ..tokenize.stage import TokenizeConfig, split_of
 
     levels = int(attrs.get("levels", 128))
     if len(a["vertices"]) and int(a["vertices"].max()) >= levels:
@@ -334,15 +334,15 @@ def preview(
     cell_size: int = 256,
 ) -> Path:
     """A grid image: per model, the cleaned original beside the selected decimation beside its
-    quantized form, rendered by Blender with edges drawn (see :mod:`meshgpt_data.render`).
+    quantized form, rendered by Blender with edges drawn (see :mod:`meshgpt_data.blender.preview`).
 
     Works on decimated and tokenized datasets; the original is read again from the source tree
     recorded in the index (its cell stays empty, labelled, if the file is gone).
     """
-    from .dataset import DecimatedDataset
-    from .quantize import dequantize, quantize_mesh
-    from .reading import load_clean_mesh
-    from .render import render_grid
+    from ..blender.preview import render_grid
+    from ..formats.decimated import DecimatedDataset
+    from ..mesh.quantize import dequantize, quantize_mesh
+    from ..mesh.reading import load_clean_mesh
 
     path = Path(path)
     index = fmt.read_index(path)

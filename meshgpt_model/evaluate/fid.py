@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .training import resolve_device
+from ..train.loop import resolve_device
 
 #: Side of the square input the network was trained on; every image is resized to it.
 INPUT_SIZE = 299

@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .training import resolve_device
+from ..train.loop import resolve_device
 
 #: Points per shape (paper appendix).
 NUM_POINTS = 2048
@@ -157,7 +157,7 @@ class PointSet:
 def _referenced(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     """``(V', 3) float64`` vertices that faces use and ``(F, 3) int64`` faces re-indexed; ValueError
     for arrays of the wrong shape, no faces or indices out of range."""
-    from meshgpt_data.geometry import remove_unreferenced_vertices
+    from meshgpt_data.mesh.geometry import remove_unreferenced_vertices
 
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
@@ -218,8 +218,8 @@ def sample_items(folder: str | Path, up_axis: str = "z", default_category: str =
     project's samples, which are in the canonical frame; ``y`` for ShapeNet-style files).
     Yields :data:`ShapeItem`; files that cannot be read yield an error item instead of raising.
     """
-    from meshgpt_data.geometry import UP_AXIS_PERMUTATIONS, GeometryError
-    from meshgpt_data.reading import mesh_files, read_mesh
+    from meshgpt_data.mesh.geometry import UP_AXIS_PERMUTATIONS, GeometryError
+    from meshgpt_data.mesh.reading import mesh_files, read_mesh
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -253,8 +253,8 @@ def dataset_items(path: str | Path, split: str | None = None, category: Sequence
     Yields :data:`ShapeItem` ``(model id, category, vertices, faces)``. Raises ValueError when the
     selection is empty.
     """
-    from meshgpt_data.quantize import dequantize
-    from meshgpt_data.tokenized import TokenizedDataset
+    from meshgpt_data.formats.tokenized import TokenizedDataset
+    from meshgpt_data.mesh.quantize import dequantize
 
     ds = TokenizedDataset(path, split=split, category=list(category) if category else None)
     if len(ds) == 0:
@@ -588,8 +588,8 @@ def _plot_histogram(nearest: np.ndarray, summary: dict, path: Path, n_train: int
 
 
 def _write_strips(records, shapes, train_shapes, folder: Path, size: int, progress: bool) -> None:
-    from meshgpt_data.geometry import to_canonical_frame
-    from meshgpt_data.render import render_grid
+    from meshgpt_data.blender.preview import render_grid
+    from meshgpt_data.mesh.geometry import to_canonical_frame
 
     with _progress(progress) as bar:
         task = bar.add_task("novelty strips", total=len(records))

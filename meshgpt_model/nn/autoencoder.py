@@ -3,17 +3,17 @@
 MeshGPT (Siddiqui et al., CVPR 2024), Sec. 3.1 "Learning Quantized Triangle Embeddings" and the
 appendix sections "Architecture", "Residual Vector Quantization" and "Loss Functions":
 
-1. features (:mod:`meshgpt_model.features`): per face, the 9 dequantized coordinates with a
+1. features (:mod:`meshgpt_model.nn.features`): per face, the 9 dequantized coordinates with a
    sinusoidal encoding, the normal, the 3 angles and the area;
-2. encoder E (:mod:`meshgpt_model.encoder`): SAGEConv layers over the face graph -> 576 per face;
-3. per-vertex residual VQ (:mod:`meshgpt_model.quantizer`): 3 x 192 corner features, averaged per
+2. encoder E (:mod:`meshgpt_model.nn.encoder`): SAGEConv layers over the face graph -> 576 per face;
+3. per-vertex residual VQ (:mod:`meshgpt_model.nn.quantizer`): 3 x 192 corner features, averaged per
    vertex, 2 levels over one shared codebook of 16384 -> D = 6 codes per face, corner-major
    ``(c0 l0, c0 l1, c1 l0, c1 l1, c2 l0, c2 l1)``;
-4. decoder G (:mod:`meshgpt_model.decoder`): 1D ResNet-34 over the faces in dataset order -> 9 x 128
+4. decoder G (:mod:`meshgpt_model.nn.decoder`): 1D ResNet-34 over the faces in dataset order -> 9 x 128
    logits per face;
 5. loss: cross-entropy against targets smoothed over neighbouring bins, plus the commitment loss.
 
-Batches are :func:`meshgpt_model.data.collate_meshes` dicts. Checkpoints are a directory holding
+Batches are :func:`meshgpt_model.train.data.collate_meshes` dicts. Checkpoints are a directory holding
 ``model.safetensors`` (weights and buffers, never a pickle) and ``config.json`` (this module's
 :class:`AutoencoderConfig`, with a format name and version that :meth:`MeshAutoencoder.load`
 checks).
@@ -31,10 +31,10 @@ import torch.nn.functional as F
 from safetensors.torch import load_model, save_model
 from torch import nn
 
-from meshgpt_model.decoder import ResNetDecoder
-from meshgpt_model.encoder import FACE_GRAPHS, FaceGraphEncoder, batch_face_graph, batch_vertex_face_graph
-from meshgpt_model.features import dequantize, face_feature_dim, face_features
-from meshgpt_model.quantizer import VertexResidualQuantizer
+from .decoder import ResNetDecoder
+from .encoder import FACE_GRAPHS, FaceGraphEncoder, batch_face_graph, batch_vertex_face_graph
+from .features import dequantize, face_feature_dim, face_features
+from .quantizer import VertexResidualQuantizer
 
 #: Name and version written to ``config.json``; :meth:`MeshAutoencoder.load` refuses others.
 CHECKPOINT_FORMAT = "meshgpt-autoencoder"
@@ -187,7 +187,7 @@ class MeshAutoencoder(nn.Module):
     running batch-norm statistics and nearest codes, so it is deterministic and a mesh's result
     does not depend on the rest of its batch.
 
-    Batch keys used (see :func:`meshgpt_model.data.collate_meshes`): ``vertices (B, V, 3)``,
+    Batch keys used (see :func:`meshgpt_model.train.data.collate_meshes`): ``vertices (B, V, 3)``,
     ``faces (B, F, 3)``, ``face_mask (B, F)``, ``adjacency (B, E, 2)``, ``adjacency_counts (B,)``;
     tensors are moved to the model's device.
     """
@@ -225,7 +225,7 @@ class MeshAutoencoder(nn.Module):
         keys = ("vertices", "faces", "face_mask", "adjacency", "adjacency_counts")
         missing = [k for k in keys if k not in batch]
         if missing:
-            raise KeyError(f"batch lacks {missing}; build it with meshgpt_model.data.collate_meshes")
+            raise KeyError(f"batch lacks {missing}; build it with meshgpt_model.train.data.collate_meshes")
         out = {k: batch[k].to(device) for k in keys}
         if not out["face_mask"].any():
             raise ValueError("the batch has no faces")

@@ -20,12 +20,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from meshgpt_model.encoder import fp32_batch_norm
+from .encoder import fp32_batch_norm
 
 
 class MaskedBatchNorm1d(nn.BatchNorm1d):
     """BatchNorm over the real positions of a padded sequence batch; padded positions become 0.
-    The statistics are fp32 under bf16 autocast (:func:`~meshgpt_model.encoder.fp32_batch_norm`);
+    The statistics are fp32 under bf16 autocast (:func:`~meshgpt_model.nn.encoder.fp32_batch_norm`);
     the output keeps the input's dtype.
 
     Shapes: x ``(B, C, L)``, mask ``(B, L)`` bool -> ``(B, C, L)``.

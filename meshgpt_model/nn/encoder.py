@@ -37,7 +37,7 @@ def batch_face_graph(
 
     Args:
         face_mask: ``(B, F)`` bool, True on real faces; real faces come first in each row, as
-            :func:`meshgpt_model.data.collate_meshes` pads them.
+            :func:`meshgpt_model.train.data.collate_meshes` pads them.
         adjacency: ``(B, E, 2)`` int64 face index pairs per mesh, ``-1`` past each mesh's count.
         adjacency_counts: ``(B,)`` int64 valid pairs per mesh.
 

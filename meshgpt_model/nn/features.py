@@ -27,7 +27,7 @@ GEOMETRY_FEATURES = 7
 def dequantize(q: torch.Tensor, levels: int) -> torch.Tensor:
     """Bin centres of discretized coordinates, ``(q + 0.5) / levels - 0.5`` (float32).
 
-    The torch twin of :func:`meshgpt_data.quantize.dequantize`: same formula, so the encoder sees
+    The torch twin of :func:`meshgpt_data.mesh.quantize.dequantize`: same formula, so the encoder sees
     exactly the coordinates the data pipeline means.
 
     Args:

@@ -39,7 +39,7 @@ boundary (``p % D == 0``); at the last face the context or ``max_faces`` allows
 
 Checkpoints are a directory: ``model.safetensors`` (weights and the frozen code table, a buffer)
 and ``config.json`` ``{"format": "meshgpt-gpt", "version": 1, "config": {...}}``, checked by
-:meth:`GPT.load`. The layout is the one :mod:`meshgpt_model.training` writes, so a trainer given
+:meth:`GPT.load`. The layout is the one :mod:`meshgpt_model.train.loop` writes, so a trainer given
 :meth:`GPT.checkpoint_meta` as its model config writes checkpoints :meth:`GPT.load` reads.
 """
 
@@ -161,7 +161,7 @@ class GPTConfig:
         return PRESETS[name]
 
     def with_autoencoder(self, autoencoder_config) -> GPTConfig:
-        """This config reading the codes of an :class:`~meshgpt_model.autoencoder.AutoencoderConfig`."""
+        """This config reading the codes of an :class:`~meshgpt_model.nn.autoencoder.AutoencoderConfig`."""
         return dataclasses.replace(
             self,
             tokens="codes",

@@ -10,16 +10,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from meshgpt_data import format as fmt
-from meshgpt_data.export import obj_text
-from meshgpt_data.geometry import clean_mesh, merge_close_vertices
-from meshgpt_data.quantize import dequantize
-from meshgpt_data.storage import DatasetDir, write_group
-from meshgpt_data.tokenized import TokenizedDataset
+from meshgpt_data.formats import spec as fmt
+from meshgpt_data.formats.tokenized import TokenizedDataset
+from meshgpt_data.formats.writer import DatasetDir, write_group
+from meshgpt_data.mesh.geometry import clean_mesh, merge_close_vertices
+from meshgpt_data.mesh.quantize import dequantize
+from meshgpt_data.toolkit.export import obj_text
 
-from .autoencoder import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, AutoencoderConfig, MeshAutoencoder
+from ..nn.autoencoder import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, AutoencoderConfig, MeshAutoencoder
 from .data import MeshTokenDataset, collate_meshes, mesh_item
-from .training import Evaluator, TrainConfig, Trainer, autocast, init_distributed, resolve_device
+from .loop import Evaluator, TrainConfig, Trainer, autocast, init_distributed, resolve_device
 
 #: The autoencoder learns the vocabulary of every shape but the test split (paper: all 55
 #: ShapeNet categories; the fine-tuning categories' test models are held out).
@@ -110,7 +110,7 @@ def evaluate_autoencoder(
 ) -> Evaluation:
     """Triangle accuracy (all 9 coordinates of a face right), mean cross-entropy per coordinate
     (plain, unsmoothed) and coordinate accuracy over a split, un-augmented, in eval mode, under
-    ``precision`` (:func:`~meshgpt_model.training.autocast`; the codes are fp32 either way)."""
+    ``precision`` (:func:`~meshgpt_model.train.loop.autocast`; the codes are fp32 either way)."""
     dev = resolve_device(device)
     model = MeshAutoencoder.load(checkpoint_of(run), dev)
     dataset = TokenizedDataset(data, split=split)
@@ -127,7 +127,7 @@ EVAL_TRAIN_MESHES = 64
 class AutoencoderEvaluator(Evaluator):
     """Held-out (``test_*``) and training (``train_*``, the first :data:`EVAL_TRAIN_MESHES`
     meshes of the training splits) triangle accuracy, coordinate accuracy and cross-entropy,
-    un-augmented, for :class:`~meshgpt_model.training.Trainer`'s ``--eval-every``."""
+    un-augmented, for :class:`~meshgpt_model.train.loop.Trainer`'s ``--eval-every``."""
 
     METRICS = ("triangle_accuracy", "coordinate_accuracy", "cross_entropy")
 
@@ -190,7 +190,7 @@ def soup_to_mesh(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Decoded faces ``(F, 9)`` int bins -> welded mesh: vertices ``(V, 3)`` float (bin centres),
     faces ``(F', 3)``. Equal bins merge, then vertices closer than ``merge_distance`` x the
-    bounding-box diagonal (:func:`meshgpt_data.geometry.merge_close_vertices`; 0: equal bins
+    bounding-box diagonal (:func:`meshgpt_data.mesh.geometry.merge_close_vertices`; 0: equal bins
     only), then degenerate and duplicate faces are dropped."""
     if merge_distance < 0:
         raise ValueError(f"merge_distance is a fraction of the bounding-box diagonal, >= 0, not {merge_distance}")

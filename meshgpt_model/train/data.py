@@ -12,8 +12,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from meshgpt_data.augment import augmented_tokens
-from meshgpt_data.tokenized import TokenizedDataset
+from meshgpt_data.formats.tokenized import TokenizedDataset
+from meshgpt_data.mesh.augment import augmented_tokens
 
 PAD = -1
 

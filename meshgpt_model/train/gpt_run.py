@@ -14,13 +14,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from meshgpt_data.export import obj_text
+from meshgpt_data.toolkit.export import obj_text
 
-from .autoencoder import MeshAutoencoder
+from ..nn.autoencoder import MeshAutoencoder
+from ..nn.gpt import GPT, GPTConfig, collate_examples, training_example, training_windows
 from .autoencoder_run import MERGE_DISTANCE, checkpoint_of, soup_to_mesh
 from .data import MeshTokenDataset, collate_meshes, mesh_item
-from .gpt import GPT, GPTConfig, collate_examples, training_example, training_windows
-from .training import Evaluator, TrainConfig, Trainer, autocast, compile_model, init_distributed, load_weights, resolve_device
+from .loop import Evaluator, TrainConfig, Trainer, autocast, compile_model, init_distributed, load_weights, resolve_device
 
 RUN_FORMAT = "meshgpt-gpt-run"
 RUN_VERSION = 1
@@ -128,7 +128,7 @@ class MeshGPTRun(nn.Module):
 
     @classmethod
     def load(cls, run: str | Path, device="cpu") -> "MeshGPTRun":
-        from .autoencoder import AutoencoderConfig
+        from ..nn.autoencoder import AutoencoderConfig
 
         ckpt = Path(run) / "checkpoint" if (Path(run) / "checkpoint").is_dir() else Path(run)
         meta = json.loads((ckpt / "config.json").read_text())
@@ -239,7 +239,7 @@ def check_same_autoencoder(source: MeshAutoencoder, target: MeshAutoencoder, sou
 
 def tokens_to_mesh(model: MeshGPTRun, tokens: list[int], merge_distance: float = MERGE_DISTANCE) -> tuple[np.ndarray, np.ndarray]:
     """Decode one generated sequence (whole faces; END and anything after it dropped) into a
-    welded mesh, close vertices merged (:func:`~meshgpt_model.autoencoder_run.soup_to_mesh`)."""
+    welded mesh, close vertices merged (:func:`~meshgpt_model.train.autoencoder_run.soup_to_mesh`)."""
     per_face = model.per_face
     end = model.gpt.config.end_token
     if end in tokens:
@@ -282,9 +282,9 @@ def sample_meshes(
     Decoded meshes have their close vertices merged (``merge_distance``, a fraction of the
     bounding-box diagonal; 0: equal bins only).
 
-    ``precision``: the GPT and the decoder run under :func:`~meshgpt_model.training.autocast`
+    ``precision``: the GPT and the decoder run under :func:`~meshgpt_model.train.loop.autocast`
     (auto: bf16 on CUDA; the KV cache then holds bf16). ``compile``: torch.compile the GPT
-    (:func:`~meshgpt_model.training.compile_model`; each new sequence length compiles once
+    (:func:`~meshgpt_model.train.loop.compile_model`; each new sequence length compiles once
     more until dynamic shapes kick in, so it pays off for long runs only).
     """
     if beam and (top_k is not None or top_p is not None):
@@ -342,8 +342,8 @@ def sample_meshes(
 
 def partial_prefix(run: str | Path, mesh_path: str | Path, up_axis: str = "y", device: str = "auto") -> list[int]:
     """The token prefix of a partial mesh: normalise, order, encode (whole faces)."""
-    from meshgpt_data.quantize import face_adjacency, quantize_mesh
-    from meshgpt_data.reading import load_clean_mesh
+    from meshgpt_data.mesh.quantize import face_adjacency, quantize_mesh
+    from meshgpt_data.mesh.reading import load_clean_mesh
 
     model = MeshGPTRun.load(run, resolve_device(device))
     v, f, _ = load_clean_mesh(mesh_path, up_axis=up_axis)

@@ -5,7 +5,7 @@ model's original / decimated / quantized meshes side by side in interactive 3D.
 :mod:`.catalog` turns a source into one table of models and reads meshes on demand from the zarr
 shards; :mod:`.app` is the web app. ``static/`` carries three.js (see ``static/VENDOR.md``), so the
 viewer works offline. May import :mod:`meshgpt_data` modules; nothing else imports this package
-except the CLI and :mod:`meshgpt_model.study` (which reuses the viewer).
+except the CLI and :mod:`meshgpt_model.evaluate.study` (which reuses the viewer).
 """
 
 from .app import create_app, serve

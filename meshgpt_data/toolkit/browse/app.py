@@ -3,7 +3,7 @@ original / decimated / quantized meshes side by side in three.js, the rejection 
 
 Routes: ``/`` (list; query: ``category``, ``split``, ``min_faces``, ``max_faces``, ``min_angle``,
 ``max_angle``, ``page``, ``per_page``), ``/model/<row>`` (query ``variant``), ``/mesh/<row>/<kind>.bin``
-(query ``variant``; the :func:`~meshgpt_data.browse.catalog.encode_mesh` wire format),
+(query ``variant``; the :func:`~meshgpt_data.toolkit.browse.catalog.encode_mesh` wire format),
 ``/rejections``, ``/static/...`` (three.js vendored, no CDN). Every parameter is validated: a bad
 one gives a 400 page naming it, an unknown model a 404, never a traceback.
 """
@@ -63,7 +63,7 @@ def install_error_pages(app: Flask) -> None:
 
 
 def create_app(source: Source, title: str = "meshgpt browse") -> Flask:
-    """The app for one opened source (:func:`~meshgpt_data.browse.catalog.open_source`)."""
+    """The app for one opened source (:func:`~meshgpt_data.toolkit.browse.catalog.open_source`)."""
     app = Flask(__name__, static_folder=str(STATIC), template_folder=str(HERE / "templates"))
     app.config["MAX_CONTENT_LENGTH"] = 1 << 16
     catalog = source.catalog

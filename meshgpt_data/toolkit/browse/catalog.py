@@ -6,7 +6,7 @@ Python lists): built once when the source opens, from whole-shard reads of the o
 per-variant arrays (one zarr call per array per shard, no mesh data). A filter is a boolean mask
 over the columns and a page a slice of its ``flatnonzero``: about a millisecond at 30,000 models
 (``bench/bench_browse.py``). Meshes are read from the shards on demand, through the readers
-(:class:`~meshgpt_data.dataset.DecimatedDataset`, :class:`~meshgpt_data.tokenized.TokenizedDataset`).
+(:class:`~meshgpt_data.formats.decimated.DecimatedDataset`, :class:`~meshgpt_data.formats.tokenized.TokenizedDataset`).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import format as fmt
+from ...formats import spec as fmt
 
 #: Rows per page the app accepts.
 MAX_PER_PAGE = 500
@@ -155,7 +155,7 @@ def _original(source_root: Path | None, relative: str | None, up_axis: str) -> M
     when the file is gone."""
     if source_root is None or not relative:
         return None
-    from ..reading import load_clean_mesh
+    from ...mesh.reading import load_clean_mesh
 
     try:
         v, f, _ = load_clean_mesh(source_root / relative, up_axis=up_axis)
@@ -169,7 +169,7 @@ class DecimatedSource(Source):
     has_variants = True
 
     def __init__(self, path: Path):
-        from ..dataset import DecimatedDataset
+        from ...formats.decimated import DecimatedDataset
 
         self.dataset = DecimatedDataset(path)
         self.source_root = Path(self.dataset.index["source_root"]) if self.dataset.index.get("source_root") else None
@@ -178,7 +178,7 @@ class DecimatedSource(Source):
         self._variant_faces, self._variant_vertices, self._variant_angle, self._variant_haus = [], [], [], []
         self._first: list[np.ndarray] = []
         n_variants = 0
-        from ..dataset import Shard
+        from ...formats.decimated import Shard
 
         self.rejections = []
         for s in range(len(self.dataset.shard_entries)):
@@ -224,7 +224,7 @@ class DecimatedSource(Source):
         ]
 
     def meshes(self, row: int, variant: int = 0) -> list[MeshView]:
-        from ..quantize import dequantize, quantize_mesh
+        from ...mesh.quantize import dequantize, quantize_mesh
 
         model = self.dataset[row]
         chosen = model.variants[variant]
@@ -244,7 +244,7 @@ class TokenizedSource(Source):
     has_variants = True
 
     def __init__(self, path: Path):
-        from ..tokenized import TokenizedDataset
+        from ...formats.tokenized import TokenizedDataset
 
         self.dataset = TokenizedDataset(path, variant="all")
         ds = self.dataset
@@ -267,7 +267,7 @@ class TokenizedSource(Source):
         # was made from, if it is still there
         self._decimated = None
         try:
-            from ..dataset import DecimatedDataset
+            from ...formats.decimated import DecimatedDataset
 
             self._decimated = DecimatedDataset(Path(ds.index["source"]))
         except Exception:  # noqa: BLE001  (moved or deleted: no originals shown)
@@ -287,7 +287,7 @@ class TokenizedSource(Source):
         ]
 
     def meshes(self, row: int, variant: int = 0) -> list[MeshView]:
-        from ..quantize import dequantize
+        from ...mesh.quantize import dequantize
 
         mesh = self.dataset.mesh(int(self.dataset._model_first[row]) + variant)
         views = []
@@ -315,8 +315,8 @@ class FolderSource(Source):
     kind = "folder of meshes"
 
     def __init__(self, path: Path, up_axis: str = "z"):
-        from ..geometry import UP_AXIS_PERMUTATIONS
-        from ..reading import mesh_files, read_mesh
+        from ...mesh.geometry import UP_AXIS_PERMUTATIONS
+        from ...mesh.reading import mesh_files, read_mesh
 
         if up_axis not in UP_AXIS_PERMUTATIONS:
             raise ValueError(f"up_axis must be one of x, y, z, not {up_axis!r}")
@@ -360,7 +360,7 @@ class FolderSource(Source):
         )
 
     def meshes(self, row: int, variant: int = 0) -> list[MeshView]:
-        from ..reading import read_mesh
+        from ...mesh.reading import read_mesh
 
         v, f = read_mesh(self.files[row])
         return [MeshView("sample", "mesh file", v[:, self.permutation].astype(np.float32), f.astype(np.int32))]
@@ -369,7 +369,7 @@ class FolderSource(Source):
 def open_source(path: str | Path, up_axis: str = "z") -> Source:
     """A decimated or tokenized dataset (by its ``index.json``) or a folder of mesh files.
 
-    Raises :class:`~meshgpt_data.format.FormatError` for a dataset this code cannot read and
+    Raises :class:`~meshgpt_data.formats.spec.FormatError` for a dataset this code cannot read and
     ``FileNotFoundError`` for a path that is not a folder.
     """
     path = Path(path)

@@ -57,7 +57,7 @@ def serve_cmd(
     per_participant: Annotated[Optional[int], typer.Option(min=1, help="Pairs shown to each participant (default: all).")] = None,
 ) -> None:
     """Serve the study: one pair per page, votes stored as they arrive (SQLite, WAL)."""
-    from meshgpt_data.browse.app import serve
+    from meshgpt_data.toolkit.browse.app import serve
 
     from .server import create_study_app
     from .store import StudyError

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from flask import Flask, abort, redirect, render_template, request, send_from_directory, session, url_for
 
-from meshgpt_data.browse.app import STATIC, install_error_pages
+from meshgpt_data.toolkit.browse.app import STATIC, install_error_pages
 
 from .store import QUESTIONS, assets_folder, connect, read_meta
 

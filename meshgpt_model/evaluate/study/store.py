@@ -96,7 +96,7 @@ class _Mesh:
 
 
 def _list_folder(folder: Path) -> list[tuple[str, Path]]:
-    from meshgpt_data.reading import mesh_files
+    from meshgpt_data.mesh.reading import mesh_files
 
     if not folder.is_dir():
         raise StudyError(f"{folder} is not a folder")
@@ -107,8 +107,8 @@ def _list_folder(folder: Path) -> list[tuple[str, Path]]:
 
 
 def _load(path: Path, permutation: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    from meshgpt_data.geometry import validate
-    from meshgpt_data.reading import read_mesh
+    from meshgpt_data.mesh.geometry import validate
+    from meshgpt_data.mesh.reading import read_mesh
 
     v, f = read_mesh(path)
     validate(v, f)
@@ -143,7 +143,7 @@ def create_study(
     questions : ``"both"`` (every pair asks both questions of Table 2) or ``"split"`` (half the
         pairs ask about shape, the other half about triangulation, as the paper's study did).
     render : ``"viewer"`` (participants turn the meshes in the 3D viewer), ``"cycles"`` or
-        ``"workbench"`` (8 fixed views rendered by :mod:`meshgpt_data.views`, the project's
+        ``"workbench"`` (8 fixed views rendered by :mod:`meshgpt_data.blender.fid_views`, the project's
         renderer, shown as one sheet beside the 3D viewer).
     up_axis : the files' vertical axis.
     reference : a folder of real shapes (e.g. exported ground-truth meshes); ``reference_count``
@@ -154,8 +154,8 @@ def create_study(
     files are skipped and listed with their reason; fewer than one usable mesh per side raises
     :class:`StudyError`.
     """
-    from meshgpt_data.browse.catalog import encode_mesh
-    from meshgpt_data.geometry import UP_AXIS_PERMUTATIONS
+    from meshgpt_data.mesh.geometry import UP_AXIS_PERMUTATIONS
+    from meshgpt_data.toolkit.browse.catalog import encode_mesh
 
     a, b, out = Path(a), Path(b), Path(out)
     if up_axis not in UP_AXIS_PERMUTATIONS:
@@ -263,9 +263,9 @@ def create_study(
 
 
 def _render_sheets(folder: Path, items: list[tuple[str, _Mesh]], engine: str, size: int, samples: int) -> None:
-    """The 8 views of every mesh (meshgpt_data.views, as ``meshgpt-model render``), tiled 4 x 2
+    """The 8 views of every mesh (meshgpt_data.blender.fid_views, as ``meshgpt-model render``), tiled 4 x 2
     into ``<asset>.png``; the per-view PNGs stay in ``renders/``."""
-    import meshgpt_data.views as views  # bpy first in this process
+    import meshgpt_data.blender.fid_views as views  # bpy first in this process
     from PIL import Image
 
     renders = folder / "renders"
