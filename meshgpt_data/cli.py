@@ -337,7 +337,7 @@ def stats(
 ) -> None:
     """Histograms per category: faces and vertices per mesh, chosen angle, Hausdorff distance, and
     faces before vs after decimation."""
-    from .toolkit.info import plot_stats
+    from .toolkit.stats import plot_stats
 
     _open_or_fail(dataset)
     with user_errors():
@@ -354,7 +354,7 @@ def verify(
 
     Exit code 0 if the dataset passes, 1 if it does not.
     """
-    from .toolkit.info import verify as verify_dataset
+    from .toolkit.verify import verify as verify_dataset
 
     report = verify_dataset(dataset, deep=not quick)
     if as_json:
@@ -376,7 +376,7 @@ def preview(
     cell_size: Annotated[int, typer.Option(min=64, help="Pixels per cell.")] = 256,
 ) -> None:
     """Render a grid: original beside decimated beside quantized, with visible edges (Blender)."""
-    from .toolkit.info import preview as render_preview
+    from .toolkit.preview import preview as render_preview
 
     _open_or_fail(dataset)
     try:

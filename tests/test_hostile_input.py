@@ -203,7 +203,7 @@ def test_an_edited_id_cannot_make_export_write_outside_out(decimated, tmp_path):
     assert r.exit_code == 2 and "../escape/pwned" in one_line_error(r)
     assert not (tmp_path / "export" / "escape").exists()
     assert not list(tmp_path.rglob("pwned*"))
-    from meshgpt_data.toolkit.info import verify
+    from meshgpt_data.toolkit.verify import verify
 
     assert any("'../escape/pwned' is invalid" in p for p in verify(copy).problems)
     r = runner.invoke(app, ["info", str(copy)])

@@ -13,7 +13,7 @@ from meshgpt_data.formats.decimated import DecimatedDataset
 from meshgpt_data.formats.tokenized import TokenizedDataset
 from meshgpt_data.mesh.quantize import dequantize, face_adjacency, order_mesh, quantize_mesh
 from meshgpt_data.tokenize.stage import FINETUNE_SYNSETS, TokenizeConfig, TokenizeError, split_of, tokenize_dataset
-from meshgpt_data.toolkit.info import verify
+from meshgpt_data.toolkit.verify import verify
 
 runner = CliRunner()
 

@@ -28,6 +28,7 @@ from ..formats.writer import DatasetDir, OutputError, load_staged, stage_result,
 from ..mesh.reading import MESH_SUFFIXES
 from .config import DecimateConfig
 from .discovery import ModelEntry, discover
+from .errors import DecimateError
 from .worker import WorkerFn, make_pool, memory_text, outcome, probe, process_entry, windowed
 
 
