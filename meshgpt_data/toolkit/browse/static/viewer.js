@@ -1,6 +1,6 @@
 // Interactive mesh viewers for the browse and study pages (three.js, vendored: see VENDOR.md).
 // Every element with class "viewer" and a data-mesh URL gets a canvas; the mesh comes in the
-// wire format of meshgpt_data.browse.catalog.encode_mesh (uint32 V, uint32 F, float32 V*3,
+// wire format of meshgpt_data.toolkit.browse.catalog.encode_mesh (uint32 V, uint32 F, float32 V*3,
 // uint32 F*3, little-endian). z is up, as in the project's canonical frame. The viewers of one
 // page share their camera moves, so side-by-side meshes stay aligned. A checkbox #wireframe
 // toggles the triangle edges. When all viewers have drawn, body gets data-viewers-ready.
