@@ -93,7 +93,7 @@ def grid(out: Path, name: str = "codes", rows: int = 8) -> Path | None:
         return None
     import bpy  # noqa: F401  (before pymeshlab, which render may pull in)
 
-    from meshgpt_data.blender.preview import render_grid
+    from meshgpt_data.blender.grid import render_grid
     from meshgpt_data.mesh.geometry import to_canonical_frame
     from meshgpt_data.mesh.reading import read_mesh
     from meshgpt_model.evaluate.shape_metrics import dataset_items

@@ -1,4 +1,4 @@
-"""Grid rendering (meshgpt_data.blender.preview): image size, content, visible edges, determinism, labels."""
+"""Grid rendering (meshgpt_data.blender.grid): image size, content, visible edges, determinism, labels."""
 
 import bpy  # noqa: I001  (must precede any pymeshlab import in this process)
 import ctypes
@@ -8,7 +8,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from meshgpt_data.blender.preview import (
+from meshgpt_data.blender.grid import (
     BACKGROUND_RGB,
     CYCLES,
     WORKBENCH,

@@ -250,7 +250,7 @@ def test_tokenize_cli(decimated, tmp_path):
 def test_preview_grid(tokenized, decimated, tmp_path):
     from PIL import Image
 
-    from meshgpt_data.blender.preview import grid_size
+    from meshgpt_data.blender.grid import grid_size
 
     ids = TokenizedDataset(tokenized).model_ids[:2]
     png = tmp_path / "preview.png"

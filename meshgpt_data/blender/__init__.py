@@ -1,4 +1,4 @@
-"""Blender work: the dissolve sweep (dissolve), the preview grid (preview), 8-view FID renders (fid_views).
+"""Blender work: the dissolve sweep (dissolve), the preview grid (grid), 8-view FID renders (fid_views).
 
 The only package that imports bpy (importing it loads bpy, before pymeshlab); may import mesh, formats.
 """

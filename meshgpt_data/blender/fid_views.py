@@ -59,7 +59,7 @@ levels at 64 samples, 4.5 at 48 and 5.3 at 32 (visible on flat faces that reflec
 (the bundled :data:`WORKBENCH_MATCAP` matcap, converted to grey) on the same flat-shaded mesh,
 about 0.06 s per view at 256 px. A matcap lights by the view-space normal, so it is
 view-relative too; it has no self-reflections and no sun. It needs an OpenGL context (headless EGL;
-see :mod:`meshgpt_data.blender.preview`); where none can be made Blender aborts the process, so its first
+see :mod:`meshgpt_data.blender.grid`); where none can be made Blender aborts the process, so its first
 use in a process is probed in a subprocess and raises a ``RuntimeError`` if the probe fails.
 Workbench images are not interchangeable with Cycles ones: score a generated set and its
 reference set with the same engine and settings (the manifest records them).
@@ -102,7 +102,7 @@ from ..mesh.geometry import (
     to_canonical_frame,
     validate,
 )
-from .preview import (
+from .grid import (
     CYCLES,
     WORKBENCH,
     _probe_workbench,
@@ -298,7 +298,7 @@ class ViewRenderer:
     ----------
     size : side of the square images in pixels.
     engine : ``"cycles"`` (default), ``"workbench"`` or ``"auto"`` (see
-        :func:`meshgpt_data.blender.preview.render_engine`).
+        :func:`meshgpt_data.blender.grid.render_engine`).
     samples : Cycles samples per pixel (ignored by workbench).
     """
 

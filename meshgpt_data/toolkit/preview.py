@@ -15,12 +15,12 @@ def preview(
     cell_size: int = 256,
 ) -> Path:
     """A grid image: per model, the cleaned original beside the selected decimation beside its
-    quantized form, rendered by Blender with edges drawn (see :mod:`meshgpt_data.blender.preview`).
+    quantized form, rendered by Blender with edges drawn (see :mod:`meshgpt_data.blender.grid`).
 
     Works on decimated and tokenized datasets; the original is read again from the source tree
     recorded in the index (its cell stays empty, labelled, if the file is gone).
     """
-    from ..blender.preview import render_grid
+    from ..blender.grid import render_grid
     from ..formats.decimated import DecimatedDataset
     from ..mesh.quantize import dequantize, quantize_mesh
     from ..mesh.reading import load_clean_mesh

@@ -588,7 +588,7 @@ def _plot_histogram(nearest: np.ndarray, summary: dict, path: Path, n_train: int
 
 
 def _write_strips(records, shapes, train_shapes, folder: Path, size: int, progress: bool) -> None:
-    from meshgpt_data.blender.preview import render_grid
+    from meshgpt_data.blender.grid import render_grid
     from meshgpt_data.mesh.geometry import to_canonical_frame
 
     with _progress(progress) as bar:
