@@ -119,8 +119,9 @@ class AutoencoderConfig:
 
     @classmethod
     def preset(cls, name: str) -> AutoencoderConfig:
-        """``"paper"``: the sizes above. ``"tiny"``: a few hundred thousand parameters that train
-        on a CPU in minutes (tests, smoke runs), same structure and constants."""
+        """``"paper"``: the sizes above. ``"tiny"``: under a million parameters that train on a
+        CPU in minutes (the mini benchmark, tests, smoke runs): same structure, 4,096 codes of 32,
+        nearest-code selection in training (``sample_temperature`` 0; see :data:`PRESETS`)."""
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
         return PRESETS[name]
@@ -143,11 +144,18 @@ class AutoencoderConfig:
 
 PRESETS = {
     "paper": AutoencoderConfig(),
+    # CPU-sized, chosen by held-out measurements on the mini benchmark (README "The mini
+    # benchmark"; issue 14): the first encoder layer and the decoder must be wide enough to carry
+    # 9 coordinates of 7 bits each (a 32-wide first layer and a 64-wide decoder learned 3x slower),
+    # 4,096 codes give 4096^2 = 16.8M code pairs per vertex for the 2.1M grid positions (256 codes:
+    # 65,536 pairs, about 40 positions per axis), and codes are taken nearest-first in training
+    # (Gumbel sampling at 0.1 draws among near-equal codes of a dense 32-wide codebook).
     "tiny": AutoencoderConfig(
-        encoder_widths=(32, 64, 96),
+        encoder_widths=(192, 192, 96),
         code_dim=32,
-        codebook_size=256,
-        decoder_widths=(64, 64, 64, 64),
+        codebook_size=4096,
+        sample_temperature=0.0,
+        decoder_widths=(128, 128, 128, 128),
         decoder_blocks=(1, 1, 1, 1),
     ),
 }

@@ -1,0 +1,93 @@
+"""Held-out autoencoder ablations: train one configuration for a fixed number of steps on a
+tokenized dataset and print its held-out curve as one JSON line.
+
+    python bench/ae_ablation.py --data runs/mini/tokenized --out /tmp/abl/k4096 --steps 1000 \
+        --set codebook_size=4096 --set 'encoder_widths=[192,192,96]'
+    python bench/ae_ablation.py --data runs/mini/tokenized --out /tmp/abl/noq --steps 1000 --no-quantizer
+
+Training is the library's (:func:`meshgpt_model.train.autoencoder_run.train_autoencoder`): the
+``tiny`` training preset (or ``--preset``), augmentation on unless ``--no-augment``, evaluation
+of the test split and the first training meshes (un-augmented, eval mode) every
+``--eval-every`` steps and at the end. ``--set FIELD=JSON`` replaces an
+:class:`~meshgpt_model.nn.autoencoder.AutoencoderConfig` field of the preset.
+``--no-quantizer`` is a diagnostic, not a model: the decoder reads the per-vertex averaged encoder
+features directly (no codebook, no commitment loss), an upper bound on what quantization
+leaves. Runs are compared at equal steps; the seconds depend on the machine's load (the JSON
+holds the load average at the end).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import time
+from pathlib import Path
+
+
+def _unquantized(self, corner_features, corner_vertex_ids):
+    """VertexResidualQuantizer._forward without the codebook: the vertex means themselves."""
+    import torch
+
+    n_faces = corner_features.shape[0]
+    _, corner_to_vertex = torch.unique(corner_vertex_ids.reshape(-1), return_inverse=True)
+    n_vertices = int(corner_to_vertex.max()) + 1
+    corners = corner_features.reshape(-1, self.dim)
+    summed = corners.new_zeros(n_vertices, self.dim).index_add_(0, corner_to_vertex, corners)
+    z = summed / torch.bincount(corner_to_vertex, minlength=n_vertices).clamp_min(1)[:, None]
+    codes = torch.zeros(n_faces, 3, self.depth, dtype=torch.long, device=z.device)
+    return z[corner_to_vertex].reshape(n_faces, 3, self.dim), codes, z.sum() * 0.0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, required=True, help="A tokenized dataset with a test split.")
+    ap.add_argument("--out", type=Path, required=True, help="Run directory (metrics.csv, checkpoint).")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--eval-every", type=int, default=500)
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON", help="A model field of the preset.")
+    ap.add_argument("--lr", type=float, default=None)
+    ap.add_argument("--no-augment", action="store_true")
+    ap.add_argument("--no-quantizer", action="store_true", help="Diagnostic: decode unquantized features.")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default).")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    import torch
+
+    from meshgpt_model.nn import quantizer
+    from meshgpt_model.train.autoencoder_run import train_autoencoder
+    from meshgpt_model.train.loop import train_config
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    options = {}
+    for item in args.set:
+        field, _, value = item.partition("=")
+        parsed = json.loads(value)
+        options[field] = tuple(parsed) if isinstance(parsed, list) else parsed
+    if args.no_quantizer:
+        quantizer.VertexResidualQuantizer._forward = _unquantized
+    config = train_config("autoencoder", args.preset, max_steps=args.steps, eval_every=args.eval_every,
+                          checkpoint_every=10 ** 9, seed=args.seed, lr=args.lr, device="cpu")
+    start = time.perf_counter()
+    trainer = train_autoencoder(args.data, args.out, args.preset, config, augment=not args.no_augment,
+                                progress=False, model_options=options)
+    seconds = time.perf_counter() - start
+    with open(args.out / "metrics.csv") as f:
+        curve = [{k: float(v) for k, v in row.items() if v} for row in csv.DictReader(f) if row.get("test_coordinate_accuracy")]
+    print(json.dumps({
+        "options": {k: list(v) if isinstance(v, tuple) else v for k, v in options.items()},
+        "no_quantizer": args.no_quantizer, "augment": not args.no_augment, "steps": trainer.step,
+        "parameters": trainer.model.num_parameters() if hasattr(trainer.model, "num_parameters") else None,
+        "seconds": round(seconds, 1), "load_average": os.getloadavg()[0],
+        "curve": [{k: row[k] for k in ("step", "test_triangle_accuracy", "test_coordinate_accuracy",
+                                       "train_triangle_accuracy", "train_coordinate_accuracy") if k in row}
+                  for row in curve],
+    }))
+
+
+if __name__ == "__main__":
+    main()
