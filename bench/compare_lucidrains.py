@@ -1,22 +1,41 @@
-"""Training speed and memory of our autoencoder against lucidrains' meshgpt-pytorch
-MeshAutoencoder at matched sizes, on the same batch, each configuration in a fresh process.
+"""Speed and memory of our models against lucidrains' meshgpt-pytorch at matched sizes, each
+configuration in a fresh process: the autoencoder (``prepare``/``run``/``matrix``) and the GPT
+(``gpt-run``/``gpt-matrix``).
 
-    # 1. in this project's environment: write the batch (the sample tree's first N meshes)
+    # autoencoder. 1. in this project's environment: write the batch (the sample tree's first N meshes)
     python bench/compare_lucidrains.py prepare --out /tmp/ae_batch.npz [--meshes 8]
-    # 2. in an environment holding both packages (meshgpt-pytorch pulls its own dependencies;
-    #    this repository on PYTHONPATH provides ours), run the matrix:
-    PYTHONPATH=. python bench/compare_lucidrains.py matrix --batch /tmp/ae_batch.npz
+    # 2. the matrix, "ours" and "lucidrains" each in a fresh process of the interpreter given
+    #    (default: this one, which then needs both packages; this repository goes on PYTHONPATH):
+    python bench/compare_lucidrains.py matrix --batch /tmp/ae_batch.npz [--theirs-python PEER/bin/python]
+    # GPT: our GPT against meshgpt-pytorch's MeshTransformer at its default size, random codes
+    python bench/compare_lucidrains.py gpt-matrix --theirs-python PEER/bin/python [--repeats 2]
 
-Matched sizes: lucidrains' encoder (SAGEConv widths 64-128-256-256-576 for "paper"), residual VQ
-(use_residual_lfq=False: the paper's RVQ, depth 2, codebook 16384 x 192) and a ResNet decoder with
-the same per-block widths as ours; its attention layers off (the paper has none). Its face graph
-is derived by its own code from the faces (its default use), ours comes with the data.
+Autoencoder, matched sizes: lucidrains' encoder (SAGEConv widths 64-128-256-256-576 for "paper"),
+residual VQ (use_residual_lfq=False: the paper's RVQ, depth 2, codebook 16384 x 192) and a ResNet
+decoder with the same per-block widths as ours; its attention layers off (the paper has none).
+Its face graph is derived by its own code from the faces (its default use), ours comes with the
+data.
+
+GPT, matched sizes ("matched"): lucidrains' MeshTransformer with its defaults (dim 512; a coarse
+decoder of 12 layers over face tokens and a fine one of 2 layers over each face's 6 codes, 16
+heads of 64; GLU feed-forward, 4 memory key/values, value residuals, 4 hyper-connection streams;
+2 gateloop layers before each), built on a small MeshAutoencoder of its own with the paper's
+codebook (16384 codes, 2 quantizers = 6 codes per face) only to construct it. Its default
+max_seq_len 8192 is not a multiple of 6 and is refused with 2 quantizers, so it gets 4800 (800
+faces). Its parameters are counted without the (frozen) autoencoder's. Ours: the paper-800
+preset (codebook 16384, context 4802) at 12 layers x 768 (12 heads of 64), the size that matches
+that count (about 98M each; the JSON reports both). Each trains on random codes of B meshes of
+F faces (6 codes per face; ours adds START and END, theirs SOS and EOS), tokens/s counting the
+B x (6F + 1) predicted tokens, AdamW, fp32; and samples one 100-face mesh (600 codes + END) with
+its KV cache at temperature 1 and top-k 10 % (lucidrains' default filter; ours given the same k).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import resource
 import subprocess
 import sys
@@ -24,6 +43,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SIZES = {
     "tiny": {"encoder": (32, 64, 96), "code_dim": 32, "codebook": 256, "decoder": (64, 64, 64, 64)},
@@ -34,6 +55,111 @@ SIZES = {
         "decoder": (512,) * 3 + (384,) * 4 + (384,) * 6 + (320,) * 3,
     },
 }
+
+#: GPT sizes: ours as (preset, n_layer, n_embd, n_head), theirs as MeshTransformer keywords
+#: (its defaults for "matched"); both read codes of a ``codebook``-code, 2-quantizer autoencoder.
+GPT_SIZES = {
+    "matched": {"ours": ("paper-800", 12, 768, 12), "codebook": 16384, "theirs": {"max_seq_len": 4800}},
+    # for the smoke test: both small
+    "tiny": {
+        "ours": ("tiny", 2, 128, 4), "codebook": 256,
+        "theirs": {"max_seq_len": 1536, "dim": 128, "attn_depth": 2, "attn_heads": 4, "attn_dim_head": 32,
+                   "fine_attn_depth": 1, "coarse_pre_gateloop_depth": 1, "fine_pre_gateloop_depth": 1},
+    },
+}
+
+#: The training and sampling configurations of ``gpt-matrix``: (mode, meshes, faces).
+GPT_CONFIGS = (("train", 2, 800), ("train", 8, 200), ("sample", 1, 100))
+
+
+# -- shared helpers -------------------------------------------------------------------------------
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _start(threads: int) -> float:
+    """Fix the threads and the seed; return the peak RSS so far (after the imports: lucidrains'
+    package imports transformers too), the baseline the run's own memory is measured above."""
+    import torch
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    return _rss_mb()
+
+
+def _report(baseline: float, **fields) -> None:
+    """Print the run's one JSON line: its fields, peak memory, versions, threads and load."""
+    import torch
+
+    print(json.dumps({
+        **fields,
+        "peak_rss_mb": round(_rss_mb()), "peak_rss_above_imports_mb": round(_rss_mb() - baseline),
+        "torch": torch.__version__, "threads": torch.get_num_threads(),
+        "loadavg": [round(x, 2) for x in os.getloadavg()],
+    }))
+
+
+def _median_step_seconds(step, parameters, steps: int, warmup=None) -> float:
+    """Median wall time of ``steps`` AdamW steps of ``step()`` (which returns the loss), after
+    one untimed first step of ``warmup()`` (default ``step``: initialisation, allocation,
+    optimizer state)."""
+    import torch
+
+    opt = torch.optim.AdamW(parameters, lr=1e-4)
+    times = []
+    for i in range(steps + 1):
+        t = time.perf_counter()
+        loss = step() if i or warmup is None else warmup()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if i:
+            times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def _lucidrains():
+    """meshgpt_pytorch, imported. Its text conditioning imports open_clip, which needs a
+    torchvision matching torch; where none is installed (PyPI has no CPU build of it), a stand-in
+    ``open_clip`` module lets the package import: nothing here conditions on text."""
+    try:
+        import meshgpt_pytorch
+    except ModuleNotFoundError as e:
+        if e.name != "torchvision":
+            raise
+        import types
+
+        for name in [m for m in sys.modules if m.startswith(("meshgpt_pytorch", "classifier_free_guidance_pytorch"))]:
+            del sys.modules[name]
+        sys.modules["open_clip"] = types.ModuleType("open_clip")
+        import meshgpt_pytorch
+    try:  # its quantizer logs deprecation warnings through loguru
+        from loguru import logger
+
+        logger.remove()
+    except ImportError:
+        pass
+    return meshgpt_pytorch
+
+
+def _fresh(python: str, args: list[str], fallback: dict) -> dict:
+    """Run this script with ``args`` in a fresh ``python`` process (this repository on its path);
+    return the JSON line it printed, or ``fallback`` with the error's tail."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    proc = subprocess.run([python, __file__, *args], capture_output=True, text=True, env=env)
+    line = [x for x in proc.stdout.splitlines() if x.startswith("{")]
+    row = json.loads(line[-1]) if line else {**fallback, "error": proc.stderr[-800:]}
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def _python_of(args, impl: str) -> str:
+    return args.ours_python if impl == "ours" else args.theirs_python
+
+
+# -- autoencoder ----------------------------------------------------------------------------------
 
 
 def prepare(args) -> None:
@@ -55,11 +181,8 @@ def run_one(args) -> None:
     if args.impl == "ours":
         from meshgpt_model.autoencoder import AutoencoderConfig, MeshAutoencoder
     else:
-        from meshgpt_pytorch import MeshAutoencoder as Lucid
-    # peak RSS after the imports (lucidrains' package imports transformers and open_clip too):
-    # the training's own memory is the peak above this
-    baseline = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    torch.manual_seed(0)
+        Lucid = _lucidrains().MeshAutoencoder
+    baseline = _start(args.threads)
     z = np.load(args.batch)
     batch = {k: torch.from_numpy(z[k]) for k in z.files}
     faces_total = int(batch["face_counts"].sum())
@@ -90,35 +213,125 @@ def run_one(args) -> None:
             return model(vertices=vertices, faces=faces)
 
     model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    times = []
-    for i in range(args.steps + 1):
-        t = time.perf_counter()
-        loss = step()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if i:  # the first step (k-means init, allocation) is not timed
-            times.append(time.perf_counter() - t)
-    per_step = float(np.median(times))
-    print(json.dumps({
-        "impl": args.impl, "size": args.size, "parameters": sum(p.numel() for p in model.parameters()),
-        "faces_per_step": faces_total, "seconds_per_step": round(per_step, 4),
-        "faces_per_second": round(faces_total / per_step), "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
-        "peak_rss_above_imports_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - baseline),
-        "torch": torch.__version__, "threads": torch.get_num_threads(),
-    }))
+    per_step = _median_step_seconds(step, model.parameters(), args.steps)  # the first step (k-means init) untimed
+    _report(
+        baseline, impl=args.impl, size=args.size, parameters=sum(p.numel() for p in model.parameters()),
+        faces_per_step=faces_total, seconds_per_step=round(per_step, 4), faces_per_second=round(faces_total / per_step),
+    )
 
 
 def matrix(args) -> None:
-    rows = []
     for size in args.sizes.split(","):
         for impl in ("ours", "lucidrains"):
-            cmd = [sys.executable, __file__, "run", "--impl", impl, "--size", size, "--batch", str(args.batch), "--steps", str(args.steps)]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            line = [x for x in proc.stdout.splitlines() if x.startswith("{")]
-            rows.append(json.loads(line[-1]) if line else {"impl": impl, "size": size, "error": proc.stderr[-800:]})
-            print(json.dumps(rows[-1]), flush=True)
+            _fresh(_python_of(args, impl),
+                   ["run", "--impl", impl, "--size", size, "--batch", str(args.batch), "--steps", str(args.steps),
+                    "--threads", str(args.threads)],
+                   {"impl": impl, "size": size})
+
+
+# -- GPT ------------------------------------------------------------------------------------------
+
+
+def _ours_gpt(size: dict):
+    import dataclasses
+
+    import torch
+
+    from meshgpt_model.gpt import GPT, GPTConfig
+
+    preset, n_layer, n_embd, n_head = size["ours"]
+    config = dataclasses.replace(GPTConfig.preset(preset), n_layer=n_layer, n_embd=n_embd, n_head=n_head,
+                                 vocab_size=size["codebook"] + 1)
+    model = GPT(config, code_embeddings=torch.randn(size["codebook"], config.code_dim))
+    return model, model.num_parameters()
+
+
+def _their_gpt(size: dict):
+    lucid = _lucidrains()
+    # its autoencoder only supplies the codebook size and quantizer count: kept small
+    autoencoder = lucid.MeshAutoencoder(
+        num_discrete_coors=128, encoder_dims_through_depth=(32, 64), decoder_dims_through_depth=(64, 64),
+        dim_codebook=32, codebook_size=size["codebook"], num_quantizers=2, use_residual_lfq=False,
+    )
+    model = lucid.MeshTransformer(autoencoder, **size["theirs"])
+    own = {id(p) for p in autoencoder.parameters()}
+    return model, sum(p.numel() for p in model.parameters() if id(p) not in own)
+
+
+def gpt_run(args) -> None:
+    import torch
+
+    if args.impl == "ours":
+        from meshgpt_model.gpt import collate_examples, training_example
+    else:
+        _lucidrains()
+    baseline = _start(args.threads)
+    size = GPT_SIZES[args.size]
+    model, parameters = (_ours_gpt if args.impl == "ours" else _their_gpt)(size)
+    codes = torch.from_numpy(np.random.default_rng(0).integers(0, size["codebook"], (args.meshes, args.faces * 6)))
+    tokens = args.meshes * (args.faces * 6 + 1)  # predicted per step: every code and the END/EOS
+    row = {"impl": args.impl, "size": args.size, "mode": args.mode, "parameters": parameters,
+           "meshes": args.meshes, "faces": args.faces}
+    if args.mode == "train":
+        model.train()
+        if args.impl == "ours":
+            inputs, targets = collate_examples([training_example(c, model.config) for c in codes])
+
+            def step(n=len(inputs), t=inputs.shape[1]):
+                return model(inputs[:n, :t], targets[:n, :t])[1]
+        else:
+            def step(n=len(codes), t=codes.shape[1]):
+                return model.forward_on_codes(codes=codes[:n, :t], return_loss=True)
+
+        trained = [p for p in model.parameters() if p.requires_grad]  # theirs: without its frozen autoencoder
+        # the untimed first step (optimizer state, one-time initialisation) on the first mesh's
+        # first 50 faces: a full-size one would double the run's time at these sizes
+        per_step = _median_step_seconds(step, trained, args.steps, warmup=lambda: step(1, 6 * min(50, args.faces)))
+        row.update(tokens_per_step=tokens, steps=args.steps, seconds_per_step=round(per_step, 3),
+                   tokens_per_second=round(tokens / per_step, 1))
+    else:
+        model.eval()
+        wanted = args.faces * 6 + 1  # a whole mesh: its codes and END
+        k = math.ceil(0.1 * (size["codebook"] + 1))  # lucidrains' default filter: top 10 % of the logits
+        t = time.perf_counter()
+        with torch.no_grad():
+            if args.impl == "ours":
+                generated = len(model.generate(1, wanted, temperature=1.0, top_k=k, use_cache=True)[0])
+            else:
+                out = model.generate(batch_size=1, max_seq_len=wanted, temperature=1.0, cache_kv=True, return_codes=True)
+                generated = int((out != model.pad_id).sum()) + 1  # the last (END or a code past whole faces) is cut
+        elapsed = time.perf_counter() - t
+        row.update(tokens_generated=generated, seconds=round(elapsed, 3), tokens_per_second=round(generated / elapsed, 1),
+                   seconds_per_mesh=round(elapsed * wanted / generated, 2))
+    _report(baseline, **row)
+
+
+def gpt_matrix(args) -> None:
+    """Every configuration for both, ``--repeats`` times, interleaved (ours, theirs, ours, ...)
+    so both see the same load; then one summary line per configuration."""
+    rows = []
+    for repeat in range(args.repeats):
+        for mode, meshes, faces in GPT_CONFIGS:
+            if args.only and f"{mode}:{meshes}x{faces}" not in args.only.split(","):
+                continue
+            for impl in ("ours", "lucidrains"):
+                if impl not in args.impls.split(","):
+                    continue
+                row = _fresh(_python_of(args, impl),
+                             ["gpt-run", "--impl", impl, "--size", args.size, "--mode", mode, "--meshes", str(meshes),
+                              "--faces", str(faces * args.faces_scale // 100 or 1), "--steps", str(args.steps),
+                              "--threads", str(args.threads)],
+                             {"impl": impl, "size": args.size, "mode": mode, "meshes": meshes, "faces": faces})
+                rows.append({**row, "repeat": repeat})
+    for mode, meshes, faces in GPT_CONFIGS:
+        mine = [r for r in rows if r.get("mode") == mode and r.get("meshes") == meshes and "error" not in r]
+        ours = [r["tokens_per_second"] for r in mine if r["impl"] == "ours"]
+        theirs = [r["tokens_per_second"] for r in mine if r["impl"] == "lucidrains"]
+        if ours and theirs:
+            print(json.dumps({"summary": f"{mode} {meshes}x{mine[0]['faces']}", "speed_ratios": [round(a / b, 2) for a, b in zip(ours, theirs)],
+                              "memory_ratios": [round(a["peak_rss_above_imports_mb"] / b["peak_rss_above_imports_mb"], 2)
+                                                for a, b in zip([r for r in mine if r["impl"] == "ours"],
+                                                                [r for r in mine if r["impl"] == "lucidrains"])]}))
 
 
 def main() -> None:
@@ -127,17 +340,36 @@ def main() -> None:
     a = sub.add_parser("prepare")
     a.add_argument("--out", type=Path, required=True)
     a.add_argument("--meshes", type=int, default=8)
-    for name in ("run", "matrix"):
+    for name in ("run", "matrix", "gpt-run", "gpt-matrix"):
         b = sub.add_parser(name)
-        b.add_argument("--batch", type=Path, required=True)
-        b.add_argument("--steps", type=int, default=3)
-        if name == "run":
+        b.add_argument("--threads", type=int, default=2)
+        if name in ("run", "matrix"):
+            b.add_argument("--batch", type=Path, required=True)
+            b.add_argument("--steps", type=int, default=3)
+        if name in ("run", "gpt-run"):
             b.add_argument("--impl", choices=["ours", "lucidrains"], required=True)
-            b.add_argument("--size", choices=list(SIZES), required=True)
         else:
+            b.add_argument("--ours-python", default=sys.executable, help="interpreter for ours (default: this one)")
+            b.add_argument("--theirs-python", default=sys.executable, help="interpreter with meshgpt-pytorch (default: this one)")
+        if name == "run":
+            b.add_argument("--size", choices=list(SIZES), required=True)
+        elif name == "matrix":
             b.add_argument("--sizes", default="tiny,paper")
+        elif name == "gpt-run":
+            b.add_argument("--size", choices=list(GPT_SIZES), default="matched")
+            b.add_argument("--mode", choices=["train", "sample"], required=True)
+            b.add_argument("--meshes", type=int, required=True)
+            b.add_argument("--faces", type=int, required=True)
+            b.add_argument("--steps", type=int, default=1, help="timed training steps after the warm-up")
+        else:
+            b.add_argument("--size", choices=list(GPT_SIZES), default="matched")
+            b.add_argument("--repeats", type=int, default=2)
+            b.add_argument("--steps", type=int, default=1, help="timed training steps after the warm-up")
+            b.add_argument("--faces-scale", type=int, default=100, help="percent of each configuration's faces (for smoke runs)")
+            b.add_argument("--impls", default="ours,lucidrains")
+            b.add_argument("--only", default="", help="e.g. train:2x800,sample:1x100 (default: all)")
     args = p.parse_args()
-    {"prepare": prepare, "run": run_one, "matrix": matrix}[args.what](args)
+    {"prepare": prepare, "run": run_one, "matrix": matrix, "gpt-run": gpt_run, "gpt-matrix": gpt_matrix}[args.what](args)
 
 
 if __name__ == "__main__":
