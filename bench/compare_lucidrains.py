@@ -144,13 +144,14 @@ def _lucidrains():
     return meshgpt_pytorch
 
 
-def _fresh(python: str, args: list[str], fallback: dict) -> dict:
+def _fresh(python: str, args: list[str], fallback: dict, extra: dict | None = None) -> dict:
     """Run this script with ``args`` in a fresh ``python`` process (this repository on its path);
-    return the JSON line it printed, or ``fallback`` with the error's tail."""
+    print and return the JSON line it printed (or ``fallback`` with the error's tail), with
+    ``extra``'s fields added."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     proc = subprocess.run([python, __file__, *args], capture_output=True, text=True, env=env)
     line = [x for x in proc.stdout.splitlines() if x.startswith("{")]
-    row = json.loads(line[-1]) if line else {**fallback, "error": proc.stderr[-800:]}
+    row = {**(json.loads(line[-1]) if line else {**fallback, "error": proc.stderr[-800:]}), **(extra or {})}
     print(json.dumps(row), flush=True)
     return row
 
@@ -321,8 +322,9 @@ def gpt_matrix(args) -> None:
                              ["gpt-run", "--impl", impl, "--size", args.size, "--mode", mode, "--meshes", str(meshes),
                               "--faces", str(faces * args.faces_scale // 100 or 1), "--steps", str(args.steps),
                               "--threads", str(args.threads)],
-                             {"impl": impl, "size": args.size, "mode": mode, "meshes": meshes, "faces": faces})
-                rows.append({**row, "repeat": repeat})
+                             {"impl": impl, "size": args.size, "mode": mode, "meshes": meshes, "faces": faces},
+                             {"repeat": repeat})
+                rows.append(row)
     for mode, meshes, faces in GPT_CONFIGS:
         mine = [r for r in rows if r.get("mode") == mode and r.get("meshes") == meshes and "error" not in r]
         ours = [r["tokens_per_second"] for r in mine if r["impl"] == "ours"]
