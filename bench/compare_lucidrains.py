@@ -47,7 +47,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 SIZES = {
-    "tiny": {"encoder": (32, 64, 96), "code_dim": 32, "codebook": 256, "decoder": (64, 64, 64, 64)},
+    "tiny": {"encoder": (192, 192, 96), "code_dim": 32, "codebook": 4096, "decoder": (128, 128, 128, 128)},
     "paper": {
         "encoder": (64, 128, 256, 256, 576),
         "code_dim": 192,
@@ -238,7 +238,7 @@ def _ours_gpt(size: dict):
 
     import torch
 
-    from meshgpt_model.gpt import GPT, GPTConfig
+    from meshgpt_model.nn.gpt import GPT, GPTConfig
 
     preset, n_layer, n_embd, n_head = size["ours"]
     config = dataclasses.replace(GPTConfig.preset(preset), n_layer=n_layer, n_embd=n_embd, n_head=n_head,
@@ -263,7 +263,7 @@ def gpt_run(args) -> None:
     import torch
 
     if args.impl == "ours":
-        from meshgpt_model.gpt import collate_examples, training_example
+        from meshgpt_model.nn.gpt import collate_examples, training_example
     else:
         _lucidrains()
     baseline = _start(args.threads)
