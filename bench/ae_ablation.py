@@ -48,7 +48,8 @@ def main() -> None:
     ap.add_argument("--eval-every", type=int, default=500)
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON", help="A model field of the preset.")
-    ap.add_argument("--lr", type=float, default=None)
+    ap.add_argument("--lr", type=float, default=None, help="Learning rate (default: the preset's).")
+    ap.add_argument("--batch-size", type=int, default=None, help="Meshes per step (default: the preset's).")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--no-quantizer", action="store_true", help="Diagnostic: decode unquantized features.")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default).")
@@ -71,7 +72,8 @@ def main() -> None:
     if args.no_quantizer:
         quantizer.VertexResidualQuantizer._forward = _unquantized
     config = train_config("autoencoder", args.preset, max_steps=args.steps, eval_every=args.eval_every,
-                          checkpoint_every=10 ** 9, seed=args.seed, lr=args.lr, device="cpu")
+                          checkpoint_every=10 ** 9, seed=args.seed, lr=args.lr,
+                          batch_size=args.batch_size, device="cpu")
     start = time.perf_counter()
     trainer = train_autoencoder(args.data, args.out, args.preset, config, augment=not args.no_augment,
                                 progress=False, model_options=options)

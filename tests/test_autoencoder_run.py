@@ -193,3 +193,32 @@ def test_train_by_epochs_with_eval_every(tokenized, tmp_path):
     assert [int(x["step"]) for x in rows] == list(range(1, n // 2 + 1))  # one epoch = n // 2 steps
     assert all(x["train_triangle_accuracy"] != "" for x in rows)  # evaluated every step
     assert "(max_steps" in r.stderr and "final: " in r.stderr and "train_triangle_accuracy" in r.stderr
+
+
+def test_ablation_bench_prints_the_held_out_curve(tokenized, tmp_path):
+    """bench/ae_ablation.py (README "Choosing the tiny preset"): a model field replaced, the
+    held-out curve at every --eval-every, and the no-quantizer diagnostic really bypasses the
+    codebook (no commitment loss)."""
+    import csv
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "abl"
+    run = subprocess.run(
+        [sys.executable, str(root / "bench" / "ae_ablation.py"), "--data", str(tokenized), "--out", str(out),
+         "--steps", "4", "--eval-every", "2", "--threads", "1", "--batch-size", "2", "--no-quantizer", "--set", "codebook_size=64"],
+        capture_output=True, text=True, timeout=300, cwd=root,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    result = json.loads(run.stdout.strip().splitlines()[-1])
+    assert result["steps"] == 4 and result["no_quantizer"] and result["options"] == {"codebook_size": 64}
+    assert [row["step"] for row in result["curve"]] == [2.0, 4.0]
+    assert all(0.0 <= row["test_coordinate_accuracy"] <= 1.0 for row in result["curve"])
+    config = json.loads((out / "checkpoint" / "config.json").read_text())["config"]
+    assert config["codebook_size"] == 64
+    with open(out / "metrics.csv") as f:
+        commit = [float(r["commit_loss"]) for r in csv.DictReader(f) if r.get("commit_loss")]
+    assert commit and all(c == 0.0 for c in commit)
