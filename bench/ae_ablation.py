@@ -31,11 +31,7 @@ def _unquantized(self, corner_features, corner_vertex_ids):
     import torch
 
     n_faces = corner_features.shape[0]
-    _, corner_to_vertex = torch.unique(corner_vertex_ids.reshape(-1), return_inverse=True)
-    n_vertices = int(corner_to_vertex.max()) + 1
-    corners = corner_features.reshape(-1, self.dim)
-    summed = corners.new_zeros(n_vertices, self.dim).index_add_(0, corner_to_vertex, corners)
-    z = summed / torch.bincount(corner_to_vertex, minlength=n_vertices).clamp_min(1)[:, None]
+    z, corner_to_vertex = self.vertex_means(corner_features, corner_vertex_ids)
     codes = torch.zeros(n_faces, 3, self.depth, dtype=torch.long, device=z.device)
     return z[corner_to_vertex].reshape(n_faces, 3, self.dim), codes, z.sum() * 0.0
 
@@ -83,7 +79,7 @@ def main() -> None:
     print(json.dumps({
         "options": {k: list(v) if isinstance(v, tuple) else v for k, v in options.items()},
         "no_quantizer": args.no_quantizer, "augment": not args.no_augment, "steps": trainer.step,
-        "parameters": trainer.model.num_parameters() if hasattr(trainer.model, "num_parameters") else None,
+        "parameters": trainer.model.num_parameters(),
         "seconds": round(seconds, 1), "load_average": os.getloadavg()[0],
         "curve": [{k: row[k] for k in ("step", "test_triangle_accuracy", "test_coordinate_accuracy",
                                        "train_triangle_accuracy", "train_coordinate_accuracy") if k in row}

@@ -95,13 +95,7 @@ class VertexResidualQuantizer(nn.Module):
         self, corner_features: torch.Tensor, corner_vertex_ids: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         n_faces = corner_features.shape[0]
-        # Compact ids: only vertices some face uses get a feature (and a codebook update).
-        _, corner_to_vertex = torch.unique(corner_vertex_ids.reshape(-1), return_inverse=True)  # (3N,)
-        n_vertices = int(corner_to_vertex.max()) + 1  # U
-        corners = corner_features.reshape(-1, self.dim)  # (3N, dim)
-        summed = corners.new_zeros(n_vertices, self.dim).index_add_(0, corner_to_vertex, corners)  # (U, dim)
-        counts = torch.bincount(corner_to_vertex, minlength=n_vertices).clamp_min(1)  # (U,)
-        z = summed / counts[:, None].to(summed.dtype)  # (U, dim) mean over the corners at a vertex
+        z, corner_to_vertex = self.vertex_means(corner_features, corner_vertex_ids)  # (U, dim), (3N,)
 
         # The library wants (batch, sequence, dim); the packed vertices are one sequence.
         # In train mode ResidualVQ (shared codebook) selects the codes of every level, then runs
@@ -128,6 +122,22 @@ class VertexResidualQuantizer(nn.Module):
         quantized = quantized[corner_to_vertex].reshape(n_faces, 3, self.dim)  # (N, 3, dim)
         codes = codes[0][corner_to_vertex].reshape(n_faces, 3, self.depth)  # (N, 3, depth)
         return quantized, codes, commit_loss
+
+    def vertex_means(
+        self, corner_features: torch.Tensor, corner_vertex_ids: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The mean corner feature of every vertex some face uses, and each corner's vertex.
+
+        Shapes: ``(N, 3, dim)``, ``(N, 3)`` -> z ``(U, dim)``, corner_to_vertex ``(3N,)`` int64.
+        """
+        # Compact ids: only vertices some face uses get a feature (and a codebook update).
+        _, corner_to_vertex = torch.unique(corner_vertex_ids.reshape(-1), return_inverse=True)  # (3N,)
+        n_vertices = int(corner_to_vertex.max()) + 1  # U
+        corners = corner_features.reshape(-1, self.dim)  # (3N, dim)
+        summed = corners.new_zeros(n_vertices, self.dim).index_add_(0, corner_to_vertex, corners)  # (U, dim)
+        counts = torch.bincount(corner_to_vertex, minlength=n_vertices).clamp_min(1)  # (U,)
+        z = summed / counts[:, None].to(summed.dtype)  # (U, dim) mean over the corners at a vertex
+        return z, corner_to_vertex
 
     def _codebook_at_selection(self, z: torch.Tensor) -> torch.Tensor:
         """The codebook the coming ``rvq`` call selects from, ``(K, dim)`` float32, detached."""
