@@ -10,17 +10,20 @@
 #
 # Budget knobs (environment): COUNT models per category (100), ANGLES dissolve sweep in degrees
 # (a coarse 12-angle sweep; the full default is 1-60), AE_MINUTES (16) and GPT_MINUTES (10, for
-# each GPT) of training wall clock, NUM_SAMPLES (64), SAMPLE_ARGS (extra `sample` options; empty:
-# the CLI's default sampling), TEST_FRACTION (0.2), DEVICE (cpu), BATCH_SIZE (empty: the tiny
-# preset's), GRID_ROWS (8 samples in grid.png). Each finished stage leaves
-# OUT/.done/<stage> holding its seconds; a rerun skips finished stages, and an interrupted
-# training stage continues from its checkpoint (--resume) with a fresh time budget.
+# each GPT) of training wall clock, AUGMENT_DRAWS (8: each GPT cycles 8 augmentations per
+# mesh, so the codes GPT encodes each once and reads cached codes after), NUM_SAMPLES (64),
+# SAMPLE_ARGS (extra `sample` options; empty: the CLI's default sampling), TEST_FRACTION (0.2),
+# DEVICE (cpu), BATCH_SIZE (empty: the tiny preset's), GRID_ROWS (8 samples in grid.png).
+# Each finished stage leaves OUT/.done/<stage> holding its seconds; a rerun skips finished
+# stages, and an interrupted training stage continues from its checkpoint (--resume) with a
+# fresh time budget.
 set -euo pipefail
 out="${1:?usage: bash pipelines/mini_meshgpt.sh OUT}"
 count="${COUNT:-100}"
 angles="${ANGLES:-1,2,3,4,6,8,11,15,20,30,45,60}"
 ae_minutes="${AE_MINUTES:-16}"
 gpt_minutes="${GPT_MINUTES:-10}"
+augment_draws="${AUGMENT_DRAWS:-8}"
 num="${NUM_SAMPLES:-64}"
 test_fraction="${TEST_FRACTION:-0.2}"
 device="${DEVICE:-cpu}"
@@ -48,7 +51,7 @@ resume_flag() {  # --resume when a training run left a checkpoint
 
 train_gpt() {  # train_gpt NAME TOKENS
     meshgpt-model train gpt --data "$out/tokenized" --autoencoder "$out/ae" --out "$out/$1" \
-        --preset tiny --tokens "$2" --time-limit "$gpt_minutes" --max-steps 1000000 \
+        --preset tiny --tokens "$2" --time-limit "$gpt_minutes" --max-steps 1000000 --augment-draws "$augment_draws" \
         --eval-every 500 --checkpoint-every 500 --device "$device" "${batch_args[@]}" $(resume_flag "$out/$1")
 }
 

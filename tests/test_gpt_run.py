@@ -196,3 +196,53 @@ def test_init_from_refuses_another_autoencoder(gpt, tokenized, tmp_path):
                             "--init-from", str(gpt), "--max-steps", "1", *COMMON])
     assert r.exit_code == 2 and "another autoencoder" in r.output
     assert not (tmp_path / "g" / "checkpoint").exists()
+
+
+
+def test_augment_draws_cycle_and_cache_codes_resuming_exactly(gpt, autoencoder, tokenized, tmp_path, monkeypatch):
+    """--augment-draws N: epoch e reuses epoch e - N's augmentation; each (mesh, draw) is encoded
+    once, alone, to the codes a batched encode gives; a resumed run (its cache empty) ends where
+    a straight run does."""
+    from meshgpt_model.train.data import MeshTokenDataset, collate_meshes
+
+    fresh = MeshTokenDataset(tokenized, split="train", augment=True, seed=3)
+    cycled = MeshTokenDataset(tokenized, split="train", augment=True, seed=3, augment_draws=2)
+
+    def item(ds, epoch, i=0):
+        ds.set_epoch(epoch)
+        return ds[i]
+
+    for e in (0, 1):  # the first N epochs are the fresh augmentations
+        a, b = item(fresh, e), item(cycled, e)
+        assert torch.equal(a["vertices"], b["vertices"]) and torch.equal(a["faces"], b["faces"]) and b["draw"] == e
+    assert torch.equal(item(cycled, 2)["vertices"], item(cycled, 0)["vertices"])
+    assert not torch.equal(item(fresh, 2)["vertices"], item(fresh, 0)["vertices"])
+    assert not torch.equal(item(cycled, 1)["vertices"], item(cycled, 0)["vertices"])
+
+    run = MeshGPTRun.load(gpt)
+    calls = []
+    encode = run.autoencoder.encode
+    monkeypatch.setattr(run.autoencoder, "encode", lambda batch: calls.append(len(batch["faces"])) or encode(batch))
+    cycled.set_epoch(1)
+    batch = collate_meshes([cycled[i] for i in range(3)])
+    plain = run.sequences(batch)  # one batched encode, no cache
+    cached = run.sequences(batch, cache=True)  # three single-mesh encodes
+    again = run.sequences(batch, cache=True)  # all from the cache
+    assert calls == [3, 1, 1, 1]
+    for p, c, g in zip(plain, cached, again):
+        assert torch.equal(p, c) and torch.equal(c, g) and c.dtype == torch.int64
+
+    def train(out, steps, *extra):
+        r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--autoencoder", str(autoencoder),
+                                "--out", str(out), "--max-steps", str(steps), "--augment-draws", "2",
+                                "--checkpoint-every", "1000", *COMMON, *extra])
+        assert r.exit_code == 0, r.output
+
+    n_train = len(MeshTokenDataset(tokenized, split=["train", "pretrain"]))
+    steps = 3 * -(-n_train // 2)  # three epochs of batch 2: the third reads the cache
+    train(tmp_path / "straight", steps)
+    train(tmp_path / "resumed", steps // 2)
+    train(tmp_path / "resumed", steps, "--resume")
+    a = MeshGPTRun.load(tmp_path / "straight").gpt.state_dict()
+    b = MeshGPTRun.load(tmp_path / "resumed").gpt.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -38,8 +38,14 @@ class MeshTokenDataset(Dataset):
     returned as they are. Randomness comes from ``seed``, the item index and an epoch counter
     (:meth:`set_epoch`), so runs are reproducible whatever the worker count.
 
+    ``augment_draws=K > 0`` cycles K augmentations per model instead of a fresh one each epoch:
+    epoch ``e`` gives draw ``e % K`` (the same augmentation as epoch ``e - K``), built once per
+    process and kept (as int16, about 15 bytes per face), and items carry ``"draw"``, so a
+    consumer can key its own results by ``(index, draw)`` (the GPT caches its frozen encoder's
+    codes that way). For small datasets trained for many epochs; 0 (the default) draws anew.
+
     Items: ``{"vertices": (V, 3) int64, "faces": (F, 3) int64, "adjacency": (E, 2) int64,
-    "index": int}``.
+    "index": int}``, plus ``"draw": int`` with ``augment_draws``.
     """
 
     def __init__(
@@ -50,12 +56,17 @@ class MeshTokenDataset(Dataset):
         variant: str = "selected",
         augment: bool = False,
         seed: int = 0,
+        augment_draws: int = 0,
     ):
+        if augment_draws < 0:
+            raise ValueError(f"augment_draws must be >= 0, not {augment_draws}")
         base = path if isinstance(path, TokenizedDataset) else TokenizedDataset(path)
         self.data = base.filter(split=split, category=category, variant=variant)
         self.augment = augment
         self.seed = seed
         self.epoch = 0
+        self.augment_draws = augment_draws
+        self._draws: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -70,21 +81,31 @@ class MeshTokenDataset(Dataset):
         return len(self.data)
 
     def __getitem__(self, i: int) -> dict:
-        if self.augment:
-            rng = np.random.default_rng((self.seed, self.epoch, i))
-            start, stop = self.data.model_mesh_range(i)
-            mesh = self.data.mesh(int(rng.integers(start, stop)))
-            q, f, adj = augmented_tokens(mesh.float_vertices, mesh.float_faces, rng, self.data.levels)
-        else:
+        if self.augment_draws:
+            draw = self.epoch % self.augment_draws if self.augment else 0
+            if (i, draw) not in self._draws:
+                self._draws[(i, draw)] = tuple(a.astype(np.int16) for a in self._tokens(i, draw))
+            item = mesh_item(*self._draws[(i, draw)], i)
+            item["draw"] = draw
+            return item
+        return mesh_item(*self._tokens(i, self.epoch), i)
+
+    def _tokens(self, i: int, epoch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Item ``i``'s vertices, faces and adjacency for ``epoch``'s augmentation."""
+        if not self.augment:
             mesh = self.data[i]
-            q, f, adj = mesh.vertices, mesh.faces, mesh.adjacency
-        return mesh_item(q, f, adj, i)
+            return mesh.vertices, mesh.faces, mesh.adjacency
+        rng = np.random.default_rng((self.seed, epoch, i))
+        start, stop = self.data.model_mesh_range(i)
+        mesh = self.data.mesh(int(rng.integers(start, stop)))
+        return augmented_tokens(mesh.float_vertices, mesh.float_faces, rng, self.data.levels)
 
 
 def collate_meshes(items: list[dict]) -> dict:
     """Pad a batch: ``vertices (B, Vmax, 3)``, ``faces (B, Fmax, 3)``, ``adjacency (B, Emax, 2)``
     filled with -1 past each mesh's length, plus ``vertex_counts``, ``face_counts``,
-    ``adjacency_counts`` (B,) and ``face_mask (B, Fmax)`` bool."""
+    ``adjacency_counts`` (B,), ``face_mask (B, Fmax)`` bool, ``index (B,)`` and, when the items
+    carry it, ``draw (B,)``."""
 
     def pad(key: str, width: int) -> tuple[torch.Tensor, torch.Tensor]:
         counts = torch.tensor([len(item[key]) for item in items], dtype=torch.int64)
@@ -97,6 +118,7 @@ def collate_meshes(items: list[dict]) -> dict:
     faces, face_counts = pad("faces", 3)
     adjacency, adjacency_counts = pad("adjacency", 2)
     face_mask = torch.arange(faces.shape[1])[None, :] < face_counts[:, None]
+    extra = {"draw": torch.tensor([item["draw"] for item in items], dtype=torch.int64)} if items and "draw" in items[0] else {}
     return {
         "vertices": vertices,
         "faces": faces,
@@ -106,4 +128,5 @@ def collate_meshes(items: list[dict]) -> dict:
         "adjacency_counts": adjacency_counts,
         "face_mask": face_mask,
         "index": torch.tensor([item["index"] for item in items], dtype=torch.int64),
+        **extra,
     }

@@ -32,10 +32,16 @@ class MeshGPTRun(nn.Module):
     ``forward(batch)`` encodes a collated batch with the frozen encoder (eval mode, no gradient:
     the tokens are the paper's learned triangle tokens), flattens each mesh's codes into one
     sequence and returns the GPT's next-token loss.
+
+    Training batches that carry ``draw`` (``MeshTokenDataset(augment_draws=K)``) have their codes
+    cached by ``(index, draw)``: each such mesh is encoded once, on its own, and later epochs
+    read the cache (the encoder is frozen, and a mesh's eval-mode codes do not depend on its
+    batch, so the cache gives the same sequences whenever it is filled, resumed runs included).
     """
 
     def __init__(self, autoencoder: MeshAutoencoder, gpt_config: GPTConfig):
         super().__init__()
+        self._code_cache: dict[tuple[int, int], torch.Tensor] = {}
         self.autoencoder = autoencoder.eval()
         for p in self.autoencoder.parameters():
             p.requires_grad_(False)
@@ -51,9 +57,12 @@ class MeshGPTRun(nn.Module):
     def per_face(self) -> int:
         return self.gpt.config.tokens_per_face
 
-    def sequences(self, batch: dict) -> list[torch.Tensor]:
-        """Each mesh's token sequence (without START/END): codes (F * 6) or coordinates (F * 9)."""
+    def sequences(self, batch: dict, cache: bool = False) -> list[torch.Tensor]:
+        """Each mesh's token sequence (without START/END): codes (F * 6) or coordinates (F * 9).
+        With ``cache`` and a ``draw`` in the batch, codes come from (and go to) the code cache."""
         mask = batch["face_mask"]
+        if self.gpt.config.tokens == "codes" and cache and "draw" in batch:
+            return [self._cached_codes(batch, b) for b in range(len(mask))]
         if self.gpt.config.tokens == "codes":
             with torch.no_grad():
                 codes, mask = self.autoencoder.encode(batch)  # (B, F, 6)
@@ -61,6 +70,20 @@ class MeshGPTRun(nn.Module):
         faces = batch["faces"].clamp(min=0)
         coords = batch["vertices"].clamp(min=0)[torch.arange(len(faces))[:, None, None], faces]  # (B, F, 3, 3)
         return [coords[b][mask[b]].reshape(-1) for b in range(len(coords))]
+
+    def _cached_codes(self, batch: dict, b: int) -> torch.Tensor:
+        """Mesh ``b``'s code sequence, encoded alone on a cache miss. (F * 6,) int64."""
+        key = (int(batch["index"][b]), int(batch["draw"][b]))
+        if key not in self._code_cache:
+            n_faces, n_vertices = int(batch["face_counts"][b]), int(batch["vertex_counts"][b])
+            n_adjacency = int(batch["adjacency_counts"][b])
+            one = mesh_item(batch["vertices"][b, :n_vertices].cpu().numpy(), batch["faces"][b, :n_faces].cpu().numpy(),
+                            batch["adjacency"][b, :n_adjacency].cpu().numpy())
+            with torch.no_grad():
+                codes, mask = self.autoencoder.encode(collate_meshes([one]))  # (1, F, 6)
+            dtype = torch.int16 if self.autoencoder.config.codebook_size <= 2 ** 15 else torch.int32
+            self._code_cache[key] = codes[0][mask[0]].reshape(-1).to("cpu", dtype)
+        return self._code_cache[key].to(batch["face_mask"].device, torch.int64)
 
     def window_stride(self) -> int:
         """Sequences longer than the context train as windows starting every half context,
@@ -71,7 +94,7 @@ class MeshGPTRun(nn.Module):
 
     def forward(self, batch: dict) -> dict:
         examples, starts = [], []
-        for seq in self.sequences(batch):
+        for seq in self.sequences(batch, cache=True):
             inputs, targets = training_example(seq, self.gpt.config)
             windows = training_windows(len(inputs), self.gpt.config.context_length, self.window_stride())
             a, b = windows[int(torch.randint(len(windows), (1,)))] if len(windows) > 1 else windows[0]
@@ -191,10 +214,12 @@ def train_gpt(
     resume: bool = False,
     progress: bool = True,
     evaluate: bool = True,
+    augment_draws: int = 0,
 ) -> Trainer:
     """Pretrain (all categories) or fine-tune (``categories`` + ``init_from``) the GPT; with
     ``evaluate``, held-out figures every ``config.eval_every`` steps and at the end
-    (:class:`GPTEvaluator`, in ``trainer.result.final``)."""
+    (:class:`GPTEvaluator`, in ``trainer.result.final``). ``augment_draws`` > 0 cycles that many
+    augmentations per mesh and caches their codes (see :class:`MeshGPTRun`)."""
     device = resolve_device(config.device)
     init_distributed(device)
     ae = MeshAutoencoder.load(checkpoint_of(autoencoder), "cpu")
@@ -208,7 +233,8 @@ def train_gpt(
             raise ValueError(f"--init-from {init_from} has another GPT configuration")
         check_same_autoencoder(source.autoencoder, ae, f"--init-from {init_from}", f"--autoencoder {autoencoder}")
         model.gpt.load_state_dict(source.gpt.state_dict())
-    dataset = MeshTokenDataset(data, split=list(splits), category=categories, augment=augment, seed=config.seed)
+    dataset = MeshTokenDataset(data, split=list(splits), category=categories, augment=augment, seed=config.seed,
+                               augment_draws=augment_draws)
     if len(dataset) == 0:
         raise ValueError(f"{data} has no meshes in splits {splits} and categories {categories}")
     evaluator = GPTEvaluator(data, splits, categories) if evaluate else None
