@@ -46,6 +46,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON", help="A model field of the preset.")
     ap.add_argument("--lr", type=float, default=None, help="Learning rate (default: the preset's).")
     ap.add_argument("--batch-size", type=int, default=None, help="Meshes per step (default: the preset's).")
+    ap.add_argument("--schedule", choices=("constant", "cosine"), default=None, help="LR schedule (default: the preset's).")
+    ap.add_argument("--min-lr", type=float, default=None, help="Cosine floor (default: the preset's).")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--no-quantizer", action="store_true", help="Diagnostic: decode unquantized features.")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default).")
@@ -69,7 +71,7 @@ def main() -> None:
         quantizer.VertexResidualQuantizer._forward = _unquantized
     config = train_config("autoencoder", args.preset, max_steps=args.steps, eval_every=args.eval_every,
                           checkpoint_every=10 ** 9, seed=args.seed, lr=args.lr,
-                          batch_size=args.batch_size, device="cpu")
+                          batch_size=args.batch_size, schedule=args.schedule, min_lr=args.min_lr, device="cpu")
     start = time.perf_counter()
     trainer = train_autoencoder(args.data, args.out, args.preset, config, augment=not args.no_augment,
                                 progress=False, model_options=options)

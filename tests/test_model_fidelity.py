@@ -187,3 +187,51 @@ def test_train_autoencoder_cli_takes_face_graph_commitment_and_schedule(tokenize
     assert lrs == pytest.approx([1e-3 * lr_factor(s, train) for s in range(1, 5)])
     bad = runner.invoke(app, [*args[:5], str(tmp_path / "x"), "--face-graph", "corner"])
     assert bad.exit_code == 2 and "--face-graph must be edge or vertex" in bad.output
+
+
+# -- the gradient estimator: straight-through (the paper) or the rotation trick --------------------
+
+
+def test_rotation_trick_decodes_z_hat_and_rotates_the_gradient(batch):
+    """Both estimators give the decoder the selected codes' sum; straight-through hands the
+    encoder the decoder's gradient unchanged, the rotation trick hands it R^T g |z_hat| / |z|,
+    with R the rotation taking z's direction to z_hat's (checked against an explicit matrix)."""
+    from meshgpt_model.nn.quantizer import VertexResidualQuantizer
+
+    torch.manual_seed(0)
+    corners = torch.randn(6, 3, 8, dtype=torch.float64).float()
+    ids = torch.arange(18).reshape(6, 3)  # every corner its own vertex: z is the corner feature
+    outputs = {}
+    for estimator in ("straight-through", "rotation"):
+        torch.manual_seed(1)
+        q = VertexResidualQuantizer(dim=8, codebook_size=16, depth=2, ema_decay=0.99, sample_temperature=0.0,
+                                    kmeans_init=True, kmeans_iters=5, dead_code_threshold=0.0,
+                                    gradient_estimator=estimator).train()
+        z = corners.clone().requires_grad_(True)
+        codebook = q._codebook_at_selection(z.detach().reshape(-1, 8))
+        quantized, codes, _ = q(z, ids)
+        z_hat = (codebook[codes[..., 0]] + codebook[codes[..., 1]])
+        upstream = torch.randn_like(quantized)
+        (quantized * upstream).sum().backward()
+        outputs[estimator] = (quantized.detach(), z_hat, z.grad.clone(), upstream)
+    st, rot = outputs["straight-through"], outputs["rotation"]
+    assert torch.equal(st[0], st[1])  # exactly z_hat
+    assert torch.allclose(rot[0], rot[1], atol=1e-5)  # z_hat up to rounding
+    assert torch.equal(st[2], st[3])  # straight-through: the decoder's gradient itself
+    # Rotation trick: d quantized / d z = (|z_hat| / |z|) R with R u = v (u, v unit z, z_hat),
+    # R = I - 2 w w^T + 2 v u^T, w = (u + v) / |u + v|; the gradient is its transpose applied to g.
+    z, zh, g = corners.double().reshape(-1, 8), rot[1].double().reshape(-1, 8), rot[3].double().reshape(-1, 8)
+    for i in range(len(z)):
+        u, v = z[i] / z[i].norm(), zh[i] / zh[i].norm()
+        w = (u + v) / (u + v).norm()
+        r = torch.eye(8, dtype=torch.float64) - 2 * torch.outer(w, w) + 2 * torch.outer(v, u)
+        assert torch.allclose(r @ u, v, atol=1e-9)
+        expected = (zh[i].norm() / z[i].norm()) * (r.T @ g[i])
+        assert torch.allclose(rot[2].double().reshape(-1, 8)[i], expected, atol=1e-4)
+    assert not torch.allclose(rot[2], st[2], atol=1e-3)
+    # Eval mode returns z_hat itself with either estimator.
+    q.eval()
+    quantized, codes, _ = q(corners, ids)
+    assert torch.equal(quantized, q.lookup(codes))
+    with pytest.raises(ValueError, match="gradient_estimator"):
+        AutoencoderConfig(gradient_estimator="gumbel")

@@ -34,7 +34,7 @@ from torch import nn
 from .decoder import ResNetDecoder
 from .encoder import FACE_GRAPHS, FaceGraphEncoder, batch_face_graph, batch_vertex_face_graph
 from .features import dequantize, face_feature_dim, face_features
-from .quantizer import VertexResidualQuantizer
+from .quantizer import GRADIENT_ESTIMATORS, VertexResidualQuantizer
 
 #: Name and version written to ``config.json``; :meth:`MeshAutoencoder.load` refuses others.
 CHECKPOINT_FORMAT = "meshgpt-autoencoder"
@@ -65,6 +65,8 @@ class AutoencoderConfig:
     - ``face_graph`` ``"edge"``: which faces the encoder's graph connects, faces sharing an edge
       (the paper: "neighboring faces") or ``"vertex"``, faces sharing a vertex (the authors' code,
       trimesh ``face_neighborhood``; an 80-face icosphere has 120 edge pairs, 450 vertex pairs).
+    - ``gradient_estimator`` ``"straight-through"``: the paper's (Sec. 3.1); ``"rotation"`` is the
+      rotation trick (see :data:`~meshgpt_model.nn.quantizer.GRADIENT_ESTIMATORS`).
     - ``decoder_blocks`` (3, 4, 6, 3): ResNet-34 (Sec. 3.1); ``decoder_widths`` (512, 384, 384, 320):
       official.
     - ``smoothing_kernel`` (2, 10, 200, 10, 2): official; the paper says only "a smoothening
@@ -88,6 +90,7 @@ class AutoencoderConfig:
     commitment_weight: float = 1.0
     commitment_reduction: str = "sum"
     face_graph: str = "edge"
+    gradient_estimator: str = "straight-through"
     decoder_widths: tuple[int, ...] = (512, 384, 384, 320)
     decoder_blocks: tuple[int, ...] = (3, 4, 6, 3)
     smoothing_kernel: tuple[float, ...] = (2.0, 10.0, 200.0, 10.0, 2.0)
@@ -107,6 +110,8 @@ class AutoencoderConfig:
             raise ValueError("smoothing_kernel must have an odd number of non-negative weights")
         if self.commitment_reduction not in ("sum", "mean"):
             raise ValueError(f"commitment_reduction must be 'sum' or 'mean', not {self.commitment_reduction!r}")
+        if self.gradient_estimator not in GRADIENT_ESTIMATORS:
+            raise ValueError(f"gradient_estimator must be one of {GRADIENT_ESTIMATORS}, not {self.gradient_estimator!r}")
         if self.face_graph not in FACE_GRAPHS:
             raise ValueError(f"face_graph must be one of {FACE_GRAPHS}, not {self.face_graph!r}")
         if not 0.0 <= self.dead_code_threshold < 1.0:
@@ -215,6 +220,7 @@ class MeshAutoencoder(nn.Module):
             kmeans_iters=config.kmeans_iters,
             dead_code_threshold=config.dead_code_threshold,
             commitment_reduction=config.commitment_reduction,
+            gradient_estimator=config.gradient_estimator,
         )
         self.decoder = ResNetDecoder(
             3 * config.code_dim, config.decoder_widths, config.decoder_blocks, config.levels

@@ -17,6 +17,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 from vector_quantize_pytorch import ResidualVQ
+from vector_quantize_pytorch.vector_quantize_pytorch import rotate_to
+
+#: How the encoder gets the decoder's gradient through the quantizer: the paper's
+#: straight-through copy, or the rotation trick (Fifty et al., ICLR 2025, "Restructuring Vector
+#: Quantization with the Rotation Trick"): z_hat as a rotation and rescaling of z, so the gradient
+#: reaching z is rotated like z_hat is, and its angle to the code reaches the encoder.
+GRADIENT_ESTIMATORS = ("straight-through", "rotation")
 
 
 class VertexResidualQuantizer(nn.Module):
@@ -36,6 +43,8 @@ class VertexResidualQuantizer(nn.Module):
             mean use is re-seeded from the batch's residuals (0 disables it).
         commitment_reduction: ``"sum"`` over the RQ levels (the paper's appendix) or ``"mean"``
             (the authors' code).
+        gradient_estimator: ``"straight-through"`` (the paper) or ``"rotation"`` (the rotation
+            trick, in training only; eval mode returns z_hat itself either way).
 
     Shapes:
         corner_features: ``(N, 3, dim)``, corner_vertex_ids: ``(N, 3)`` int64 (unique across the
@@ -53,12 +62,16 @@ class VertexResidualQuantizer(nn.Module):
         kmeans_iters: int,
         dead_code_threshold: float,
         commitment_reduction: str = "sum",
+        gradient_estimator: str = "straight-through",
     ):
         super().__init__()
         if commitment_reduction not in ("sum", "mean"):
             raise ValueError(f"commitment_reduction must be 'sum' or 'mean', not {commitment_reduction!r}")
+        if gradient_estimator not in GRADIENT_ESTIMATORS:
+            raise ValueError(f"gradient_estimator must be one of {GRADIENT_ESTIMATORS}, not {gradient_estimator!r}")
         self.dim, self.depth, self.codebook_size = dim, depth, codebook_size
         self.commitment_reduction = commitment_reduction
+        self.gradient_estimator = gradient_estimator
         self.rvq = ResidualVQ(
             dim=dim,
             num_quantizers=depth,
@@ -117,7 +130,11 @@ class VertexResidualQuantizer(nn.Module):
         # Straight-through: the decoder sees exactly z_hat (z - sg[z] is 0, not a rounding of
         # z + (z_hat - z)), the encoder gets the decoder's gradient as if z_hat were z (the
         # library's per-level estimator would pass it `depth` times).
-        quantized = z_hat + (z - z.detach()).to(z_hat.dtype)  # (U, dim)
+        if self.training and self.gradient_estimator == "rotation":
+            # Forward value z_hat up to rounding (~1e-7 relative); eval mode keeps it exact.
+            quantized = rotate_to(z, z_hat)  # (U, dim)
+        else:
+            quantized = z_hat + (z - z.detach()).to(z_hat.dtype)  # (U, dim)
 
         quantized = quantized[corner_to_vertex].reshape(n_faces, 3, self.dim)  # (N, 3, dim)
         codes = codes[0][corner_to_vertex].reshape(n_faces, 3, self.depth)  # (N, 3, depth)
