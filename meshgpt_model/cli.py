@@ -142,6 +142,7 @@ def train_autoencoder_cmd(
     face_graph: Annotated[Optional[str], typer.Option(help="Encoder graph: edge (faces sharing an edge; the paper, default) or vertex (faces sharing a vertex; the authors' code).")] = None,
     commitment_weight: Annotated[Optional[float], typer.Option(min=0.0, help="Weight of L_commit in the loss (default 1.0, the paper's).")] = None,
     commitment_reduction: Annotated[Optional[str], typer.Option(help="L_commit over the RQ levels: sum (the paper's appendix, default) or mean (the authors' code).")] = None,
+    gradient_estimator: Annotated[Optional[str], typer.Option(help="Gradient through the quantizer: straight-through (the paper's) or rotation (the rotation trick). Default: the preset's.")] = None,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "auto",
     compile: CompileOpt = False,
@@ -168,6 +169,8 @@ def train_autoencoder_cmd(
         _fail("--face-graph must be edge or vertex")
     if commitment_reduction not in (None, "sum", "mean"):
         _fail("--commitment-reduction must be sum or mean")
+    if gradient_estimator not in (None, "straight-through", "rotation"):
+        _fail("--gradient-estimator must be straight-through or rotation")
     config = _train_config("autoencoder", preset, **_run_length(max_steps, epochs, time_limit, eval_every),
                            batch_size=batch_size, grad_accum=grad_accum,
                            lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,
@@ -175,7 +178,7 @@ def train_autoencoder_cmd(
                            checkpoint_every=checkpoint_every, log_every=log_every,
                            precision=_precision(precision), compile=compile, num_workers=workers)
     model_options = {"face_graph": face_graph, "commitment_weight": commitment_weight,
-                     "commitment_reduction": commitment_reduction}
+                     "commitment_reduction": commitment_reduction, "gradient_estimator": gradient_estimator}
     try:
         trainer = train_autoencoder(data, out, preset, config, augment=augment, resume=resume, evaluate=evaluate,
                                     model_options={k: v for k, v in model_options.items() if v is not None})

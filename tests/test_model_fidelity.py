@@ -176,17 +176,20 @@ def test_train_autoencoder_cli_takes_face_graph_commitment_and_schedule(tokenize
     args = ["train", "autoencoder", "--data", str(tokenized), "--out", str(out), "--preset", "tiny", "--max-steps", "4",
             "--batch-size", "2", "--grad-accum", "1", "--device", "cpu", "--log-every", "1", "--lr", "1e-3",
             "--face-graph", "vertex", "--commitment-reduction", "mean", "--commitment-weight", "0.5",
-            "--schedule", "cosine", "--warmup-steps", "2", "--min-lr", "1e-4", "--weight-decay", "0.05"]
+            "--gradient-estimator", "rotation", "--schedule", "cosine", "--warmup-steps", "2", "--min-lr", "1e-4", "--weight-decay", "0.05"]
     r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     config = json.loads((out / "checkpoint" / "config.json").read_text())["config"]
     assert (config["face_graph"], config["commitment_reduction"], config["commitment_weight"]) == ("vertex", "mean", 0.5)
+    assert config["gradient_estimator"] == "rotation"
     train = TrainConfig.from_dict(json.loads((out / "train_config.json").read_text()))
     assert (train.schedule, train.warmup_steps, train.min_lr, train.weight_decay) == ("cosine", 2, 1e-4, 0.05)
     lrs = [float(row.split(",")[1]) for row in (out / "metrics.csv").read_text().splitlines()[1:]]
     assert lrs == pytest.approx([1e-3 * lr_factor(s, train) for s in range(1, 5)])
     bad = runner.invoke(app, [*args[:5], str(tmp_path / "x"), "--face-graph", "corner"])
     assert bad.exit_code == 2 and "--face-graph must be edge or vertex" in bad.output
+    bad = runner.invoke(app, [*args[:5], str(tmp_path / "y"), "--gradient-estimator", "gumbel"])
+    assert bad.exit_code == 2 and "--gradient-estimator must be straight-through or rotation" in bad.output
 
 
 # -- the gradient estimator: straight-through (the paper) or the rotation trick --------------------

@@ -126,7 +126,8 @@ class AutoencoderConfig:
     def preset(cls, name: str) -> AutoencoderConfig:
         """``"paper"``: the sizes above. ``"tiny"``: under a million parameters that train on a
         CPU in minutes (the mini benchmark, tests, smoke runs): same structure, 4,096 codes of 32,
-        nearest-code selection in training (``sample_temperature`` 0; see :data:`PRESETS`)."""
+        3 RQ levels per vertex (D = 9), nearest-code selection in training (``sample_temperature``
+        0) and the rotation trick (see :data:`PRESETS`)."""
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
         return PRESETS[name]
@@ -154,12 +155,17 @@ PRESETS = {
     # 9 coordinates of 7 bits each (a 32-wide first layer and a 64-wide decoder learned 3x slower),
     # 4,096 codes give 4096^2 = 16.8M code pairs per vertex for the 2.1M grid positions (256 codes:
     # 65,536 pairs, about 40 positions per axis), and codes are taken nearest-first in training
-    # (Gumbel sampling at 0.1 draws among near-equal codes of a dense 32-wide codebook).
+    # (Gumbel sampling at 0.1 draws among near-equal codes of a dense 32-wide codebook); three
+    # RQ levels per vertex (D = 9: two levels left 10 % of the vertex features' energy unquantized)
+    # and the rotation trick: 36.4 % held-out coordinates at step 1,000 against 30.0 % with the
+    # paper's two levels and straight-through (README "Choosing the tiny preset").
     "tiny": AutoencoderConfig(
         encoder_widths=(192, 192, 96),
         code_dim=32,
         codebook_size=4096,
+        rq_depth=3,
         sample_temperature=0.0,
+        gradient_estimator="rotation",
         decoder_widths=(128, 128, 128, 128),
         decoder_blocks=(1, 1, 1, 1),
     ),

@@ -155,7 +155,7 @@ class GPTConfig:
         the same with a context of 4802, so that training and generation reach the dataset's
         800-face limit (the paper's 4608 stop at 767 faces). ``"tiny"``: a
         CPU-sized model for tests and smoke runs, sized for the autoencoder's ``"tiny"`` preset
-        (codebook 4096, code_dim 32)."""
+        (codebook 4096, code_dim 32, D = 9)."""
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
         return PRESETS[name]
@@ -191,8 +191,10 @@ PRESETS = {
     # The paper's model with a context that holds the dataset's 800-face meshes whole: 6 x 800
     # codes + START + END = 4802 positions (the paper's 4608 hold 767 faces).
     "paper-800": GPTConfig(context_length=4802),
+    # The autoencoder's tiny preset: 4,096 codes of 32, D = 9; a context of 256 faces + START
+    # (the mini benchmark's shapes: median 132 faces, 93 % up to 256).
     "tiny": GPTConfig(
-        vocab_size=4097, code_dim=32, context_length=1536, n_layer=2, n_head=4, n_embd=128
+        vocab_size=4097, code_dim=32, codes_per_face=9, context_length=2305, n_layer=2, n_head=4, n_embd=128
     ),
 }
 
