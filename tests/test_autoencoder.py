@@ -157,7 +157,7 @@ def test_shapes_through_every_layer(box, sphere):
 
     out = model(batch)
     assert out["logits"].shape == (b, f, 9, c.levels)
-    assert out["codes"].shape == (b, f, 6) and (out["codes"][~batch["face_mask"]] == -1).all()
+    assert out["codes"].shape == (b, f, c.codes_per_face) and (out["codes"][~batch["face_mask"]] == -1).all()
     for key in ("loss", "recon_loss", "commit_loss", "triangle_accuracy"):
         assert out[key].shape == () and torch.isfinite(out[key])
 

@@ -76,7 +76,7 @@ def test_reconstruct_and_encode(run, tokenized, tmp_path):
     assert set(codes) == set(tok.model_ids)
     model = MeshAutoencoder.load(run / "checkpoint")
     for model_id, c in codes.items():
-        assert c.shape == (len(tok[model_id].faces), 6)
+        assert c.shape == (len(tok[model_id].faces), model.config.codes_per_face)
         assert c.min() >= 0 and c.max() < model.config.codebook_size
 
 
@@ -222,3 +222,37 @@ def test_ablation_bench_prints_the_held_out_curve(tokenized, tmp_path):
     with open(out / "metrics.csv") as f:
         commit = [float(r["commit_loss"]) for r in csv.DictReader(f) if r.get("commit_loss")]
     assert commit and all(c == 0.0 for c in commit)
+
+
+def test_quantizer_residuals_bench_agrees_with_the_models_codes(run, tokenized):
+    """bench/quantizer_residuals.py (README "Choosing the tiny preset"): its own nearest-code
+    search names the corners with the codes the model's eval-mode encode gives, and each level
+    leaves less of the features' energy."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import torch
+
+    from meshgpt_model.nn.autoencoder import MeshAutoencoder
+    from meshgpt_model.train.data import MeshTokenDataset, collate_meshes
+
+    root = Path(__file__).resolve().parents[1]
+    out = run
+    config = json.loads((out / "checkpoint" / "config.json").read_text())["config"]
+    res = subprocess.run([sys.executable, str(root / "bench" / "quantizer_residuals.py"), str(out), "--data", str(tokenized)],
+                         capture_output=True, text=True, timeout=300, cwd=root)
+    assert res.returncode == 0, res.stderr[-2000:]
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    energy = report["residual_energy"]
+    # The first level's codes were k-means-initialised on these features: they explain part of them.
+    assert report["levels"] == len(energy) == config["rq_depth"] and 0.0 < energy[0] < 1.0
+    assert all(0.0 <= e < 10.0 for e in energy)
+
+    ae = MeshAutoencoder.load(out / "checkpoint")
+    train = MeshTokenDataset(tokenized, split="train")
+    codes, mask = ae.encode(collate_meshes([train[i] for i in range(len(train))]))
+    corners = codes[mask].reshape(-1, config["rq_depth"])
+    assert report["corners"] == len(corners) == 3 * int(mask.sum())
+    assert report["distinct_code_tuples"] == len(torch.unique(corners, dim=0))

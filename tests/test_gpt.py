@@ -182,7 +182,7 @@ def test_from_autoencoder_copies_the_codebook():
     autoencoder = MeshAutoencoder(AutoencoderConfig.preset("tiny"))
     model = GPT.from_autoencoder(autoencoder, GPTConfig.preset("tiny"))
     c = model.config
-    assert (c.vocab_size, c.code_dim, c.codes_per_face) == (4097, 32, 6)
+    assert (c.vocab_size, c.code_dim, c.codes_per_face) == (4097, 32, 9)
     assert torch.equal(model.code_embeddings, autoencoder.quantizer.codebook)
     assert model.code_embeddings.data_ptr() != autoencoder.quantizer.codebook.data_ptr()  # a copy
     # A code's input is the projection of its own codebook vector e(t) (Sec. 3.2).

@@ -115,7 +115,7 @@ def test_sampler_decodes_codes_like_the_autoencoder(gpt, tokenized):
     mesh = TokenizedDataset(tokenized)[0]
     batch = collate_meshes([mesh_item(mesh.vertices, mesh.faces, mesh.adjacency)])
     codes = run.sequences(batch)[0].tolist()
-    assert len(codes) == 6 * len(mesh.faces)
+    assert len(codes) == run.gpt.config.codes_per_face * len(mesh.faces) == 9 * len(mesh.faces)
     v, f = tokens_to_mesh(run, codes + [run.gpt.config.end_token])
     c, m = run.autoencoder.encode(batch)
     rv, rf = soup_to_mesh(run.autoencoder.decode_codes(c, m)["coordinates"][0].numpy(), 128)
@@ -131,11 +131,12 @@ def test_long_sequences_train_as_windows(autoencoder, tokenized):
     from meshgpt_model.train.data import collate_meshes, mesh_item
 
     ae = MeshAutoencoder.load(autoencoder / "checkpoint")
-    config = dataclasses.replace(GPTConfig.preset("tiny").with_autoencoder(ae.config), context_length=61)
+    config = dataclasses.replace(GPTConfig.preset("tiny").with_autoencoder(ae.config), context_length=73)
     run = MeshGPTRun(ae, config).train()
     mesh = max(TokenizedDataset(tokenized), key=lambda m: len(m.faces))
-    assert 6 * len(mesh.faces) + 1 > 2 * config.context_length
-    assert run.window_stride() == 30  # half the context, whole faces
+    d = config.tokens_per_face  # 9: the tiny autoencoder's D
+    assert d * len(mesh.faces) + 1 > 2 * config.context_length
+    assert run.window_stride() == 36  # half the context (36.5), whole faces
     batch = collate_meshes([mesh_item(mesh.vertices, mesh.faces, mesh.adjacency)])
     seen = set()
     calls = []
@@ -151,7 +152,7 @@ def test_long_sequences_train_as_windows(autoencoder, tokenized):
         loss = run(batch)["loss"]
         assert torch.isfinite(loss) and loss.requires_grad
     for length, start in calls:
-        assert length == config.context_length and start % 6 == 0
+        assert length == config.context_length and start % d == 0
         seen.add(start)
     assert len(seen) > 1  # different windows are drawn
 

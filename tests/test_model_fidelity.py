@@ -37,8 +37,11 @@ def model_for(config: AutoencoderConfig = TINY, seed: int = 0) -> MeshAutoencode
 
 
 def test_decoder_sees_the_pre_update_vectors_of_the_returned_codes(batch):
-    # A high dead-code threshold makes the call re-seed codes as well as move them by EMA.
-    model = model_for(dataclasses.replace(TINY, dead_code_threshold=0.5)).train()
+    # A high dead-code threshold makes the call re-seed codes as well as move them by EMA;
+    # straight-through, so that the decoder input is z_hat exactly (the rotation trick's is
+    # z_hat up to rounding, checked at the end).
+    config = dataclasses.replace(TINY, dead_code_threshold=0.5, gradient_estimator="straight-through")
+    model = model_for(config).train()
     model(batch)  # k-means initialisation
     seen = {}
     model.decoder.register_forward_pre_hook(lambda m, args: seen.__setitem__("emb", args[0].detach().clone()))
@@ -48,9 +51,12 @@ def test_decoder_sees_the_pre_update_vectors_of_the_returned_codes(batch):
     after = model.quantizer.codebook.detach()
     assert not torch.equal(before, after)  # the call did update the codebook
     mask = batch["face_mask"]
-    codes = out["codes"][mask].view(-1, 3, TINY.rq_depth)  # (N, 3, 2)
+    codes = out["codes"][mask].view(-1, 3, TINY.rq_depth)  # (N, 3, depth)
     n = codes.shape[0]
-    expected = (before[codes[..., 0]] + before[codes[..., 1]]).reshape(n, 3 * TINY.code_dim)
+    expected = before[codes[..., 0]]
+    for level in range(1, TINY.rq_depth):
+        expected = expected + before[codes[..., level]]
+    expected = expected.reshape(n, 3 * TINY.code_dim)
     assert torch.equal(seen["emb"][mask], expected)  # exactly, not within rounding
     # L_commit = sum over levels of mean || z - z_hat^(d) ||^2, z the mean corner feature per vertex.
     corners = seen["corners"].double().numpy()  # (N, 3, d)
@@ -62,10 +68,21 @@ def test_decoder_sees_the_pre_update_vectors_of_the_returned_codes(batch):
     vertex_codes = np.zeros((len(uniq), TINY.rq_depth), dtype=np.int64)
     vertex_codes[inv] = codes.reshape(-1, TINY.rq_depth).numpy()
     e = before.double().numpy()
-    level1 = e[vertex_codes[:, 0]]
-    level2 = level1 + e[vertex_codes[:, 1]]
-    commit = ((z - level1) ** 2).mean() + ((z - level2) ** 2).mean()
+    partial, commit = 0.0, 0.0
+    for level in range(TINY.rq_depth):
+        partial = partial + e[vertex_codes[:, level]]
+        commit += ((z - partial) ** 2).mean()
     assert float(out["commit_loss"].detach()) == pytest.approx(commit, rel=1e-4)
+
+    # The same with the tiny preset's rotation trick: the decoder input equals it within rounding.
+    rotation = model_for(dataclasses.replace(config, gradient_estimator="rotation")).train()
+    rotation.load_state_dict(model.state_dict())
+    rotation.decoder.register_forward_pre_hook(lambda m, args: seen.__setitem__("rot", args[0].detach().clone()))
+    before = rotation.quantizer.codebook.detach().clone()
+    out = rotation(batch)
+    codes = out["codes"][mask].view(-1, 3, TINY.rq_depth)
+    expected = sum(before[codes[..., level]] for level in range(TINY.rq_depth)).reshape(n, 3 * TINY.code_dim)
+    assert torch.allclose(seen["rot"][mask], expected, atol=1e-5)
 
 
 def test_eval_mode_decodes_a_meshs_codes_like_decode_codes(batch):
