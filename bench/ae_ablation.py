@@ -41,6 +41,8 @@ def main() -> None:
     ap.add_argument("--data", type=Path, required=True, help="A tokenized dataset with a test split.")
     ap.add_argument("--out", type=Path, required=True, help="Run directory (metrics.csv, checkpoint).")
     ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--minutes", type=float, default=None,
+                    help="Also stop after this much training wall clock (the mini benchmark's AE_MINUTES).")
     ap.add_argument("--eval-every", type=int, default=500)
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON", help="A model field of the preset.")
@@ -69,7 +71,8 @@ def main() -> None:
         options[field] = tuple(parsed) if isinstance(parsed, list) else parsed
     if args.no_quantizer:
         quantizer.VertexResidualQuantizer._forward = _unquantized
-    config = train_config("autoencoder", args.preset, max_steps=args.steps, eval_every=args.eval_every,
+    config = train_config("autoencoder", args.preset, max_steps=args.steps, time_limit=args.minutes,
+                          eval_every=args.eval_every,
                           checkpoint_every=10 ** 9, seed=args.seed, lr=args.lr,
                           batch_size=args.batch_size, schedule=args.schedule, min_lr=args.min_lr, device="cpu")
     start = time.perf_counter()
