@@ -241,8 +241,12 @@ def _ours_gpt(size: dict):
     from meshgpt_model.nn.gpt import GPT, GPTConfig
 
     preset, n_layer, n_embd, n_head = size["ours"]
-    config = dataclasses.replace(GPTConfig.preset(preset), n_layer=n_layer, n_embd=n_embd, n_head=n_head,
-                                 vocab_size=size["codebook"] + 1)
+    # 6 codes per face like the peer's 2-quantizer autoencoder (our tiny preset now reads 9), and
+    # the peer's context where it is set smaller than the preset's.
+    base = GPTConfig.preset(preset)
+    context = min(base.context_length, size["theirs"]["max_seq_len"] + 2)
+    config = dataclasses.replace(base, n_layer=n_layer, n_embd=n_embd, n_head=n_head, codes_per_face=6,
+                                 context_length=context, vocab_size=size["codebook"] + 1)
     model = GPT(config, code_embeddings=torch.randn(size["codebook"], config.code_dim))
     return model, model.num_parameters()
 

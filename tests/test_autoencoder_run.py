@@ -226,8 +226,8 @@ def test_ablation_bench_prints_the_held_out_curve(tokenized, tmp_path):
 
 def test_quantizer_residuals_bench_agrees_with_the_models_codes(run, tokenized):
     """bench/quantizer_residuals.py (README "Choosing the tiny preset"): its own nearest-code
-    search names the corners with the codes the model's eval-mode encode gives, and each level
-    leaves less of the features' energy."""
+    search (float64) leaves, after the last level, the residual the model's eval-mode quantizer
+    leaves (code indices may differ: a barely trained codebook holds duplicate vectors)."""
     import json
     import subprocess
     import sys
@@ -251,8 +251,17 @@ def test_quantizer_residuals_bench_agrees_with_the_models_codes(run, tokenized):
     assert all(0.0 <= e < 10.0 for e in energy)
 
     ae = MeshAutoencoder.load(out / "checkpoint")
+    q = ae.quantizer
     train = MeshTokenDataset(tokenized, split="train")
-    codes, mask = ae.encode(collate_meshes([train[i] for i in range(len(train))]))
-    corners = codes[mask].reshape(-1, config["rq_depth"])
-    assert report["corners"] == len(corners) == 3 * int(mask.sum())
-    assert report["distinct_code_tuples"] == len(torch.unique(corners, dim=0))
+    batch = ae._prepare(collate_meshes([train[i] for i in range(len(train))]))
+    mask = batch["face_mask"]
+    ids = (torch.arange(mask.shape[0])[:, None, None] * batch["vertices"].shape[1] + batch["faces"])[mask]
+    with torch.no_grad():
+        corners = ae._encode(batch).reshape(-1, 3, q.dim)
+        z, corner_to_vertex = q.vertex_means(corners, ids)  # (U, d)
+        quantized, codes, _ = q(corners, ids)  # eval mode: nearest codes, z_hat per corner
+    z_hat = torch.zeros_like(z).index_copy_(0, corner_to_vertex, quantized.reshape(-1, q.dim))  # (U, d)
+    model_energy = float(((z - z_hat) ** 2).sum() / (z ** 2).sum())
+    assert energy[-1] == pytest.approx(model_energy, rel=1e-3, abs=1e-5)
+    assert report["corners"] == 3 * int(mask.sum()) == codes.shape[0] * 3
+    assert 1 <= report["distinct_code_tuples"] <= report["corners"]

@@ -86,7 +86,8 @@ def test_presets_and_config_round_trip():
     assert paper.max_generated_faces == 767  # 6 * 767 + 1 <= 4608
     assert paper.with_coordinates().vocab_size == 129 and paper.with_coordinates().tokens_per_face == 9
     tiny = GPTConfig.preset("tiny")
-    assert tiny.n_layer == 2 and tiny.n_embd <= 128 and 1024 <= tiny.context_length <= 2048
+    assert tiny.n_layer == 2 and tiny.n_embd <= 128 and tiny.codes_per_face == 9  # the tiny autoencoder's D
+    assert tiny.max_generated_faces == 256 and tiny.context_length == 9 * 256 + 1
     for config in (paper, tiny, COORDS):
         d = json.loads(json.dumps(config.to_dict()))
         assert GPTConfig.from_dict(d) == config

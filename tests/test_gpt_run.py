@@ -175,7 +175,7 @@ def test_beam_samples_with_one_seed_differ_and_repeat(gpt, tmp_path, monkeypatch
     assert len(runs[0]) == 3 and len(set(runs[0])) == 3  # distinct
     assert runs[1] == runs[0]  # reproducible
     records = [json.loads(x) for x in (tmp_path / "a" / "manifest.jsonl").read_text().splitlines()]
-    assert all(rec["beam"] == 3 and rec["tokens"] <= 6 * 6 + 1 for rec in records)
+    assert all(rec["beam"] == 3 and rec["tokens"] <= 6 * 9 + 1 for rec in records)  # 6 faces of D = 9 + END
 
 
 def test_sample_defaults_to_beam_sampling_of_width_6(gpt, tmp_path):

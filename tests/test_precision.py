@@ -160,9 +160,12 @@ def test_throughput_columns_in_metrics(runs, tokenized, tmp_path, monkeypatch):
     # Faces per step against the data: 2 meshes a step; at most the data's 2 largest meshes' faces.
     ds = TokenizedDataset(tokenized)
     faces = sorted(len(ds[i].faces) for i in range(len(ds)))
-    # tokens per step <= faces x 6 + 1 (END) per mesh: tokens/s / faces/s is at most 6 + 1/face.
+    # tokens per step <= faces x D + 1 (END) per mesh: tokens/s / faces/s is at most D + 1/face.
+    from meshgpt_model.nn.autoencoder import AutoencoderConfig
+
+    d = AutoencoderConfig.preset("tiny").codes_per_face  # 9
     for r in gpt_rows:
-        assert float(r["tokens_per_s"]) / float(r["faces_per_s"]) <= 6 + 1 / faces[0] + 1e-9
+        assert float(r["tokens_per_s"]) / float(r["faces_per_s"]) <= d + 1 / faces[0] + 1e-9
     from meshgpt_model.train import loop as training
     from meshgpt_model.train.gpt_run import MeshGPTRun, train_gpt
 
