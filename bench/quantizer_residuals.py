@@ -20,7 +20,7 @@ from pathlib import Path
 def residuals(run: Path, data: Path, split: str, batch_size: int = 16) -> dict:
     import torch
 
-    from meshgpt_model.nn.autoencoder import MeshAutoencoder
+    from meshgpt_model.nn.autoencoder import MeshAutoencoder, corner_vertex_ids
     from meshgpt_model.train.autoencoder_run import checkpoint_of
     from meshgpt_model.train.data import MeshTokenDataset, collate_meshes
 
@@ -35,10 +35,7 @@ def residuals(run: Path, data: Path, split: str, batch_size: int = 16) -> dict:
     with torch.no_grad():
         for start in range(0, len(dataset), batch_size):
             batch = ae._prepare(collate_meshes([dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]))
-            mask = batch["face_mask"]
-            row = torch.arange(mask.shape[0])[:, None, None]
-            vertex_ids = (row * batch["vertices"].shape[1] + batch["faces"])[mask]  # (N, 3)
-            z, corner_to_vertex = q.vertex_means(ae._encode(batch).reshape(-1, 3, q.dim), vertex_ids)
+            z, corner_to_vertex = q.vertex_means(ae._encode(batch).reshape(-1, 3, q.dim), corner_vertex_ids(batch))
             r, codes = z.double(), []
             energy[0] += float((r ** 2).sum())
             for level in range(q.depth):

@@ -235,7 +235,7 @@ def test_quantizer_residuals_bench_agrees_with_the_models_codes(run, tokenized):
 
     import torch
 
-    from meshgpt_model.nn.autoencoder import MeshAutoencoder
+    from meshgpt_model.nn.autoencoder import MeshAutoencoder, corner_vertex_ids
     from meshgpt_model.train.data import MeshTokenDataset, collate_meshes
 
     root = Path(__file__).resolve().parents[1]
@@ -255,7 +255,7 @@ def test_quantizer_residuals_bench_agrees_with_the_models_codes(run, tokenized):
     train = MeshTokenDataset(tokenized, split="train")
     batch = ae._prepare(collate_meshes([train[i] for i in range(len(train))]))
     mask = batch["face_mask"]
-    ids = (torch.arange(mask.shape[0])[:, None, None] * batch["vertices"].shape[1] + batch["faces"])[mask]
+    ids = corner_vertex_ids(batch)
     with torch.no_grad():
         corners = ae._encode(batch).reshape(-1, 3, q.dim)
         z, corner_to_vertex = q.vertex_means(corners, ids)  # (U, d)

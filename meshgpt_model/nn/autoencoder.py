@@ -199,6 +199,17 @@ def face_coordinates(vertices: torch.Tensor, faces: torch.Tensor, face_mask: tor
     return coords.masked_fill(~face_mask[..., None], -1)
 
 
+def corner_vertex_ids(batch: dict) -> torch.Tensor:
+    """The vertex of every real face's corners, numbered uniquely across the batch (mesh ``b``'s
+    vertex ``v`` is ``b * V + v``): what the quantizer averages corner features over.
+
+    Shapes: faces ``(B, F, 3)``, face_mask ``(B, F)`` -> ``(N, 3)`` int64, packed row-major.
+    """
+    mask = batch["face_mask"]
+    row = torch.arange(mask.shape[0], device=mask.device)[:, None, None]
+    return (row * batch["vertices"].shape[1] + batch["faces"])[mask]
+
+
 class MeshAutoencoder(nn.Module):
     """MeshGPT's vocabulary learner: graph encoder, per-vertex residual VQ, ResNet decoder.
 
@@ -274,12 +285,8 @@ class MeshAutoencoder(nn.Module):
         return self.encoder(x, edge_index)  # (N, 576)
 
     def _quantize(self, batch: dict, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        mask = batch["face_mask"]
-        n_vertices = batch["vertices"].shape[1]
-        row = torch.arange(mask.shape[0], device=mask.device)[:, None, None]
-        vertex_ids = (row * n_vertices + batch["faces"])[mask]  # (N, 3) unique across the batch
         corners = z.reshape(-1, 3, self.config.code_dim)  # (N, 3, 192)
-        return self.quantizer(corners, vertex_ids)  # (N, 3, 192), (N, 3, 2), ()
+        return self.quantizer(corners, corner_vertex_ids(batch))  # (N, 3, 192), (N, 3, 2), ()
 
     def _decode(self, quantized: torch.Tensor, face_mask: torch.Tensor) -> torch.Tensor:
         """Decoder over the sequence of face embeddings. (N, 3, d) packed -> (B, F, 9, levels)."""

@@ -101,6 +101,15 @@ class MeshTokenDataset(Dataset):
         return augmented_tokens(mesh.float_vertices, mesh.float_faces, rng, self.data.levels)
 
 
+def batch_item(batch: dict, b: int) -> dict:
+    """Mesh ``b`` of a :func:`collate_meshes` batch as an item again (its padding cut off), so
+    that ``collate_meshes([batch_item(batch, b)])`` is that mesh as a batch of one."""
+    cut = {"vertices": "vertex_counts", "faces": "face_counts", "adjacency": "adjacency_counts"}
+    item = {key: batch[key][b, : int(batch[count][b])] for key, count in cut.items()}
+    item["index"] = int(batch["index"][b])
+    return item
+
+
 def collate_meshes(items: list[dict]) -> dict:
     """Pad a batch: ``vertices (B, Vmax, 3)``, ``faces (B, Fmax, 3)``, ``adjacency (B, Emax, 2)``
     filled with -1 past each mesh's length, plus ``vertex_counts``, ``face_counts``,

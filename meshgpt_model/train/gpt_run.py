@@ -19,7 +19,7 @@ from meshgpt_data.toolkit.export import obj_text
 from ..nn.autoencoder import MeshAutoencoder
 from ..nn.gpt import GPT, GPTConfig, collate_examples, training_example, training_windows
 from .autoencoder_run import MERGE_DISTANCE, checkpoint_of, soup_to_mesh
-from .data import MeshTokenDataset, collate_meshes, mesh_item
+from .data import MeshTokenDataset, batch_item, collate_meshes, mesh_item
 from .loop import Evaluator, TrainConfig, Trainer, autocast, compile_model, init_distributed, load_weights, resolve_device
 
 RUN_FORMAT = "meshgpt-gpt-run"
@@ -58,7 +58,7 @@ class MeshGPTRun(nn.Module):
         return self.gpt.config.tokens_per_face
 
     def sequences(self, batch: dict, cache: bool = False) -> list[torch.Tensor]:
-        """Each mesh's token sequence (without START/END): codes (F * 6) or coordinates (F * 9).
+        """Each mesh's token sequence (without START/END): codes (F * D) or coordinates (F * 9).
         With ``cache`` and a ``draw`` in the batch, codes come from (and go to) the code cache."""
         mask = batch["face_mask"]
         if self.gpt.config.tokens == "codes" and cache and "draw" in batch:
@@ -72,15 +72,11 @@ class MeshGPTRun(nn.Module):
         return [coords[b][mask[b]].reshape(-1) for b in range(len(coords))]
 
     def _cached_codes(self, batch: dict, b: int) -> torch.Tensor:
-        """Mesh ``b``'s code sequence, encoded alone on a cache miss. (F * 6,) int64."""
+        """Mesh ``b``'s code sequence, encoded alone on a cache miss. (F * D,) int64."""
         key = (int(batch["index"][b]), int(batch["draw"][b]))
         if key not in self._code_cache:
-            n_faces, n_vertices = int(batch["face_counts"][b]), int(batch["vertex_counts"][b])
-            n_adjacency = int(batch["adjacency_counts"][b])
-            one = mesh_item(batch["vertices"][b, :n_vertices].cpu().numpy(), batch["faces"][b, :n_faces].cpu().numpy(),
-                            batch["adjacency"][b, :n_adjacency].cpu().numpy())
             with torch.no_grad():
-                codes, mask = self.autoencoder.encode(collate_meshes([one]))  # (1, F, 6)
+                codes, mask = self.autoencoder.encode(collate_meshes([batch_item(batch, b)]))  # (1, F, D)
             dtype = torch.int16 if self.autoencoder.config.codebook_size <= 2 ** 15 else torch.int32
             self._code_cache[key] = codes[0][mask[0]].reshape(-1).to("cpu", dtype)
         return self._code_cache[key].to(batch["face_mask"].device, torch.int64)
