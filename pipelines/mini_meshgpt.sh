@@ -9,9 +9,10 @@
 #   bash pipelines/mini_meshgpt.sh OUT
 #
 # Budget knobs (environment): COUNT models per category (100), ANGLES dissolve sweep in degrees
-# (a coarse 12-angle sweep; the full default is 1-60), AE_MINUTES (16) and GPT_MINUTES (10, for
-# each GPT) of training wall clock, AUGMENT_DRAWS (8: each GPT cycles 8 augmentations per
-# mesh, so the codes GPT encodes each once and reads cached codes after), NUM_SAMPLES (64),
+# (a coarse 12-angle sweep; the full default is 1-60), AE_MINUTES (20) and GPT_MINUTES (8, for
+# each GPT) of training wall clock, AUGMENT_DRAWS (0: a fresh augmentation every epoch; N > 0
+# cycles N per mesh and caches the codes GPT's codes, which saves the frozen encoder's ~5 % of
+# a step), NUM_SAMPLES (64),
 # SAMPLE_ARGS (extra `sample` options; empty: the CLI's default sampling), TEST_FRACTION (0.2),
 # DEVICE (cpu), BATCH_SIZE (empty: the tiny preset's), GRID_ROWS (8 samples in grid.png).
 # Each finished stage leaves OUT/.done/<stage> holding its seconds; a rerun skips finished
@@ -21,9 +22,9 @@ set -euo pipefail
 out="${1:?usage: bash pipelines/mini_meshgpt.sh OUT}"
 count="${COUNT:-100}"
 angles="${ANGLES:-1,2,3,4,6,8,11,15,20,30,45,60}"
-ae_minutes="${AE_MINUTES:-16}"
-gpt_minutes="${GPT_MINUTES:-10}"
-augment_draws="${AUGMENT_DRAWS:-8}"
+ae_minutes="${AE_MINUTES:-20}"
+gpt_minutes="${GPT_MINUTES:-8}"
+augment_draws="${AUGMENT_DRAWS:-0}"
 num="${NUM_SAMPLES:-64}"
 test_fraction="${TEST_FRACTION:-0.2}"
 device="${DEVICE:-cpu}"

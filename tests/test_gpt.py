@@ -23,6 +23,7 @@ from meshgpt_model.nn.gpt import (
     GPTConfig,
     KVCache,
     collate_examples,
+    length_groups,
     sequence_faces,
     training_example,
     training_windows,
@@ -139,6 +140,67 @@ def test_logits_shape_and_loss_ignores_padding(config):
     assert model(inputs, all_ignored)[1].item() == 0.0
     with pytest.raises(ValueError, match="context"):
         model(torch.zeros(1, config.context_length + 1, dtype=torch.long))
+
+
+@BOTH
+def test_training_loss_without_logits_matches_the_full_output(config):
+    """logits=False runs the output layer only where a target is scored: the same loss (mean and
+    sum) and the same gradients as the full (B, T, V) output."""
+    model = make_model(config).train()
+    inputs, targets = collate_examples([training_example(random_sequence(config, f, f), config) for f in (5, 2, 3)])
+    targets[0, 3] = -1  # an ignored target inside a sequence, besides the padding
+    full_logits, full = model(inputs, targets)
+    full.backward()
+    want = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    model.zero_grad()
+    no_logits, loss = model(inputs, targets, logits=False)
+    loss.backward()
+    assert no_logits is None and torch.allclose(loss, full, atol=1e-6)
+    for n, p in model.named_parameters():
+        if n in want:
+            assert torch.allclose(p.grad, want[n], atol=1e-6), n
+    keep = targets != -1
+    summed = model(inputs, targets, logits=False, reduction="sum")[1]
+    assert torch.allclose(summed, F.cross_entropy(full_logits[keep], targets[keep], reduction="sum"), rtol=1e-5)
+    with pytest.raises(ValueError, match="reduction"):
+        model(inputs, targets, reduction="none")
+    with pytest.raises(ValueError, match="needs targets"):
+        model(inputs, logits=False)
+
+
+def _group_cost(lengths, group, overhead):
+    t = max(lengths[i] for i in group)
+    return len(group) * t * (t + overhead) + overhead * overhead
+
+
+def _set_partitions(items):
+    if not items:
+        yield []
+        return
+    first, rest = items[0], items[1:]
+    for part in _set_partitions(rest):
+        for k in range(len(part)):
+            yield part[:k] + [[first] + part[k]] + part[k + 1:]
+        yield [[first]] + part
+
+
+def test_length_groups_is_the_cheapest_partition():
+    """Against brute force over every set partition (not only the runs of the sorted order the
+    dynamic programme searches): the same minimum cost; every example exactly once; deterministic."""
+    g = torch.Generator().manual_seed(0)
+    for trial in range(40):
+        n = 1 + trial % 7
+        lengths = torch.randint(1, 300, (n,), generator=g).tolist()
+        overhead = [0, 16, 64, 256, 2048][trial % 5]
+        groups = length_groups(lengths, overhead)
+        assert sorted(i for grp in groups for i in grp) == list(range(n))
+        got = sum(_group_cost(lengths, grp, overhead) for grp in groups)
+        best = min(sum(_group_cost(lengths, grp, overhead) for grp in part) for part in _set_partitions(list(range(n))))
+        assert got == best, (lengths, overhead, groups)
+        assert length_groups(lengths, overhead) == groups
+    assert length_groups([10, 30, 20], 0) == [[1], [2], [0]]  # no call overhead: one by one, longest first
+    assert length_groups([10, 300, 11], 10 ** 6) == [[1, 2, 0]]  # a huge one: one batch, longest first
+    assert length_groups([], 5) == []
 
 
 # -------------------------------------------------------------------------------------------------

@@ -157,6 +157,38 @@ def test_long_sequences_train_as_windows(autoencoder, tokenized):
     assert len(seen) > 1  # different windows are drawn
 
 
+def test_length_groups_give_the_one_batch_loss_and_gradients(autoencoder, tokenized):
+    """A training step runs its examples in length groups (length_groups): the loss and every
+    gradient equal those of the batch padded to its longest example in one call."""
+    from meshgpt_model.nn.gpt import GPTConfig
+    from meshgpt_model.nn.autoencoder import MeshAutoencoder
+    from meshgpt_model.train.data import MeshTokenDataset, collate_meshes
+
+    ae = MeshAutoencoder.load(autoencoder / "checkpoint")
+    torch.manual_seed(0)
+    run = MeshGPTRun(ae, GPTConfig.preset("tiny").with_autoencoder(ae.config)).train()
+    dataset = MeshTokenDataset(tokenized, split=["train"])
+    batch = collate_meshes([dataset[i] for i in range(min(6, len(dataset)))])
+    assert len(set(batch["face_counts"].tolist())) > 1  # lengths differ, so grouping matters
+    results = {}
+    for name, overhead in (("groups", 0), ("one_batch", 10 ** 9)):
+        run.group_overhead = lambda device, o=overhead: o
+        torch.manual_seed(1)  # the same windows
+        run.zero_grad()
+        out = run(batch)
+        out["loss"].backward()
+        results[name] = (out, {n: p.grad.clone() for n, p in run.gpt.named_parameters() if p.grad is not None})
+    (grouped, g_grads), (whole, w_grads) = results["groups"], results["one_batch"]
+    assert grouped["tokens"] == whole["tokens"] == int(batch["face_counts"].sum()) * run.per_face + len(batch["face_counts"])
+    assert torch.allclose(grouped["loss"], whole["loss"], atol=1e-5)
+    assert g_grads.keys() == w_grads.keys() and g_grads
+    for n in g_grads:
+        assert torch.allclose(g_grads[n], w_grads[n], atol=1e-6, rtol=1e-4), n
+    del run.group_overhead
+    assert run.group_overhead(torch.device("cpu")) == 256
+    assert run.group_overhead(torch.device("meta")) == run.gpt.config.context_length
+
+
 def test_beam_samples_with_one_seed_differ_and_repeat(gpt, tmp_path, monkeypatch):
     # Issue 13, bug 2: `--beam N --num M` wrote M identical meshes. The token sequences are
     # compared (a 4-step autoencoder decodes many sequences to the same few faces).
@@ -247,3 +279,22 @@ def test_augment_draws_cycle_and_cache_codes_resuming_exactly(gpt, autoencoder, 
     a = MeshGPTRun.load(tmp_path / "straight").gpt.state_dict()
     b = MeshGPTRun.load(tmp_path / "resumed").gpt.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_gpt_step_profile_bench_reports_its_parts(autoencoder, tokenized):
+    """bench/gpt_step_profile.py runs on the user's data and its figures hang together."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "bench" / "gpt_step_profile.py"
+    r = subprocess.run([sys.executable, str(script), "--data", str(tokenized), "--autoencoder", str(autoencoder),
+                        "--batches", "1", "--batch-size", "2", "--threads", "1"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    seconds = out["seconds_median"]
+    assert set(seconds) == {"augment", "encode_one_by_one", "encode_batched", "gpt_step", "gpt_step_one_padded_batch",
+                            "gpt_step_one_padded_batch_all_logits"}
+    assert all(v > 0 for v in seconds.values())
+    assert out["gpt_step_tokens_per_s"] == round(out["tokens_per_batch_median"] / seconds["gpt_step"])
+    assert out["tokens_per_batch_median"] > 0 and out["batch_size"] == 2

@@ -31,7 +31,7 @@ def test_mini_pipeline_runs_resumes_and_summarises(decimated, tmp_path):
         (out / ".done" / stage).write_text("0")
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
            "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}", "PYTHON": sys.executable,
-           "AE_MINUTES": "0.05", "GPT_MINUTES": "0.05", "NUM_SAMPLES": "2", "SAMPLE_ARGS": "--beam 0 --batch-size 2", "BATCH_SIZE": "1", "GRID_ROWS": "1"}
+           "AE_MINUTES": "0.05", "GPT_MINUTES": "0.05", "NUM_SAMPLES": "2", "SAMPLE_ARGS": "--beam 0 --batch-size 2 --max-faces 8", "BATCH_SIZE": "1", "GRID_ROWS": "1"}
     r = subprocess.run(["bash", str(ROOT / "pipelines" / "mini_meshgpt.sh"), str(out)], env=env,
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]

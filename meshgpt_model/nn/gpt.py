@@ -265,6 +265,34 @@ def collate_examples(examples: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> t
     return inputs, targets
 
 
+def length_groups(lengths: Sequence[int], overhead: int) -> list[list[int]]:
+    """Split a batch's examples into groups of similar length, each to run padded to its own
+    longest (fewer padded positions and less quadratic attention than one batch padded to the
+    longest of all). Indices into ``lengths``, longest first, so the groups and their order are a
+    function of the lengths alone (deterministic, resumable).
+
+    The split minimises sum_g n_g T_g (T_g + overhead), ``n_g`` examples of longest ``T_g``
+    (attention grows with T^2, the rest of the model with T; ``overhead`` in positions, the
+    relative weight of the linear part), plus ``overhead^2`` per group for the cost of one more
+    call; exact, by dynamic programming over the sorted lengths.
+    """
+    order = sorted(range(len(lengths)), key=lambda i: (-lengths[i], i))
+    n = len(order)
+    best = [0.0] + [float("inf")] * n  # best[k]: cost of grouping order[:k]
+    cut = [0] * (n + 1)
+    for k in range(1, n + 1):
+        for j in range(k):  # the last group is order[j:k], longest order[j]
+            t = lengths[order[j]]
+            c = best[j] + (k - j) * t * (t + overhead) + overhead * overhead
+            if c < best[k]:
+                best[k], cut[k] = c, j
+    groups, k = [], n
+    while k > 0:
+        groups.append(order[cut[k]:k])
+        k = cut[k]
+    return groups[::-1]
+
+
 def sequence_faces(sequence: Sequence[int], config: GPTConfig) -> tuple[torch.Tensor, bool]:
     """A generated sequence as whole faces: ``(N, D)`` int64 and whether it ended with END.
 
@@ -510,8 +538,10 @@ class GPT(nn.Module):
         positions: torch.Tensor,
         cache: KVCache | None = None,
         key_valid: torch.Tensor | None = None,
+        head: bool = True,
     ) -> torch.Tensor:
-        """Logits of ``idx (B, T)`` at absolute ``positions (B, T)`` -> ``(B, T, V)``.
+        """Logits of ``idx (B, T)`` at absolute ``positions (B, T)`` -> ``(B, T, V)``; with
+        ``head=False`` the final hidden states ``(B, T, C)`` (after ``ln_f``) instead.
 
         ``cache``: earlier columns, extended by these. ``key_valid (B, Tk)`` bool over all columns
         (cached + these): False for left padding, which no real column attends to.
@@ -535,7 +565,8 @@ class GPT(nn.Module):
             x = block(x, attn_mask, cache, i)
         if cache is not None:
             cache.advance(t)
-        return self.lm_head(self.ln_f(x))  # (B, T, V)
+        x = self.ln_f(x)
+        return self.lm_head(x) if head else x  # (B, T, V) or (B, T, C)
 
     def forward(
         self,
@@ -543,7 +574,9 @@ class GPT(nn.Module):
         targets: torch.Tensor | None = None,
         start_position: int | torch.Tensor = 0,
         cache: KVCache | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        logits: bool = True,
+        reduction: str = "mean",
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """Next-token logits and loss.
 
         Args:
@@ -555,23 +588,35 @@ class GPT(nn.Module):
             cache: a :class:`KVCache` holding earlier columns of these sequences (then
                 ``start_position`` should be ``cache.length``) and extended by these.
 
-        Returns ``logits (B, T, V)`` and the mean cross-entropy over targets != -1 (None without
-        targets; 0 when every target is ignored).
+            logits: False (training) returns no logits and runs the output layer only at the
+                positions with a target (padding and ignored targets skip the ``V``-way layer
+                and its softmax; the loss is the same).
+            reduction: "mean" (over targets != -1) or "sum" (to add batches of several calls).
+
+        Returns ``logits (B, T, V)`` (None with ``logits=False``) and the cross-entropy over
+        targets != -1 (None without targets; 0 when every target is ignored).
         """
+        if reduction not in ("mean", "sum"):
+            raise ValueError(f"reduction must be 'mean' or 'sum', not {reduction!r}")
+        if not logits and targets is None:
+            raise ValueError("logits=False needs targets: there would be nothing to return")
         b, t = tokens.shape
         if t > self.config.context_length:
             raise ValueError(f"{t} positions exceed the context of {self.config.context_length}")
         start = torch.as_tensor(start_position, dtype=torch.long, device=tokens.device).reshape(-1, 1)
         positions = start + torch.arange(t, device=tokens.device)[None, :]  # (B or 1, T)
-        logits = self._run(tokens, positions.expand(b, t), cache)  # (B, T, V)
-        loss = None
-        if targets is not None:
-            flat = targets.reshape(-1)
-            total = F.cross_entropy(
-                logits.reshape(-1, logits.shape[-1]).float(), flat, ignore_index=IGNORE, reduction="sum"
-            )
-            loss = total / (flat != IGNORE).sum().clamp_min(1)
-        return logits, loss
+        out = self._run(tokens, positions.expand(b, t), cache, head=logits)  # (B, T, V) or (B, T, C)
+        if targets is None:
+            return out, None
+        flat = targets.reshape(-1)
+        scored = flat != IGNORE
+        if logits:
+            scores, kept = out.reshape(-1, out.shape[-1]), flat
+        else:
+            scores, kept = self.lm_head(out.reshape(-1, out.shape[-1])[scored]), flat[scored]
+        total = F.cross_entropy(scores.float(), kept, ignore_index=IGNORE, reduction="sum")
+        loss = total if reduction == "sum" else total / scored.sum().clamp_min(1)
+        return (out if logits else None), loss
 
     # ---------------------------------------------------------------------------------------
     # Generation

@@ -17,7 +17,7 @@ from torch import nn
 from meshgpt_data.toolkit.export import obj_text
 
 from ..nn.autoencoder import MeshAutoencoder
-from ..nn.gpt import GPT, GPTConfig, collate_examples, training_example, training_windows
+from ..nn.gpt import GPT, GPTConfig, collate_examples, length_groups, training_example, training_windows
 from .autoencoder_run import MERGE_DISTANCE, checkpoint_of, soup_to_mesh
 from .data import MeshTokenDataset, batch_item, collate_meshes, mesh_item
 from .loop import Evaluator, TrainConfig, Trainer, autocast, compile_model, init_distributed, load_weights, resolve_device
@@ -81,6 +81,14 @@ class MeshGPTRun(nn.Module):
             self._code_cache[key] = codes[0][mask[0]].reshape(-1).to("cpu", dtype)
         return self._code_cache[key].to(batch["face_mask"].device, torch.int64)
 
+    def group_overhead(self, device: torch.device) -> int:
+        """The ``overhead`` of :func:`length_groups` for a training step on ``device``: 256
+        positions on the CPU, where the batch's examples then run nearly one by one (measured
+        on 2 cores, tiny preset, batches of 8 mini-benchmark meshes: 2.1 s a step against
+        3.1-3.4 s padded to one batch; bench/gpt_step_profile.py), the context length elsewhere, so a GPU
+        keeps large groups (one call has a fixed launch cost; not yet measured on a GPU)."""
+        return 256 if device.type == "cpu" else self.gpt.config.context_length
+
     def window_stride(self) -> int:
         """Sequences longer than the context train as windows starting every half context,
         rounded down to whole faces (each window's first targets then still see half a context);
@@ -96,12 +104,22 @@ class MeshGPTRun(nn.Module):
             a, b = windows[int(torch.randint(len(windows), (1,)))] if len(windows) > 1 else windows[0]
             examples.append((inputs[a:b], targets[a:b]))
             starts.append(a)
-        tokens, targets = collate_examples(examples)
         device = batch["faces"].device
-        start = torch.tensor(starts, device=device)
-        _, loss = self.gpt(tokens.to(device), targets.to(device), start_position=start)
-        # Counted on the CPU copy (no device sync): the predicted tokens, for tokens/s.
-        return {"loss": loss, "tokens": int((targets != -1).sum())}
+        total, count = 0.0, 0
+        for group in length_groups([len(i) for i, _ in examples], self.group_overhead(device)):
+            tokens, targets = collate_examples([examples[g] for g in group])
+            start = torch.tensor([starts[g] for g in group], device=device)
+            _, part = self.gpt(tokens.to(device), targets.to(device), start_position=start, logits=False,
+                               reduction="sum")
+            total = total + part
+            count += int((targets != -1).sum())  # on the CPU copy (no device sync): for tokens/s
+        return {"loss": total / max(count, 1), "tokens": count}
+
+    #: ``--compile`` traces the GPT with symbolic shapes from the start: every training step
+    #: brings new (group size, length) shapes, and torch's automatic dynamic shapes recompiled
+    #: for them (measured on 1 CPU thread, tiny preset, batches of 2, cold inductor cache: 106 s
+    #: to the end of step 3 against 38 s with dynamic=True, which then ran ~0.4 s a step).
+    compile_dynamic = True
 
     def compile_targets(self) -> list[nn.Module]:
         """What ``--compile`` compiles: the GPT (the frozen autoencoder runs eagerly)."""

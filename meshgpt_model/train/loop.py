@@ -305,19 +305,24 @@ def compile_model(model: nn.Module, device: torch.device, targets: list[nn.Modul
     """Compile ``model``'s dense parts in place (``nn.Module.compile``: state_dict keys and
     checkpoints stay the same). A model may name those parts with ``compile_targets()`` (the
     autoencoder: encoder and decoder, not the quantizer's data-dependent shapes; the GPT run:
-    the GPT, not the frozen autoencoder); otherwise the whole model is compiled. Returns False,
-    after a one-line warning on stderr, where compile is unavailable. ``targets`` overrides
-    the parts (sampling compiles :meth:`GPT.sampling_compile_targets`)."""
+    the GPT, not the frozen autoencoder); otherwise the whole model is compiled. A model whose
+    ``compile_dynamic`` is True gets symbolic shapes from the first compile (``dynamic=True``;
+    the GPT run, whose every step brings new sequence lengths); otherwise torch's automatic
+    dynamic shapes. Returns False, after a one-line warning on stderr, where compile is
+    unavailable. ``targets`` overrides the parts (sampling compiles
+    :meth:`GPT.sampling_compile_targets`, with automatic dynamic shapes)."""
     reason = compile_unavailable(device)
     if reason is not None:
         import sys
 
         print(f"warning: --compile ignored: {reason}; running eagerly", file=sys.stderr)
         return False
+    dynamic = None
     if targets is None:
         targets = model.compile_targets() if hasattr(model, "compile_targets") else [model]
+        dynamic = True if getattr(model, "compile_dynamic", False) else None
     for part in targets:
-        part.compile(dynamic=None)
+        part.compile(dynamic=dynamic)
     return True
 
 
