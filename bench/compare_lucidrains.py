@@ -22,9 +22,12 @@ heads of 64; GLU feed-forward, 4 memory key/values, value residuals, 4 hyper-con
 2 gateloop layers before each), built on a small MeshAutoencoder of its own with the paper's
 codebook (16384 codes, 2 quantizers = 6 codes per face) only to construct it. Its default
 max_seq_len 8192 is not a multiple of 6 and is refused with 2 quantizers, so it gets 4800 (800
-faces). Its parameters are counted without the (frozen) autoencoder's. Ours: the paper-800
-preset (codebook 16384, context 4802) at 12 layers x 768 (12 heads of 64), the size that matches
-that count (about 98M each; the JSON reports both). Each trains on random codes of B meshes of
+faces). Its parameters are counted without the (frozen) autoencoder's. Ours ("matched"): the
+paper-800 preset (codebook 16384, context 4802) at 12 layers x 768 (12 heads of 64), the size
+that matches that count (about 98M each; the JSON reports both); "matched-hier": our
+hierarchical GPT in the peer's layout, 12 layers over face tokens and 2 over each face's codes,
+704 wide (11 heads of 64), 98.6M. Ours trains as ``train gpt`` does (``logits=False``: the output
+layer only at scored positions, the loss chunked past 2^26 logits). Each trains on random codes of B meshes of
 F faces (6 codes per face; ours adds START and END, theirs SOS and EOS), tokens/s counting the
 B x (6F + 1) predicted tokens, AdamW, fp32; and samples one 100-face mesh (600 codes + END) with
 its KV cache at temperature 1 and top-k 10 % (lucidrains' default filter; ours given the same k).
@@ -56,16 +59,18 @@ SIZES = {
     },
 }
 
-#: GPT sizes: ours as (preset, n_layer, n_embd, n_head), theirs as MeshTransformer keywords
-#: (its defaults for "matched"); both read codes of a ``codebook``-code, 2-quantizer autoencoder.
+#: GPT sizes: ours as (preset, n_layer, n_embd, n_head, fine_layers), theirs as MeshTransformer
+#: keywords (its defaults for "matched"); both read codes of a ``codebook``-code, 2-quantizer
+#: autoencoder. "matched": our flat GPT (the paper's); "matched-hier": our hierarchical GPT with
+#: the peer's layout (12 layers over faces, 2 over each face's codes), 704 wide to match the count.
+_TINY_THEIRS = {"max_seq_len": 1536, "dim": 128, "attn_depth": 2, "attn_heads": 4, "attn_dim_head": 32,
+                "fine_attn_depth": 1, "coarse_pre_gateloop_depth": 1, "fine_pre_gateloop_depth": 1}
 GPT_SIZES = {
-    "matched": {"ours": ("paper-800", 12, 768, 12), "codebook": 16384, "theirs": {"max_seq_len": 4800}},
-    # for the smoke test: both small
-    "tiny": {
-        "ours": ("tiny", 2, 128, 4), "codebook": 256,
-        "theirs": {"max_seq_len": 1536, "dim": 128, "attn_depth": 2, "attn_heads": 4, "attn_dim_head": 32,
-                   "fine_attn_depth": 1, "coarse_pre_gateloop_depth": 1, "fine_pre_gateloop_depth": 1},
-    },
+    "matched": {"ours": ("paper-800", 12, 768, 12, 0), "codebook": 16384, "theirs": {"max_seq_len": 4800}},
+    "matched-hier": {"ours": ("paper-800", 12, 704, 11, 2), "codebook": 16384, "theirs": {"max_seq_len": 4800}},
+    # for the smoke tests: both small
+    "tiny": {"ours": ("tiny", 2, 128, 4, 0), "codebook": 256, "theirs": _TINY_THEIRS},
+    "tiny-hier": {"ours": ("tiny", 2, 128, 4, 1), "codebook": 256, "theirs": _TINY_THEIRS},
 }
 
 #: The training and sampling configurations of ``gpt-matrix``: (mode, meshes, faces).
@@ -240,13 +245,13 @@ def _ours_gpt(size: dict):
 
     from meshgpt_model.nn.gpt import GPT, GPTConfig
 
-    preset, n_layer, n_embd, n_head = size["ours"]
+    preset, n_layer, n_embd, n_head, fine_layers = size["ours"]
     # 6 codes per face like the peer's 2-quantizer autoencoder (our tiny preset now reads 9), and
     # the peer's context where it is set smaller than the preset's.
     base = GPTConfig.preset(preset)
     context = min(base.context_length, size["theirs"]["max_seq_len"] + 2)
     config = dataclasses.replace(base, n_layer=n_layer, n_embd=n_embd, n_head=n_head, codes_per_face=6,
-                                 context_length=context, vocab_size=size["codebook"] + 1)
+                                 context_length=context, vocab_size=size["codebook"] + 1).with_fine_layers(fine_layers)
     model = GPT(config, code_embeddings=torch.randn(size["codebook"], config.code_dim))
     return model, model.num_parameters()
 
@@ -282,8 +287,8 @@ def gpt_run(args) -> None:
         if args.impl == "ours":
             inputs, targets = collate_examples([training_example(c, model.config) for c in codes])
 
-            def step(n=len(inputs), t=inputs.shape[1]):
-                return model(inputs[:n, :t], targets[:n, :t])[1]
+            def step(n=len(inputs), t=inputs.shape[1]):  # the training path: no logits kept
+                return model(inputs[:n, :t], targets[:n, :t], logits=False)[1]
         else:
             def step(n=len(codes), t=codes.shape[1]):
                 return model.forward_on_codes(codes=codes[:n, :t], return_loss=True)

@@ -19,6 +19,9 @@ rest still run):
   subprocess: init time and one all-reduced step.
 - ``resume``: 2 training steps in one go against 1 + resume + 1, on the device: largest weight
   difference (0 where the kernels are deterministic; CUDA's atomics may leave float noise).
+- ``gpt_hierarchical``: the ``gpt`` section for the hierarchical GPT on the paper's sizes
+  (``--fine-layers 2``: 24 layers over face tokens, 2 over each face's codes, context 4801),
+  eager only.
 
 On one H100 the whole check is sized for under 8 minutes (bench/gpu_check.sh stops it at 8);
 nothing reaches the network. The JSON file is rewritten after every section (``"partial": true``
@@ -150,18 +153,20 @@ def autoencoder(device: torch.device, quick: bool) -> dict:
     return out
 
 
-def gpt(device: torch.device, quick: bool, budget_s: float, compile: bool = True) -> dict:
+def gpt(device: torch.device, quick: bool, budget_s: float, compile: bool = True, fine_layers: int = 0) -> dict:
+    """Training steps of the paper GPT (``fine_layers`` > 0: the hierarchical GPT on the same
+    sizes, its trunk over faces), as ``train gpt`` runs them (``logits=False``)."""
     from meshgpt_model.nn.gpt import GPT, GPTConfig
     from meshgpt_model.train.loop import compile_unavailable, enable_tf32, peak_flops, resolve_precision
 
     preset = "tiny" if quick else "paper"
-    config = GPTConfig.preset(preset)
+    config = GPTConfig.preset(preset).with_fine_layers(fine_layers)
     precision = resolve_precision("auto", device)
     enable_tf32(device)
     batch = 2 if quick else 8
     t = config.context_length if not quick else 256
     steps = 2 if quick else 10
-    out = {"preset": preset, "precision": precision, "batch": batch, "tokens_per_sequence": t}
+    out = {"preset": preset, "fine_layers": fine_layers, "precision": precision, "batch": batch, "tokens_per_sequence": t}
     peak = peak_flops(device, precision)
     for compiled in (False, True):
         key = "compiled" if compiled else "eager"
@@ -174,7 +179,7 @@ def gpt(device: torch.device, quick: bool, budget_s: float, compile: bool = True
         torch.manual_seed(0)
         model = GPT(config, code_embeddings=torch.randn(config.vocab_size - 1, config.code_dim)).to(device).train()
         n_params = sum(p.numel() for p in model.parameters() if p.requires_grad)
-        flops_per_token = 6.0 * n_params + 12.0 * config.n_layer * config.n_embd * config.context_length
+        flops_per_token = model.flops_per_token()
         tokens = torch.randint(0, config.vocab_size - 1, (batch, t), device=device)
         if compiled:
             model.compile()
@@ -182,7 +187,7 @@ def gpt(device: torch.device, quick: bool, budget_s: float, compile: bool = True
         b = batch
         while True:
             try:
-                times, loss = _train_steps(model, lambda m: m(tokens[:b], tokens[:b])[1], device, precision, steps)
+                times, loss = _train_steps(model, lambda m: m(tokens[:b], tokens[:b], logits=False)[1], device, precision, steps)
                 break
             except torch.OutOfMemoryError:
                 if b == 1:
@@ -354,6 +359,8 @@ def main() -> None:
             "chamfer": lambda: chamfer(device, args.quick),
             "ddp": lambda: ddp(device),
             "resume": lambda: resume(device, work),
+            # last: a run cut short keeps the paper model's sections
+            "gpt_hierarchical": lambda: gpt(device, args.quick, budget_s=60, compile=False, fine_layers=2),
         }
         only = [s for s in args.only.split(",") if s]
         unknown = sorted(set(only) - set(sections))

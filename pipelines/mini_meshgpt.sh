@@ -14,7 +14,8 @@
 # cycles N per mesh and caches the codes GPT's codes, which saves the frozen encoder's ~5 % of
 # a step), NUM_SAMPLES (64),
 # SAMPLE_ARGS (extra `sample` options; empty: the CLI's default sampling), TEST_FRACTION (0.2),
-# DEVICE (cpu), BATCH_SIZE (empty: the tiny preset's), GRID_ROWS (8 samples in grid.png).
+# DEVICE (cpu), BATCH_SIZE (empty: the tiny preset's), GRID_ROWS (8 samples in grid.png),
+# FINE_LAYERS (0: the paper's flat GPT; N > 0: both GPTs hierarchical, `train gpt --fine-layers N`).
 # Each finished stage leaves OUT/.done/<stage> holding its seconds; a rerun skips finished
 # stages, and an interrupted training stage continues from its checkpoint (--resume) with a
 # fresh time budget.
@@ -25,6 +26,7 @@ angles="${ANGLES:-1,2,3,4,6,8,11,15,20,30,45,60}"
 ae_minutes="${AE_MINUTES:-20}"
 gpt_minutes="${GPT_MINUTES:-8}"
 augment_draws="${AUGMENT_DRAWS:-0}"
+fine_layers="${FINE_LAYERS:-0}"
 num="${NUM_SAMPLES:-64}"
 test_fraction="${TEST_FRACTION:-0.2}"
 device="${DEVICE:-cpu}"
@@ -53,7 +55,7 @@ resume_flag() {  # --resume when a training run left a checkpoint
 train_gpt() {  # train_gpt NAME TOKENS
     meshgpt-model train gpt --data "$out/tokenized" --autoencoder "$out/ae" --out "$out/$1" \
         --preset tiny --tokens "$2" --time-limit "$gpt_minutes" --max-steps 1000000 --augment-draws "$augment_draws" \
-        --eval-every 500 --checkpoint-every 500 --device "$device" "${batch_args[@]}" $(resume_flag "$out/$1")
+        --fine-layers "$fine_layers" --eval-every 500 --checkpoint-every 500 --device "$device" "${batch_args[@]}" $(resume_flag "$out/$1")
 }
 
 evaluate_samples() {  # evaluate_samples NAME: generation vs test, novelty vs train

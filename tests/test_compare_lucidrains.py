@@ -13,9 +13,10 @@ pytest.importorskip("torch")
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_gpt_matrix_ours_tiny_prints_train_and_sample_rows():
+@pytest.mark.parametrize("size", ["tiny", "tiny-hier"])
+def test_gpt_matrix_ours_tiny_prints_train_and_sample_rows(size):
     r = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "compare_lucidrains.py"), "gpt-matrix", "--size", "tiny", "--impls", "ours",
+        [sys.executable, str(ROOT / "bench" / "compare_lucidrains.py"), "gpt-matrix", "--size", size, "--impls", "ours",
          "--repeats", "1", "--faces-scale", "1", "--only", "train:2x800,sample:1x100", "--threads", "1"],
         capture_output=True, text=True, timeout=300,
     )

@@ -7,6 +7,7 @@ prefixes kept and continued; absolute positions across windows and cache chunks;
 against brute force; a tiny model overfit on two meshes and regenerated exactly; checkpoints.
 """
 
+import dataclasses
 import itertools
 import json
 import math
@@ -38,6 +39,10 @@ COORDS = GPTConfig(
     max_faces=12, context_length=64, n_layer=2, n_head=2, n_embd=32
 ).with_coordinates(levels=16)
 BOTH = pytest.mark.parametrize("config", [CODES, COORDS], ids=["codes", "coordinates"])
+#: The same as hierarchical GPTs: 2 trunk layers over faces, 1 over each face's tokens.
+CODES_H, COORDS_H = CODES.with_fine_layers(1), COORDS.with_fine_layers(1)
+ALL = pytest.mark.parametrize("config", [CODES, COORDS, CODES_H, COORDS_H],
+                              ids=["codes", "coordinates", "codes-hier", "coordinates-hier"])
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -119,7 +124,7 @@ def test_training_example_and_collate_layout():
     assert not finished and faces.tolist() == [s[:6]]
 
 
-@BOTH
+@ALL
 def test_logits_shape_and_loss_ignores_padding(config):
     model = make_model(config)
     long = training_example(random_sequence(config, 4, 1), config)
@@ -142,7 +147,7 @@ def test_logits_shape_and_loss_ignores_padding(config):
         model(torch.zeros(1, config.context_length + 1, dtype=torch.long))
 
 
-@BOTH
+@ALL
 def test_training_loss_without_logits_matches_the_full_output(config):
     """logits=False runs the output layer only where a target is scored: the same loss (mean and
     sum) and the same gradients as the full (B, T, V) output."""
@@ -159,6 +164,18 @@ def test_training_loss_without_logits_matches_the_full_output(config):
     for n, p in model.named_parameters():
         if n in want:
             assert torch.allclose(p.grad, want[n], atol=1e-6), n
+    # In chunks of 5 rows (the last one shorter), gradients from the forward pass: the same.
+    model.zero_grad()
+    model.LOSS_CHUNK_LOGITS = config.vocab_size * 5
+    _, chunked = model(inputs, targets, logits=False)
+    (2.5 * chunked).backward()  # the upstream gradient scales them
+    assert torch.allclose(chunked, full, atol=1e-6)
+    for n, p in model.named_parameters():
+        if n in want:
+            assert torch.allclose(p.grad, 2.5 * want[n], atol=1e-5), n
+    with torch.no_grad():  # evaluation: plain chunks
+        assert torch.allclose(model(inputs, targets, logits=False)[1], full, atol=1e-6)
+    del model.LOSS_CHUNK_LOGITS
     keep = targets != -1
     summed = model(inputs, targets, logits=False, reduction="sum")[1]
     assert torch.allclose(summed, F.cross_entropy(full_logits[keep], targets[keep], reduction="sum"), rtol=1e-5)
@@ -314,7 +331,7 @@ def test_end_only_at_face_boundaries(config):
     assert all(s == [end] or (len(s) == 4 and end not in s) for s in cut) and [end] in cut
 
 
-@BOTH
+@ALL
 def test_cache_matches_full_recompute(config):
     model = make_model(config, seed=1)
     with torch.no_grad():
@@ -340,7 +357,7 @@ def test_cache_matches_full_recompute(config):
     assert model.generate(temperature=1.0, top_p=1e-6, **kwargs) == greedy
 
 
-@BOTH
+@ALL
 def test_prefix_is_kept_and_continued(config):
     model = make_model(config, seed=2)
     d = config.tokens_per_face
@@ -401,19 +418,64 @@ def test_windows_keep_absolute_positions(config):
     assert not torch.allclose(batched[0], model(w1)[0][0], atol=1e-3)
 
 
+@pytest.mark.parametrize("config", [CODES_H, COORDS_H], ids=["codes", "coordinates"])
+def test_hierarchical_gpt_is_causal_runs_faces_and_steps_like_the_full_pass(config):
+    """The hierarchical GPT: its trunk sees one column per face, every logit depends on the
+    earlier columns only (and does depend on them, across faces through the trunk and inside a
+    face through the fine blocks), and the cache's one-column steps give the full pass's logits."""
+    model = make_model(config, seed=8)
+    d = config.tokens_per_face
+    inputs, _ = training_example(random_sequence(config, 4, 1), config)
+    inputs = inputs[None]  # (1, 4D + 1)
+    seen = []
+    hook = model.blocks[0].register_forward_pre_hook(lambda m, a: seen.append(tuple(a[0].shape)))
+    full, _ = model(inputs)  # (1, T, V)
+    hook.remove()
+    assert seen == [(1, 5, config.n_embd)]  # START + 4 faces, not 4D + 1 columns
+    for j in (1, d, d + 2, 3 * d):  # a slot inside a face, a face's last token, ...
+        changed = inputs.clone()
+        changed[0, j] = (changed[0, j] + 1) % config.num_values
+        out, _ = model(changed)
+        assert torch.allclose(out[:, :j], full[:, :j], atol=1e-6), j  # causal
+        assert not torch.allclose(out[:, j:], full[:, j:], atol=1e-4), j  # and it is read
+    # Column j = kD (slot 0) reads all of face k-1 through the trunk: changing face k-1's first
+    # token moves the logits from slot 0 of face k on, not the same face's earlier columns.
+    changed = inputs.clone()
+    changed[0, d + 1] = (changed[0, d + 1] + 1) % config.num_values
+    out, _ = model(changed)
+    assert torch.allclose(out[:, : d + 1], full[:, : d + 1], atol=1e-6)
+    # The cache: a prefix fill, then one column at a time, across face boundaries.
+    for k in (1, d + 2, 2 * d + 1):
+        cache = model.new_cache(inputs.shape[1])
+        parts = [model(inputs[:, :k], cache=cache)[0]]
+        for j in range(k, inputs.shape[1]):
+            parts.append(model(inputs[:, j : j + 1], start_position=j, cache=cache)[0])
+        assert torch.allclose(torch.cat(parts, 1), full, atol=1e-5), k
+    # Whole sequences only: a window that starts after START is refused, and so is a context
+    # that could not hold the longest sequence.
+    with pytest.raises(ValueError, match="whole sequences"):
+        model(inputs[:, d:], start_position=d)
+    with pytest.raises(ValueError, match="whole sequences"):
+        GPTConfig.from_dict({**config.to_dict(), "context_length": 32})
+    assert model.flops_per_token() < make_model(dataclasses.replace(config, fine_layers=0)).flops_per_token()
+
+
 # -------------------------------------------------------------------------------------------------
 # Beam search
 # -------------------------------------------------------------------------------------------------
 
 
-def test_beam_search_finds_the_likeliest_sequences():
+@pytest.mark.parametrize("fine_layers", [0, 1], ids=["flat", "hierarchical"])
+def test_beam_search_finds_the_likeliest_sequences(fine_layers):
     # 3 codes, D = 2, at most 2 faces: 1 + 9 + 81 sequences, few enough to score them all.
     config = GPTConfig(vocab_size=4, codes_per_face=2, code_dim=4, max_faces=2, context_length=5,
-                       n_layer=1, n_head=2, n_embd=16)
+                       n_layer=1, n_head=2, n_embd=16).with_fine_layers(fine_layers)
     model = make_model(config, seed=4)
     with torch.no_grad():  # peaked distributions that depend strongly on the history
         model.lm_head.weight.mul_(40)
         model.blocks[0].attn.c_proj.weight.mul_(30)
+        for block in getattr(model, "fine_blocks", []):
+            block.attn.c_proj.weight.mul_(30)
     end = config.end_token
     every = [[end]] + [list(s) + [end] for n in (1, 2) for s in itertools.product(range(3), repeat=2 * n)]
     scores = constrained_log_prob(model, every)
@@ -437,7 +499,7 @@ def test_beam_search_finds_the_likeliest_sequences():
 # -------------------------------------------------------------------------------------------------
 
 
-@BOTH
+@ALL
 def test_overfit_two_meshes_and_regenerate(config):
     config = GPTConfig.from_dict({**config.to_dict(), "n_embd": 64})
     model = make_model(config, seed=5).train()
@@ -461,7 +523,7 @@ def test_overfit_two_meshes_and_regenerate(config):
     assert model.beam_search(width=3, max_new_tokens=10 * d, prefix=b[:d])[0][0] == b + [end]
 
 
-@BOTH
+@ALL
 def test_save_load_round_trip(config, tmp_path):
     model = make_model(config, seed=6)
     model.save(tmp_path / "ckpt")

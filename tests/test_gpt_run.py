@@ -102,6 +102,30 @@ def test_coordinates_baseline_and_fine_tuning(gpt, tokenized, autoencoder, tmp_p
     assert r.exit_code == 2 and "another GPT configuration" in r.output
 
 
+def test_hierarchical_gpt_trains_and_samples_through_the_cli(gpt, tokenized, autoencoder, tmp_path):
+    """``train gpt --fine-layers 1``: the run's checkpoint is the hierarchical GPT (its context
+    the whole 800-face sequence), and ``sample`` (ancestral and beam) reads it from there."""
+    out = tmp_path / "hier"
+    r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--autoencoder", str(autoencoder), "--out", str(out),
+                            "--fine-layers", "1", "--max-steps", "2", *COMMON])
+    assert r.exit_code == 0, r.output
+    run = MeshGPTRun.load(out)
+    c = run.gpt.config
+    assert c.fine_layers == 1 and len(run.gpt.fine_blocks) == 1 and c.context_length == 9 * 800 + 1
+    assert run.flops_per_token() < MeshGPTRun.load(gpt).flops_per_token()
+    for beam in ("0", "2"):
+        samples = tmp_path / f"s{beam}"
+        r = runner.invoke(app, ["sample", str(out), "--out", str(samples), "--num", "2", "--beam", beam,
+                                "--max-faces", "6", "--device", "cpu"])
+        assert r.exit_code == 0, r.output
+        records = [json.loads(x) for x in (samples / "manifest.jsonl").read_text().splitlines()]
+        assert len(records) == 2 and all(0 < rec["tokens"] <= 6 * 9 + 1 for rec in records)
+    # A hierarchical run is another configuration: no fine-tuning across.
+    r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--autoencoder", str(autoencoder), "--out", str(tmp_path / "x"),
+                            "--init-from", str(gpt), "--fine-layers", "1", "--max-steps", "1", *COMMON])
+    assert r.exit_code == 2 and "another GPT configuration" in r.output
+
+
 def test_sampler_decodes_codes_like_the_autoencoder(gpt, tokenized):
     """A known code sequence (a mesh's own codes) decodes in the sampler exactly as the
     autoencoder's reconstruction of that mesh does. (With an autoencoder trained to 100 %,

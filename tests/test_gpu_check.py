@@ -29,6 +29,9 @@ def test_gpu_check_quick_prints_and_writes_one_json(tmp_path):
     gpt = report["gpt"]
     assert gpt["eager"]["tokens_per_s"] > 0 and gpt["eager"]["mfu"] is None and "mfu_note" in gpt
     assert gpt["compiled"] == {"skipped": "--skip-compile"}
+    hier = report["gpt_hierarchical"]
+    assert hier["fine_layers"] == 2 and hier["eager"]["tokens_per_s"] > 0
+    assert hier["flops_per_token"] < gpt["flops_per_token"]
     assert report["sampling"]["batch_32"]["tokens"] > report["sampling"]["batch_1"]["tokens"]
     assert set(report["chamfer"]["metrics_cpu"]) == {"mmd", "cov", "1nna"}
     assert report["ddp"]["backend"] == "gloo" and report["ddp"]["all_reduce"] == 1.0

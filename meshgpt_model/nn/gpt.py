@@ -88,6 +88,14 @@ class GPTConfig:
       preset's 4802 positions (6 x 800 + START + END) hold the dataset's 800 faces whole.
     - ``dropout`` 0.0 and ``bias`` True: not in the paper; GPT-2 has biases, dropout is the
       usual knob against overfitting when finetuning on one category.
+    - ``fine_layers`` 0: the paper's flat GPT, every layer over every token. N > 0: a
+      hierarchical GPT (not in the paper; the layout of meshgpt-pytorch's ``MeshTransformer``):
+      the ``n_layer`` blocks run over one token per face (a projection of the previous face's D
+      token embeddings; START for the first), and N blocks over each face's D tokens, the
+      first of them that face's trunk output, predict the face's tokens (or END). The same
+      sequences, targets, sampling and cache interface; the trunk does 1/D of the flat work.
+      It runs whole sequences (no windows), so ``context_length`` must hold the longest
+      (``D x max_faces + 1``; :meth:`with_fine_layers` sets it).
     """
 
     tokens: str = "codes"
@@ -102,6 +110,7 @@ class GPTConfig:
     n_embd: int = 768
     dropout: float = 0.0
     bias: bool = True
+    fine_layers: int = 0
 
     def __post_init__(self):
         if self.tokens not in ("codes", "coordinates"):
@@ -119,6 +128,15 @@ class GPTConfig:
             raise ValueError("context_length must hold at least one face and END")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError("dropout is a probability in [0, 1)")
+        if self.fine_layers < 0:
+            raise ValueError("fine_layers is 0 (the flat GPT) or a number of layers")
+        if self.fine_layers and self.context_length < self.tokens_per_face * self.max_faces + 1:
+            raise ValueError(
+                f"the hierarchical GPT (fine_layers={self.fine_layers}) runs whole sequences: its context "
+                f"must hold {self.tokens_per_face} x {self.max_faces} faces + 1 = "
+                f"{self.tokens_per_face * self.max_faces + 1} positions, not {self.context_length} "
+                "(GPTConfig.with_fine_layers sets it)"
+            )
 
     # -- derived --------------------------------------------------------------------------------
 
@@ -173,6 +191,19 @@ class GPTConfig:
     def with_coordinates(self, levels: int = 128) -> GPTConfig:
         """This config as the coordinate baseline: 9 tokens per face over ``levels`` bins."""
         return dataclasses.replace(self, tokens="coordinates", levels=levels, vocab_size=levels + 1)
+
+    def with_fine_layers(self, fine_layers: int) -> GPTConfig:
+        """This config as the hierarchical GPT with ``fine_layers`` blocks over each face's
+        tokens (0: flat, the context unchanged), its context the whole longest sequence."""
+        if not fine_layers:
+            return dataclasses.replace(self, fine_layers=0)
+        return dataclasses.replace(
+            self, fine_layers=fine_layers, context_length=self.tokens_per_face * self.max_faces + 1
+        )
+
+    @property
+    def hierarchical(self) -> bool:
+        return self.fine_layers > 0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -358,6 +389,96 @@ class KVCache:
                 cache[i] = new
 
 
+class LinearCrossEntropy(torch.autograd.Function):
+    """``sum_i CE(hidden_i @ weight^T, targets_i)`` in chunks of ``rows`` rows, the gradients
+    computed in the forward pass: the ``(N, V)`` logits, their fp32 copy and log-softmax (1.9
+    GB for 2 x 800 faces at the paper's 16,385 codes) are never all alive, and nothing is
+    recomputed (the matmuls are those of an unchunked forward and backward). The idea of
+    Liger-Kernel's fused linear cross-entropy, in plain torch for the CPU and any GPU."""
+
+    @staticmethod
+    def forward(ctx, hidden, weight, targets, rows):
+        total = torch.zeros((), dtype=torch.float32, device=hidden.device)
+        grad_hidden = torch.empty_like(hidden)
+        grad_weight = torch.zeros(weight.shape, dtype=torch.float32, device=weight.device)
+        for start in range(0, len(hidden), rows):
+            h, y = hidden[start : start + rows], targets[start : start + rows]
+            logits = (h @ weight.t()).float()  # (r, V)
+            picked = logits.gather(1, y[:, None])  # (r, 1)
+            top = logits.amax(-1, keepdim=True)  # (r, 1)
+            g = logits.sub_(top).exp_()  # in place from here: exp(logit - max)
+            norm = g.sum(-1, keepdim=True)  # (r, 1)
+            total = total + (norm.log() + top - picked).sum()  # logsumexp - the target's logit
+            g.div_(norm)  # softmax
+            g[torch.arange(len(y), device=y.device), y] -= 1.0  # d loss / d logits
+            g = g.to(h.dtype)
+            grad_hidden[start : start + rows] = (g @ weight.to(h.dtype)).to(hidden.dtype)
+            grad_weight += (g.t() @ h).float()
+        ctx.save_for_backward(grad_hidden, grad_weight.to(weight.dtype))
+        return total
+
+    @staticmethod
+    def backward(ctx, grad_total):
+        grad_hidden, grad_weight = ctx.saved_tensors
+        return grad_hidden * grad_total.to(grad_hidden.dtype), grad_weight * grad_total.to(grad_weight.dtype), None, None
+
+
+@torch.compiler.disable
+def linear_cross_entropy(hidden: torch.Tensor, weight: torch.Tensor, targets: torch.Tensor, rows: int) -> torch.Tensor:
+    """Summed ``CE(hidden @ weight^T, targets)``: :class:`LinearCrossEntropy` where a gradient is
+    wanted, plain chunks of ``rows`` rows otherwise (evaluation)."""
+    if torch.is_grad_enabled() and (hidden.requires_grad or weight.requires_grad):
+        return LinearCrossEntropy.apply(hidden, weight, targets, rows)
+    total = torch.zeros((), dtype=torch.float32, device=hidden.device)
+    for start in range(0, len(hidden), rows):
+        logits = (hidden[start : start + rows] @ weight.t()).float()
+        total = total + F.cross_entropy(logits, targets[start : start + rows], reduction="sum")
+    return total
+
+
+class FaceCache:
+    """The hierarchical GPT's incremental state: the trunk's keys/values over face tokens, the
+    fine blocks' over the current face's tokens, the current face's token embeddings (pooled
+    into the next face token when the face completes) and which face columns are real (left
+    padding is not). ``length`` counts the flat columns seen, like :class:`KVCache`'s."""
+
+    def __init__(self, n_layer: int, fine_layers: int, max_faces: int, tokens_per_face: int):
+        self.trunk = KVCache(n_layer, max_faces)
+        self.fine_layers, self.tokens_per_face = fine_layers, tokens_per_face
+        self.fine = KVCache(fine_layers, tokens_per_face)
+        self.face_tokens: torch.Tensor | None = None  # (B, D, C)
+        self.face_valid: torch.Tensor | None = None  # (B, faces so far)
+        self.length = 0
+
+    def new_face(self) -> None:
+        self.fine = KVCache(self.fine_layers, self.tokens_per_face)
+
+    def reorder(self, index: torch.Tensor) -> None:
+        """Keep (and repeat) batch rows ``index``, for beam search."""
+        self.trunk.reorder(index)
+        self.fine.reorder(index)
+        self.face_tokens = self.face_tokens[index]
+        self.face_valid = self.face_valid[index]
+
+
+def _attention_mask(past: int, t: int, key_valid: torch.Tensor | None, device) -> torch.Tensor | None:
+    """``(B or 1, 1, t, past + t)`` bool (True = may attend) for ``t`` new columns after ``past``
+    cached ones, causal and (with ``key_valid (B, past + t)``) never to padding; None where plain
+    causal attention is the same (no padding, and the queries are all the keys or one column)."""
+    if key_valid is None and not (past > 0 and t > 1):
+        return None
+    tk = past + t
+    cols = torch.arange(tk, device=device)
+    q_cols = cols[past:]
+    allowed = cols[None, :] <= q_cols[:, None]  # (Tq, Tk) causal
+    if key_valid is not None:
+        allowed = allowed[None] & key_valid[:, None, :]  # (B, Tq, Tk)
+    # A padding column attends to itself, so no row is empty (an empty row is NaN, and a NaN
+    # value poisons every query even at weight zero).
+    allowed = allowed | (cols[None, :] == q_cols[:, None])
+    return allowed.reshape(-1, 1, t, tk) if allowed.ndim == 3 else allowed[None, None]
+
+
 class CausalSelfAttention(nn.Module):
     def __init__(self, config: GPTConfig):
         super().__init__()
@@ -447,6 +568,11 @@ class GPT(nn.Module):
         self.slot_position = nn.Embedding(c.tokens_per_face, c.n_embd)
         self.drop = nn.Dropout(c.dropout)
         self.blocks = nn.ModuleList([Block(c) for _ in range(c.n_layer)])
+        if c.hierarchical:
+            # the face token: the previous face's D token embeddings, concatenated and projected
+            self.face_proj = nn.Linear(c.tokens_per_face * c.n_embd, c.n_embd, bias=c.bias)
+            self.ln_trunk = nn.LayerNorm(c.n_embd, bias=c.bias)
+            self.fine_blocks = nn.ModuleList([Block(c) for _ in range(c.fine_layers)])
         self.ln_f = nn.LayerNorm(c.n_embd, bias=c.bias)
         # No weight tying: the inputs are projected frozen embeddings, not a learned table.
         self.lm_head = nn.Linear(c.n_embd, c.vocab_size, bias=False)
@@ -454,7 +580,7 @@ class GPT(nn.Module):
         self.apply(self._init_weights)
         for name, p in self.named_parameters():
             if name.endswith("c_proj.weight"):  # GPT-2: scale residual projections by depth
-                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * c.n_layer))
+                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * (c.n_layer + c.fine_layers)))
         nn.init.normal_(self.start_embedding, std=0.02)
         nn.init.normal_(self.end_embedding, std=0.02)
 
@@ -500,7 +626,30 @@ class GPT(nn.Module):
         """What ``sample --compile`` compiles: each block's MLP and the output head. Not the
         attention: it writes into the Python-side :class:`KVCache`, whose growing ``length``
         would be a guard and recompile the graph at every generated token."""
-        return [block.mlp for block in self.blocks] + [self.lm_head]
+        return [block.mlp for block in self.blocks] + [b.mlp for b in getattr(self, "fine_blocks", [])] + [self.lm_head]
+
+    def new_cache(self, max_length: int) -> KVCache | FaceCache:
+        """An empty incremental-decoding cache for sequences of up to ``max_length`` columns."""
+        c = self.config
+        if c.hierarchical:
+            return FaceCache(c.n_layer, c.fine_layers, max_length // c.tokens_per_face + 2, c.tokens_per_face)
+        return KVCache(c.n_layer, max_length)
+
+    def flops_per_token(self) -> float:
+        """Training FLOPs per predicted token (forward + backward), nanoGPT's estimate (PaLM
+        appendix B): 6 per weight that the token passes, plus 12 L C T for attention over a
+        full context T. The hierarchical trunk runs once per face: its weights and its
+        attention over ``context / D`` face columns count 1/D per token; the fine blocks attend
+        over D columns."""
+        c = self.config
+        n = sum(p.numel() for p in self.parameters() if p.requires_grad)
+        if not c.hierarchical:
+            return 6.0 * n + 12.0 * c.n_layer * c.n_embd * c.context_length
+        d = c.tokens_per_face
+        trunk = sum(p.numel() for p in self.blocks.parameters()) + sum(p.numel() for p in self.face_proj.parameters())
+        faces = c.context_length / d
+        return (6.0 * (n - trunk) + 6.0 * trunk / d + 12.0 * c.n_layer * c.n_embd * faces / d
+                + 12.0 * c.fine_layers * c.n_embd * d)
 
     def num_parameters(self) -> int:
         """Trained parameters (the frozen code table is a buffer and not counted)."""
@@ -512,6 +661,17 @@ class GPT(nn.Module):
 
     def _embed(self, idx: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
         """Input embeddings. idx ``(B, T)`` in ``-1..V`` and absolute positions ``(B, T)`` -> ``(B, T, C)``."""
+        c = self.config
+        x = self._token_embed(idx)
+        d = c.tokens_per_face
+        positions = positions.clamp_min(0)  # left padding in batched generation
+        face = (positions // d).clamp_max(c.max_faces)  # (B, T); clamped only past a sequence's END
+        x = x + self.face_position(face) + self.slot_position(positions % d)
+        return self.drop(x)
+
+    def _token_embed(self, idx: torch.Tensor) -> torch.Tensor:
+        """Token embeddings without positions: idx ``(B, T)`` -> ``(B, T, C)``; END and padding
+        (-1) read the END vector, START the START vector."""
         c = self.config
         if c.tokens == "codes":
             if not self._code_embeddings_set:
@@ -525,12 +685,7 @@ class GPT(nn.Module):
             x = self.value_embedding(idx.clamp(0, c.num_values - 1))  # (B, T, C)
         # torch.where keeps both special embeddings in the graph even when a batch lacks them.
         x = torch.where(((idx == c.end_token) | (idx < 0))[..., None], self.end_embedding, x)
-        x = torch.where((idx == c.start_token)[..., None], self.start_embedding, x)
-        d = c.tokens_per_face
-        positions = positions.clamp_min(0)  # left padding in batched generation
-        face = (positions // d).clamp_max(c.max_faces)  # (B, T); clamped only past a sequence's END
-        x = x + self.face_position(face) + self.slot_position(positions % d)
-        return self.drop(x)
+        return torch.where((idx == c.start_token)[..., None], self.start_embedding, x)
 
     def _run(
         self,
@@ -546,20 +701,14 @@ class GPT(nn.Module):
         ``cache``: earlier columns, extended by these. ``key_valid (B, Tk)`` bool over all columns
         (cached + these): False for left padding, which no real column attends to.
         """
+        if self.config.hierarchical:
+            x = self._run_faces(idx, positions, cache) if cache is None or cache.length == 0 \
+                else self._step_faces(idx, positions, cache)
+            x = self.ln_f(x)
+            return self.lm_head(x) if head else x
         t = idx.shape[1]
         past = cache.length if cache is not None else 0
-        attn_mask = None
-        if key_valid is not None or (past > 0 and t > 1):
-            tk = past + t
-            cols = torch.arange(tk, device=idx.device)
-            q_cols = cols[past:]
-            allowed = cols[None, :] <= q_cols[:, None]  # (Tq, Tk) causal
-            if key_valid is not None:
-                allowed = allowed[None] & key_valid[:, None, :]  # (B, Tq, Tk)
-            # A padding column attends to itself, so no row is empty (an empty row is NaN, and
-            # a NaN value poisons every query even at weight zero).
-            allowed = allowed | (cols[None, :] == q_cols[:, None])
-            attn_mask = allowed.reshape(-1, 1, t, tk) if allowed.ndim == 3 else allowed[None, None]
+        attn_mask = _attention_mask(past, t, key_valid, idx.device)
         x = self._embed(idx, positions)  # (B, T, C)
         for i, block in enumerate(self.blocks):
             x = block(x, attn_mask, cache, i)
@@ -567,6 +716,107 @@ class GPT(nn.Module):
             cache.advance(t)
         x = self.ln_f(x)
         return self.lm_head(x) if head else x  # (B, T, V) or (B, T, C)
+
+    #: The training loss computes the output layer in chunks of about this many logits
+    #: (rows x V, fp32: 64 MB), never all of them at once (:class:`LinearCrossEntropy`).
+    LOSS_CHUNK_LOGITS = 1 << 24
+
+    def _head_loss(self, hidden: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """Summed cross-entropy of the output layer over ``hidden (N, C)`` against ``targets (N,)``."""
+        rows = max(1, self.LOSS_CHUNK_LOGITS // self.config.vocab_size)
+        return linear_cross_entropy(hidden, self.lm_head.weight, targets, rows)
+
+    def _run_faces(self, idx: torch.Tensor, positions: torch.Tensor, cache: FaceCache | None) -> torch.Tensor:
+        """The hierarchical GPT over whole sequences from START: ``idx (B, T)`` whose first
+        column is at position <= 0 on a face boundary (left padding, whole faces of it, before
+        START) -> fine hidden states ``(B, T, C)`` before ``ln_f``. With an empty ``cache``,
+        fills it for :meth:`_step_faces`.
+
+        Flat column j (position p) is slot ``p % D`` of face ``p // D``. Face k's trunk input is
+        START (k = 0) or the projection of face k-1's D token embeddings, columns
+        ``(k-1)D+1 .. kD``; the fine blocks see, per face, the trunk output at slot 0 and the
+        tokens of columns ``kD+1 .. kD+D-1`` after it, causally, and predict the same targets
+        as the flat GPT's columns ``kD .. kD+D-1``.
+        """
+        c = self.config
+        d = c.tokens_per_face
+        b, t = idx.shape
+        first = positions[:, 0]
+        if bool((first > 0).any()) or bool((first % d != 0).any()):
+            raise ValueError(
+                "the hierarchical GPT runs whole sequences from START (the first column at position 0, "
+                "or left padding of whole faces before it), not windows"
+            )
+        n_faces = -(-t // d)
+        tok = self._token_embed(idx)  # (B, T, C)
+        face = first[:, None] // d + torch.arange(n_faces, device=idx.device)[None, :]  # (B, F) face index
+        pooled = self.face_proj(tok[:, 1 : (n_faces - 1) * d + 1].reshape(b, n_faces - 1, d * c.n_embd))  # (B, F-1, C)
+        coarse = torch.cat([self.start_embedding.expand(b, 1, -1), pooled], dim=1)  # (B, F, C)
+        coarse = torch.where((face == 0)[..., None], self.start_embedding, coarse)
+        coarse = self.drop(coarse + self.face_position(face.clamp(0, c.max_faces)))
+        face_valid = face >= 0  # (B, F)
+        key_valid = None if bool(face_valid.all()) else face_valid
+        mask = _attention_mask(0, n_faces, key_valid, idx.device)
+        trunk = cache.trunk if cache is not None else None
+        for i, block in enumerate(self.blocks):
+            coarse = block(coarse, mask, trunk, i)
+        h = self.ln_trunk(coarse)  # (B, F, C)
+        fine = torch.nn.functional.pad(tok[:, 1:], (0, 0, 0, n_faces * d - (t - 1)))  # (B, F*D, C), slot 1.. of each face
+        fine = fine.reshape(b, n_faces, d, c.n_embd)
+        fine = torch.cat([h[:, :, None], fine[:, :, : d - 1]], dim=2)  # (B, F, D, C)
+        fine = self.drop(fine + self.slot_position.weight)
+        x = fine.reshape(b * n_faces, d, c.n_embd)
+        for block in self.fine_blocks:
+            x = block(x)
+        x = x.reshape(b, n_faces * d, c.n_embd)[:, :t]  # (B, T, C)
+        if cache is not None:
+            cache.trunk.advance(n_faces)
+            cache.face_valid = face_valid
+            filled = t - (n_faces - 1) * d  # columns of the last face so far (its slot 0 first)
+            cache.face_tokens = tok.new_zeros(b, d, c.n_embd)
+            cache.face_tokens[:, : filled - 1] = tok[:, (n_faces - 1) * d + 1 :]
+            cache.new_face()
+            y = fine[:, -1, :filled]  # (B, filled, C): the last face again, to fill the fine cache
+            for i, block in enumerate(self.fine_blocks):
+                y = block(y, None, cache.fine, i)
+            cache.fine.advance(filled)
+            cache.length = t
+        return x
+
+    def _step_faces(self, idx: torch.Tensor, positions: torch.Tensor, cache: FaceCache) -> torch.Tensor:
+        """One new column ``idx (B, 1)`` after :meth:`_run_faces` filled ``cache``: the slot-0
+        column completes a face (pooled, one trunk step, a fresh fine cache), any other adds to
+        the current face. -> ``(B, 1, C)`` before ``ln_f``."""
+        c = self.config
+        d = c.tokens_per_face
+        if idx.shape[1] != 1:
+            raise ValueError("the hierarchical GPT's cache takes one column at a time")
+        slot = positions[:, 0] % d
+        if bool((slot != slot[0]).any()):
+            raise ValueError("every row of a cached batch must be at the same slot of its face")
+        s = int(slot[0])
+        tok = self._token_embed(idx)  # (B, 1, C)
+        if s == 0:  # the last token of face f-1: the face is complete
+            cache.face_tokens[:, d - 1] = tok[:, 0]
+            face = (positions[:, :1] // d).clamp(0, c.max_faces)  # (B, 1)
+            x = self.face_proj(cache.face_tokens.reshape(len(idx), 1, d * c.n_embd)) + self.face_position(face)
+            cache.face_valid = torch.cat([cache.face_valid, cache.face_valid.new_ones(len(idx), 1)], dim=1)
+            key_valid = None if bool(cache.face_valid.all()) else cache.face_valid
+            mask = _attention_mask(cache.trunk.length, 1, key_valid, idx.device)
+            for i, block in enumerate(self.blocks):
+                x = block(x, mask, cache.trunk, i)
+            cache.trunk.advance(1)
+            x = self.ln_trunk(x) + self.slot_position.weight[0]
+            cache.face_tokens = torch.zeros_like(cache.face_tokens)
+            cache.new_face()
+        else:
+            cache.face_tokens[:, s - 1] = tok[:, 0]
+            x = tok + self.slot_position.weight[s]
+        for i, block in enumerate(self.fine_blocks):
+            x = block(x, None, cache.fine, i)
+        cache.fine.advance(1)
+        cache.length += 1
+        return x
 
     def forward(
         self,
@@ -611,10 +861,9 @@ class GPT(nn.Module):
         flat = targets.reshape(-1)
         scored = flat != IGNORE
         if logits:
-            scores, kept = out.reshape(-1, out.shape[-1]), flat
+            total = F.cross_entropy(out.reshape(-1, out.shape[-1]).float(), flat, ignore_index=IGNORE, reduction="sum")
         else:
-            scores, kept = self.lm_head(out.reshape(-1, out.shape[-1])[scored]), flat[scored]
-        total = F.cross_entropy(scores.float(), kept, ignore_index=IGNORE, reduction="sum")
+            total = self._head_loss(out.reshape(-1, out.shape[-1])[scored], flat[scored])
         loss = total if reduction == "sum" else total / scored.sum().clamp_min(1)
         return (out if logits else None), loss
 
@@ -723,7 +972,7 @@ class GPT(nn.Module):
 
             longest = c.max_generated_faces * c.tokens_per_face + 1  # positions up to END
             steps = max(0, min(max_new_tokens, longest - int(lengths.min())))
-            cache = KVCache(c.n_layer, width + steps) if use_cache else None
+            cache = self.new_cache(width + steps) if use_cache else None
             out = [list(p) for p in prefixes]
             if steps == 0:
                 return out
@@ -796,7 +1045,7 @@ class GPT(nn.Module):
             steps = max(0, min(max_new_tokens, longest - p0))
             if steps == 0:
                 return [(start, 0.0)]
-            cache = KVCache(c.n_layer, p0 + 1 + steps)
+            cache = self.new_cache(p0 + 1 + steps)
             idx = torch.tensor([[c.start_token, *start]], dtype=torch.long, device=device)
             logits = self._run(idx, torch.arange(p0 + 1, device=device)[None], cache)[:, -1]  # (1, V)
             alive: list[list[int]] = [list(start)]

@@ -126,11 +126,9 @@ class MeshGPTRun(nn.Module):
         return [self.gpt]
 
     def flops_per_token(self) -> float:
-        """Training FLOPs per token (forward + backward), nanoGPT's estimate (PaLM appendix B):
-        6 N for the weights plus 12 L C T for attention at the full context T."""
-        c = self.gpt.config
-        n = sum(p.numel() for p in self.gpt.parameters() if p.requires_grad)
-        return 6.0 * n + 12.0 * c.n_layer * c.n_embd * c.context_length
+        """Training FLOPs per token of the GPT (:meth:`GPT.flops_per_token`; the frozen encoder
+        is not counted)."""
+        return self.gpt.flops_per_token()
 
     def config_json(self) -> dict:
         return {
@@ -229,16 +227,20 @@ def train_gpt(
     progress: bool = True,
     evaluate: bool = True,
     augment_draws: int = 0,
+    fine_layers: int = 0,
 ) -> Trainer:
     """Pretrain (all categories) or fine-tune (``categories`` + ``init_from``) the GPT; with
     ``evaluate``, held-out figures every ``config.eval_every`` steps and at the end
     (:class:`GPTEvaluator`, in ``trainer.result.final``). ``augment_draws`` > 0 cycles that many
-    augmentations per mesh and caches their codes (see :class:`MeshGPTRun`)."""
+    augmentations per mesh and caches their codes (see :class:`MeshGPTRun`). ``fine_layers`` > 0
+    trains the hierarchical GPT (:attr:`GPTConfig.fine_layers`: the preset's layers over face
+    tokens, that many over each face's tokens)."""
     device = resolve_device(config.device)
     init_distributed(device)
     ae = MeshAutoencoder.load(checkpoint_of(autoencoder), "cpu")
     base = GPTConfig.preset(preset)
     gpt_config = base.with_autoencoder(ae.config) if tokens == "codes" else base.with_coordinates(ae.config.levels)
+    gpt_config = gpt_config.with_fine_layers(fine_layers)
     torch.manual_seed(config.seed)
     model = MeshGPTRun(ae, gpt_config)
     if init_from is not None:
