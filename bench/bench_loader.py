@@ -58,7 +58,7 @@ def projection(faces: int, mfu: float, peak: float = 989e12) -> dict:
     gpt = GPT(config, code_embeddings=torch.zeros(config.vocab_size - 1, config.code_dim))
     n = sum(p.numel() for p in gpt.parameters() if p.requires_grad)
     tokens = min(faces * config.codes_per_face + 2, config.context_length)
-    gpt_flops = (6.0 * n + 12.0 * config.n_layer * config.n_embd * config.context_length) * tokens
+    gpt_flops = gpt.flops_per_token() * tokens
     rate = mfu * peak
     return {
         "kind": "projection from FLOPs, not a measurement",

@@ -444,14 +444,14 @@ class FaceCache:
 
     def __init__(self, n_layer: int, fine_layers: int, max_faces: int, tokens_per_face: int):
         self.trunk = KVCache(n_layer, max_faces)
-        self.fine_layers, self.tokens_per_face = fine_layers, tokens_per_face
         self.fine = KVCache(fine_layers, tokens_per_face)
         self.face_tokens: torch.Tensor | None = None  # (B, D, C)
         self.face_valid: torch.Tensor | None = None  # (B, faces so far)
         self.length = 0
 
     def new_face(self) -> None:
-        self.fine = KVCache(self.fine_layers, self.tokens_per_face)
+        """Start the next face's fine keys (the buffers are kept, their columns overwritten)."""
+        self.fine.length = 0
 
     def reorder(self, index: torch.Tensor) -> None:
         """Keep (and repeat) batch rows ``index``, for beam search."""
@@ -701,11 +701,17 @@ class GPT(nn.Module):
         ``cache``: earlier columns, extended by these. ``key_valid (B, Tk)`` bool over all columns
         (cached + these): False for left padding, which no real column attends to.
         """
-        if self.config.hierarchical:
-            x = self._run_faces(idx, positions, cache) if cache is None or cache.length == 0 \
-                else self._step_faces(idx, positions, cache)
-            x = self.ln_f(x)
-            return self.lm_head(x) if head else x
+        if not self.config.hierarchical:
+            x = self._run_flat(idx, positions, cache, key_valid)
+        elif cache is None or cache.length == 0:
+            x = self._run_faces(idx, positions, cache)
+        else:
+            x = self._step_faces(idx, positions, cache)
+        x = self.ln_f(x)
+        return self.lm_head(x) if head else x  # (B, T, V) or (B, T, C)
+
+    def _run_flat(self, idx, positions, cache: KVCache | None, key_valid) -> torch.Tensor:
+        """The paper's GPT: every block over every column -> ``(B, T, C)`` before ``ln_f``."""
         t = idx.shape[1]
         past = cache.length if cache is not None else 0
         attn_mask = _attention_mask(past, t, key_valid, idx.device)
@@ -714,8 +720,7 @@ class GPT(nn.Module):
             x = block(x, attn_mask, cache, i)
         if cache is not None:
             cache.advance(t)
-        x = self.ln_f(x)
-        return self.lm_head(x) if head else x  # (B, T, V) or (B, T, C)
+        return x
 
     #: The training loss computes the output layer in chunks of about this many logits
     #: (rows x V, fp32: 64 MB), never all of them at once (:class:`LinearCrossEntropy`).
@@ -761,7 +766,7 @@ class GPT(nn.Module):
         for i, block in enumerate(self.blocks):
             coarse = block(coarse, mask, trunk, i)
         h = self.ln_trunk(coarse)  # (B, F, C)
-        fine = torch.nn.functional.pad(tok[:, 1:], (0, 0, 0, n_faces * d - (t - 1)))  # (B, F*D, C), slot 1.. of each face
+        fine = F.pad(tok[:, 1:], (0, 0, 0, n_faces * d - (t - 1)))  # (B, F*D, C), slot 1.. of each face
         fine = fine.reshape(b, n_faces, d, c.n_embd)
         fine = torch.cat([h[:, :, None], fine[:, :, : d - 1]], dim=2)  # (B, F, D, C)
         fine = self.drop(fine + self.slot_position.weight)
@@ -807,8 +812,7 @@ class GPT(nn.Module):
                 x = block(x, mask, cache.trunk, i)
             cache.trunk.advance(1)
             x = self.ln_trunk(x) + self.slot_position.weight[0]
-            cache.face_tokens = torch.zeros_like(cache.face_tokens)
-            cache.new_face()
+            cache.new_face()  # face_tokens needs no clearing: the next D steps overwrite every slot
         else:
             cache.face_tokens[:, s - 1] = tok[:, 0]
             x = tok + self.slot_position.weight[s]
