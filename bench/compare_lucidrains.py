@@ -31,6 +31,9 @@ layer only at scored positions, the loss chunked past 2^26 logits). Each trains 
 F faces (6 codes per face; ours adds START and END, theirs SOS and EOS), tokens/s counting the
 B x (6F + 1) predicted tokens, AdamW, fp32; and samples one 100-face mesh (600 codes + END) with
 its KV cache at temperature 1 and top-k 10 % (lucidrains' default filter; ours given the same k).
+Ours samples as ``sample`` does, from a checkpoint (``gpt-save``, written by a fresh process, is
+loaded with ``GPT.load``), twice: fp32 weights, and bf16 weights (``sample --precision bf16``,
+the default on CUDA); the peer samples with its fp32 weights, built in its process.
 """
 
 from __future__ import annotations
@@ -149,12 +152,16 @@ def _lucidrains():
     return meshgpt_pytorch
 
 
+def _env() -> dict:
+    """This process's environment with this repository on PYTHONPATH."""
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+
+
 def _fresh(python: str, args: list[str], fallback: dict, extra: dict | None = None) -> dict:
     """Run this script with ``args`` in a fresh ``python`` process (this repository on its path);
     print and return the JSON line it printed (or ``fallback`` with the error's tail), with
     ``extra``'s fields added."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    proc = subprocess.run([python, __file__, *args], capture_output=True, text=True, env=env)
+    proc = subprocess.run([python, __file__, *args], capture_output=True, text=True, env=_env())
     line = [x for x in proc.stdout.splitlines() if x.startswith("{")]
     row = {**(json.loads(line[-1]) if line else {**fallback, "error": proc.stderr[-800:]}), **(extra or {})}
     print(json.dumps(row), flush=True)
@@ -268,20 +275,35 @@ def _their_gpt(size: dict):
     return model, sum(p.numel() for p in model.parameters() if id(p) not in own)
 
 
+def gpt_save(args) -> None:
+    """Write our GPT at ``--size`` (random weights, fp32) as a checkpoint for ``gpt-run --checkpoint``."""
+    model, _ = _ours_gpt(GPT_SIZES[args.size])
+    model.save(args.out)
+
+
 def gpt_run(args) -> None:
     import torch
 
     if args.impl == "ours":
-        from meshgpt_model.nn.gpt import collate_examples, training_example
+        from meshgpt_model.nn.gpt import GPT, collate_examples, training_example
     else:
         _lucidrains()
+    if args.weights != "fp32" and (args.impl != "ours" or args.mode != "sample"):
+        raise SystemExit("--weights bf16 is for our sampling only")
     baseline = _start(args.threads)
     size = GPT_SIZES[args.size]
-    model, parameters = (_ours_gpt if args.impl == "ours" else _their_gpt)(size)
+    if args.checkpoint is not None:  # the user's path: ``sample`` loads a checkpoint (bf16 when asked)
+        if args.impl != "ours":
+            raise SystemExit("--checkpoint is ours")
+        model = GPT.load(args.checkpoint, dtype=torch.bfloat16 if args.weights == "bf16" else None)
+        parameters = model.num_parameters()
+    else:
+        model, parameters = (_ours_gpt if args.impl == "ours" else _their_gpt)(size)
     codes = torch.from_numpy(np.random.default_rng(0).integers(0, size["codebook"], (args.meshes, args.faces * 6)))
     tokens = args.meshes * (args.faces * 6 + 1)  # predicted per step: every code and the END/EOS
     row = {"impl": args.impl, "size": args.size, "mode": args.mode, "parameters": parameters,
-           "meshes": args.meshes, "faces": args.faces}
+           "meshes": args.meshes, "faces": args.faces, "weights": args.weights,
+           "loaded": args.checkpoint is not None}
     if args.mode == "train":
         model.train()
         if args.impl == "ours":
@@ -319,30 +341,44 @@ def gpt_run(args) -> None:
 def gpt_matrix(args) -> None:
     """Every configuration for both, ``--repeats`` times, interleaved (ours, theirs, ours, ...)
     so both see the same load; then one summary line per configuration."""
+    import tempfile
+
     rows = []
-    for repeat in range(args.repeats):
-        for mode, meshes, faces in GPT_CONFIGS:
-            if args.only and f"{mode}:{meshes}x{faces}" not in args.only.split(","):
-                continue
-            for impl in ("ours", "lucidrains"):
-                if impl not in args.impls.split(","):
-                    continue
-                row = _fresh(_python_of(args, impl),
-                             ["gpt-run", "--impl", impl, "--size", args.size, "--mode", mode, "--meshes", str(meshes),
-                              "--faces", str(faces * args.faces_scale // 100 or 1), "--steps", str(args.steps),
-                              "--threads", str(args.threads)],
-                             {"impl": impl, "size": args.size, "mode": mode, "meshes": meshes, "faces": faces},
-                             {"repeat": repeat})
-                rows.append(row)
+    with tempfile.TemporaryDirectory() as tmp:
+        checkpoint = Path(tmp) / "ours"
+        configs = [(m, b, f) for m, b, f in GPT_CONFIGS if not args.only or f"{m}:{b}x{f}" in args.only.split(",")]
+        if "ours" in args.impls.split(",") and any(m == "sample" for m, _, _ in configs):
+            # ours samples as ``sample`` does, from a checkpoint (written by a fresh process)
+            done = subprocess.run([args.ours_python, __file__, "gpt-save", "--size", args.size, "--out", str(checkpoint)],
+                                  capture_output=True, text=True, env=_env())
+            if done.returncode:
+                raise SystemExit(f"gpt-save failed: {done.stderr[-800:]}")
+        for repeat in range(args.repeats):
+            for mode, meshes, faces in configs:
+                # ours samples twice: fp32 weights, and bf16 weights (``sample --precision bf16``)
+                runs = [("ours", w) for w in (("fp32", "bf16") if mode == "sample" else ("fp32",))] + [("lucidrains", "fp32")]
+                for impl, weights in runs:
+                    if impl not in args.impls.split(","):
+                        continue
+                    extra_args = ["--checkpoint", str(checkpoint), "--weights", weights] if impl == "ours" and mode == "sample" else []
+                    row = _fresh(_python_of(args, impl),
+                                 ["gpt-run", "--impl", impl, "--size", args.size, "--mode", mode, "--meshes", str(meshes),
+                                  "--faces", str(faces * args.faces_scale // 100 or 1), "--steps", str(args.steps),
+                                  "--threads", str(args.threads), *extra_args],
+                                 {"impl": impl, "size": args.size, "mode": mode, "meshes": meshes, "faces": faces, "weights": weights},
+                                 {"repeat": repeat})
+                    rows.append(row)
     for mode, meshes, faces in GPT_CONFIGS:
         mine = [r for r in rows if r.get("mode") == mode and r.get("meshes") == meshes and "error" not in r]
-        ours = [r["tokens_per_second"] for r in mine if r["impl"] == "ours"]
-        theirs = [r["tokens_per_second"] for r in mine if r["impl"] == "lucidrains"]
-        if ours and theirs:
-            print(json.dumps({"summary": f"{mode} {meshes}x{mine[0]['faces']}", "speed_ratios": [round(a / b, 2) for a, b in zip(ours, theirs)],
-                              "memory_ratios": [round(a["peak_rss_above_imports_mb"] / b["peak_rss_above_imports_mb"], 2)
-                                                for a, b in zip([r for r in mine if r["impl"] == "ours"],
-                                                                [r for r in mine if r["impl"] == "lucidrains"])]}))
+        theirs = [r for r in mine if r["impl"] == "lucidrains"]
+        for weights in ("fp32", "bf16"):
+            ours = [r for r in mine if r["impl"] == "ours" and r.get("weights", "fp32") == weights]
+            if ours and theirs:
+                print(json.dumps({
+                    "summary": f"{mode} {meshes}x{mine[0]['faces']}" + (" (ours: bf16 weights)" if weights == "bf16" else ""),
+                    "speed_ratios": [round(a["tokens_per_second"] / b["tokens_per_second"], 2) for a, b in zip(ours, theirs)],
+                    "memory_ratios": [round(a["peak_rss_above_imports_mb"] / b["peak_rss_above_imports_mb"], 2)
+                                      for a, b in zip(ours, theirs)]}))
 
 
 def main() -> None:
@@ -351,6 +387,9 @@ def main() -> None:
     a = sub.add_parser("prepare")
     a.add_argument("--out", type=Path, required=True)
     a.add_argument("--meshes", type=int, default=8)
+    a = sub.add_parser("gpt-save")
+    a.add_argument("--size", choices=list(GPT_SIZES), default="matched")
+    a.add_argument("--out", type=Path, required=True)
     for name in ("run", "matrix", "gpt-run", "gpt-matrix"):
         b = sub.add_parser(name)
         b.add_argument("--threads", type=int, default=2)
@@ -372,6 +411,9 @@ def main() -> None:
             b.add_argument("--meshes", type=int, required=True)
             b.add_argument("--faces", type=int, required=True)
             b.add_argument("--steps", type=int, default=1, help="timed training steps after the warm-up")
+            b.add_argument("--checkpoint", type=Path, help="ours: load this gpt-save checkpoint (as `sample` does)")
+            b.add_argument("--weights", choices=["fp32", "bf16"], default="fp32",
+                           help="ours, sampling: load the weights as bf16 (`sample --precision bf16`)")
         else:
             b.add_argument("--size", choices=list(GPT_SIZES), default="matched")
             b.add_argument("--repeats", type=int, default=2)
@@ -380,7 +422,8 @@ def main() -> None:
             b.add_argument("--impls", default="ours,lucidrains")
             b.add_argument("--only", default="", help="e.g. train:2x800,sample:1x100 (default: all)")
     args = p.parse_args()
-    {"prepare": prepare, "run": run_one, "matrix": matrix, "gpt-run": gpt_run, "gpt-matrix": gpt_matrix}[args.what](args)
+    {"prepare": prepare, "run": run_one, "matrix": matrix, "gpt-save": gpt_save, "gpt-run": gpt_run,
+     "gpt-matrix": gpt_matrix}[args.what](args)
 
 
 if __name__ == "__main__":

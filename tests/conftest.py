@@ -11,6 +11,16 @@ from meshgpt_data.decimate.config import DecimateConfig
 from meshgpt_data.decimate.stage import decimate_tree
 from meshgpt_data.toolkit.sample import write_sample_tree
 
+#: Test files that take minutes: collected first, so that under the README's ``-n 2 --dist
+#: loadfile`` (files dealt to the workers in collection order) they start at once and do not
+#: run alone at the end while the other worker idles.
+LONG_FILES = ("test_mini_pipeline.py",)
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: item.path.name not in LONG_FILES)  # stable: every file keeps its order
+
+
 PYMESHLAB_MESHES = Path(pymeshlab.__file__).parent / "tests" / "sample_meshes"
 #: Real meshes shipped in pymeshlab's wheel, small enough for a test run (cube, bone, cow).
 REAL_MESHES = ["cube.obj", "bone.ply", "cow.obj"]
@@ -24,10 +34,17 @@ def sample_tree(tmp_path_factory) -> Path:
     return root
 
 
+#: The angles of ``small_config``'s sweep.
+SMALL_SWEEP = (1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 11.0, 15.0, 20.0, 30.0, 45.0, 60.0)
+
+
 @pytest.fixture(scope="session")
 def small_config() -> DecimateConfig:
-    """Paper settings, with shards of three models so that a run writes several shards."""
-    return DecimateConfig(shard_size=3, timeout=120)
+    """Paper settings, except for shards of three models (a run writes several) and a sweep of
+    12 of the 60 angles (the mini benchmark's, ``pipelines/mini_meshgpt.sh``): the plumbing tests
+    that decimate the sample tree again and again take 2.5x less time; the full sweep is
+    tested on the real meshes (tests/test_process.py)."""
+    return DecimateConfig(shard_size=3, timeout=120, angles=SMALL_SWEEP)
 
 
 @pytest.fixture(scope="session")

@@ -11,7 +11,7 @@ import time
 import pytest
 from typer.testing import CliRunner
 
-from conftest import copy_without_last_shard, fingerprint
+from conftest import SMALL_SWEEP, copy_without_last_shard, fingerprint
 from meshgpt_data.cli import app
 from meshgpt_data.decimate.config import DecimateConfig
 from meshgpt_data.decimate.stage import DecimateError, decimate_tree
@@ -94,7 +94,7 @@ def cli_command(src, out, config) -> list[str]:
     return [
         sys.executable, "-m", "meshgpt_data.cli", "decimate", str(src), "--out", str(out),
         "--shard-size", str(config.shard_size), "--timeout", str(int(config.timeout)),
-        "--workers", "2", "--no-progress",
+        "--angles", ",".join(f"{a:g}" for a in config.angles), "--workers", "2", "--no-progress",
     ]
 
 
@@ -174,7 +174,7 @@ def test_segfault_and_hang_cost_only_their_model(sample_tree, tmp_path):
 
     src = faults.faulty_tree(sample_tree, tmp_path)
     shutil.copytree(sample_tree / "04379243", src / "04379243")
-    config = DecimateConfig(timeout=8, shard_size=2)
+    config = DecimateConfig(timeout=8, shard_size=2, angles=SMALL_SWEEP)
     summary = decimate_tree(src, tmp_path / "out", config, workers=2, worker_fn=faults.faulty)
     reasons = {r["id"]: r["reason"] for r in summary.rejections}
     assert reasons["03001627/crash0000"] == "crashed"

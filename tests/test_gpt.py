@@ -534,8 +534,62 @@ def test_save_load_round_trip(config, tmp_path):
     inputs, _ = training_example(random_sequence(config, 3, 0), config)
     assert torch.equal(loaded(inputs[None])[0], model(inputs[None])[0])
     assert loaded.generate(2, 20, temperature=0) == model.generate(2, 20, temperature=0)
+    # bf16 weights (sampling): the fp32 values rounded by Tensor.to, every one, buffers included
+    half = GPT.load(tmp_path / "ckpt", dtype=torch.bfloat16)
+    want = {k: v.to(torch.bfloat16) if v.is_floating_point() else v for k, v in model.state_dict().items()}
+    got = half.state_dict()
+    assert got.keys() == want.keys() and all(got[k].dtype == want[k].dtype and torch.equal(got[k], want[k]) for k in want)
+    seqs = half.generate(2, 20, temperature=1.0, generator=torch.Generator().manual_seed(0))
+    assert all(0 < len(q) <= 20 for q in seqs)
 
     for key, value in (("format", "meshgpt-autoencoder"), ("version", 2)):
         (tmp_path / "ckpt" / CONFIG_FILE).write_text(json.dumps({**meta, key: value}))
         with pytest.raises(ValueError, match=key if key == "version" else "not a meshgpt-gpt"):
             GPT.load(tmp_path / "ckpt")
+
+
+def test_load_state_refuses_a_file_that_does_not_match(tmp_path):
+    """The meta-device loader (GPT.load, MeshGPTRun.load) is strict: a file without one of the
+    model's tensors, or with one the model lacks, is an error naming it, not a half-built model."""
+    from safetensors.torch import save_file
+
+    from meshgpt_model.nn.weights import load_state
+
+    model = make_model(CODES, seed=1)
+    state = {k: v.contiguous() for k, v in model.state_dict().items()}
+    save_file({k: v for k, v in state.items() if k != "lm_head.weight"}, str(tmp_path / "short.safetensors"))
+    save_file({**state, "extra.weight": torch.zeros(2)}, str(tmp_path / "long.safetensors"))
+    for name, message in (("short", "lacks 1 .*lm_head.weight"), ("long", "does not have: .*extra.weight")):
+        with torch.device("meta"):
+            empty = GPT(CODES)
+        with pytest.raises(RuntimeError, match=message):
+            load_state(empty, tmp_path / f"{name}.safetensors")
+    whole = (tmp_path / "long.safetensors").read_bytes()
+    (tmp_path / "cut.safetensors").write_bytes(whole[: len(whole) - 5])
+    (tmp_path / "text.safetensors").write_bytes(b"not a checkpoint at all")
+    for name, message in (("cut", "cut short: tensor "), ("text", "not a safetensors file")):
+        with torch.device("meta"):
+            empty = GPT(CODES)
+        with pytest.raises(ValueError, match=message):
+            load_state(empty, tmp_path / f"{name}.safetensors")
+
+
+def test_read_tensors_matches_safetensors_and_casts_in_chunks(tmp_path, monkeypatch):
+    """The plain-read loader gives safetensors' own reading of the file, every dtype we store,
+    and a cast read in chunks (here 100 bytes, so most tensors take many) equals Tensor.to."""
+    from safetensors.torch import load_file, save_file
+
+    from meshgpt_model.nn import weights
+
+    state = {"w": torch.randn(37, 11), "i": torch.arange(5), "b": torch.tensor([True, False]),
+             "s": torch.tensor(2.5), "e": torch.zeros(0, 3)}
+    save_file(state, str(tmp_path / "t.safetensors"))
+    reference = load_file(str(tmp_path / "t.safetensors"))
+    plain = dict(weights.read_tensors(tmp_path / "t.safetensors"))
+    assert plain.keys() == reference.keys()
+    assert all(plain[k].dtype == reference[k].dtype and torch.equal(plain[k], reference[k]) for k in reference)
+    monkeypatch.setattr(weights, "CHUNK_BYTES", 100)
+    half = dict(weights.read_tensors(tmp_path / "t.safetensors", lambda name, dtype: torch.bfloat16 if dtype.is_floating_point else None))
+    for k, v in reference.items():
+        want = v.to(torch.bfloat16) if v.is_floating_point() else v
+        assert half[k].dtype == want.dtype and half[k].shape == want.shape and torch.equal(half[k], want), k

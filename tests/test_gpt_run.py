@@ -50,7 +50,9 @@ def test_gpt_run_holds_the_frozen_autoencoder(gpt, autoencoder):
 
 def test_sample_writes_meshes_and_manifest(gpt, tmp_path):
     out = tmp_path / "samples"
-    r = runner.invoke(app, ["sample", str(gpt), "--out", str(out), "--num", "3", "--seed", "1", "--beam", "0", "--device", "cpu"])
+    # at most 24 faces: the untrained model would otherwise run to the context's 256 faces, twice
+    sample = ["--num", "3", "--seed", "1", "--beam", "0", "--max-faces", "24", "--device", "cpu"]
+    r = runner.invoke(app, ["sample", str(gpt), "--out", str(out), *sample])
     assert r.exit_code == 0, r.output
     records = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
     assert len(records) == 3
@@ -58,11 +60,12 @@ def test_sample_writes_meshes_and_manifest(gpt, tmp_path):
     for rec in records:
         assert {"faces", "vertices", "tokens", "seconds"} <= set(rec)
         text = (out / rec["file"]).read_text()
-        assert text.count("\nf ") == rec["faces"]
+        assert text.count("\nf ") == rec["faces"] <= 24
+        assert rec["tokens"] <= 24 * run.per_face + 1
         if rec["ended"]:
             assert (rec["tokens"] - 1) % run.per_face == 0  # END only at a face boundary
     again = tmp_path / "again"
-    runner.invoke(app, ["sample", str(gpt), "--out", str(again), "--num", "3", "--seed", "1", "--beam", "0", "--device", "cpu"])
+    runner.invoke(app, ["sample", str(gpt), "--out", str(again), *sample])
     assert [(again / r["file"]).read_text() for r in records] == [(out / r["file"]).read_text() for r in records]
 
 

@@ -9,7 +9,7 @@ from trimesh.proximity import closest_point
 
 from typer.testing import CliRunner
 
-from conftest import PYMESHLAB_MESHES
+from conftest import PYMESHLAB_MESHES, SMALL_SWEEP
 from meshgpt_data.blender import dissolve
 from meshgpt_data.cli import app
 from meshgpt_data.decimate import process
@@ -238,14 +238,14 @@ def test_source_with_30_percent_flipped_faces_decimates_like_the_consistent_one(
 
 
 def test_cli_delimit_is_recorded_and_resume_refuses_another(decimated, sample_tree, tmp_path):
-    """The fixture was written with the defaults (delimit empty); resuming it with
+    """The fixture was written with the defaults (delimit empty; conftest's 12-angle sweep); resuming it with
     ``--delimit normal`` is refused like any other changed setting, ``--delimit none`` resumes."""
     import shutil
 
     copy = tmp_path / "ds"
     shutil.copytree(decimated, copy)
     base = ["decimate", str(sample_tree), "--out", str(copy), "--shard-size", "3",
-            "--timeout", "120", "--workers", "1", "--no-progress"]
+            "--timeout", "120", "--angles", ",".join(f"{a:g}" for a in SMALL_SWEEP), "--workers", "1", "--no-progress"]
     r = CliRunner().invoke(app, [*base, "--delimit", "normal"])
     assert r.exit_code == 2 and "delimit differ" in " ".join(r.output.split())
     r = CliRunner().invoke(app, [*base, "--delimit", "upside-down"])

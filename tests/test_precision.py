@@ -145,6 +145,39 @@ def test_bf16_evaluate_and_sample(runs, tokenized, tmp_path):
         assert len(records) == 2 and all(rec["tokens"] > 0 for rec in records)
 
 
+#: bf16 weights and activations through the tiny GPT (each rounding 2^-9 relative, a few layers):
+#: the tolerance on max |logit_bf16 - logit_fp32| as a fraction of the fp32 logits' spread.
+LOGIT_TOLERANCE = 0.1
+
+
+def test_bf16_sampling_loads_bf16_gpt_weights(runs, tokenized):
+    """sample --precision bf16 holds the GPT's weights in bf16: the checkpoint's fp32 values
+    rounded (read back with safetensors' own reader, cast with Tensor.to), the autoencoder fp32
+    and frozen; teacher-forced logits on a training mesh stay within LOGIT_TOLERANCE of fp32."""
+    from safetensors.torch import load_file
+
+    from meshgpt_model.train.gpt_run import MeshGPTRun
+
+    run = runs[("gpt", "fp32")]
+    stored = load_file(str(run / "checkpoint" / "model.safetensors"))
+    half = MeshGPTRun.load(run, gpt_dtype=torch.bfloat16)
+    state = half.state_dict()
+    for key, value in stored.items():
+        want = value.to(torch.bfloat16) if key.startswith("gpt.") and value.is_floating_point() else value
+        assert state[key].dtype == want.dtype and torch.equal(state[key], want), key
+    assert not any(p.requires_grad for p in half.autoencoder.parameters())
+    full = MeshGPTRun.load(run)
+    ds = TokenizedDataset(tokenized, split="train")
+    batch = collate_meshes([mesh_item(ds[0].vertices, ds[0].faces, ds[0].adjacency, 0)])
+    sequence = full.sequences(batch)[0]
+    assert torch.equal(half.sequences(batch)[0], sequence)  # the fp32 encoder gives the same tokens
+    idx = torch.cat([torch.tensor([full.gpt.config.start_token]), sequence])[None, : full.gpt.config.context_length]
+    with torch.no_grad():
+        ref, low = full.gpt(idx)[0], half.gpt(idx)[0]
+    assert low.dtype == torch.bfloat16
+    assert (low.float() - ref).abs().max() <= LOGIT_TOLERANCE * ref.std()
+
+
 def test_bad_precision_is_a_clear_error(runs, tmp_path):
     r = runner.invoke(app, ["sample", str(runs[("gpt", "fp32")]), "--out", str(tmp_path / "s"), "--precision", "fp16"])
     assert r.exit_code == 2 and "--precision must be auto, bf16 or fp32" in r.output

@@ -54,8 +54,10 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_model, save_model
+from safetensors.torch import save_model
 from torch import nn
+
+from .weights import load_state
 
 #: Name and version written to ``config.json``; :meth:`GPT.load` refuses others.
 CHECKPOINT_FORMAT = "meshgpt-gpt"
@@ -1118,8 +1120,10 @@ class GPT(nn.Module):
         return directory
 
     @classmethod
-    def load(cls, directory: str | Path, device: str | torch.device = "cpu") -> GPT:
-        """Rebuild a model from :meth:`save`'s directory, in eval mode, on ``device``."""
+    def load(cls, directory: str | Path, device: str | torch.device = "cpu", dtype: torch.dtype | None = None) -> GPT:
+        """Rebuild a model from :meth:`save`'s directory, in eval mode, on ``device``; ``dtype``
+        (``torch.bfloat16`` for sampling) casts its weights as they are read. Built on the meta
+        device and filled one tensor at a time: loading holds one copy of the weights."""
         directory = Path(directory)
         meta = json.loads((directory / CONFIG_FILE).read_text())
         if meta.get("format") != CHECKPOINT_FORMAT:
@@ -1129,6 +1133,7 @@ class GPT(nn.Module):
                 f"{directory} has checkpoint version {meta.get('version')!r}; "
                 f"this code reads version {CHECKPOINT_VERSION}"
             )
-        model = cls(GPTConfig.from_dict(meta["config"])).to(device)
-        load_model(model, str(directory / WEIGHTS_FILE), strict=True, device=str(device))
-        return model.eval()
+        with torch.device("meta"):
+            model = cls(GPTConfig.from_dict(meta["config"]))
+        load_state(model, directory / WEIGHTS_FILE, dtype=dtype)
+        return model.to(device).eval()

@@ -20,7 +20,8 @@ from ..nn.autoencoder import MeshAutoencoder
 from ..nn.gpt import GPT, GPTConfig, collate_examples, length_groups, training_example, training_windows
 from .autoencoder_run import MERGE_DISTANCE, checkpoint_of, soup_to_mesh
 from .data import MeshTokenDataset, batch_item, collate_meshes, mesh_item
-from .loop import Evaluator, TrainConfig, Trainer, autocast, compile_model, init_distributed, load_weights, resolve_device
+from .loop import (Evaluator, TrainConfig, Trainer, autocast, compile_model, init_distributed,
+                   resolve_device, resolve_precision)
 
 RUN_FORMAT = "meshgpt-gpt-run"
 RUN_VERSION = 1
@@ -39,14 +40,18 @@ class MeshGPTRun(nn.Module):
     batch, so the cache gives the same sequences whenever it is filled, resumed runs included).
     """
 
-    def __init__(self, autoencoder: MeshAutoencoder, gpt_config: GPTConfig):
+    def __init__(self, autoencoder: MeshAutoencoder, gpt_config: GPTConfig, gpt: GPT | None = None):
+        """``gpt``: a GPT built already (:meth:`load` builds it on the meta device, to be filled
+        from the checkpoint); by default a fresh one with the autoencoder's codebook as its table."""
         super().__init__()
         self._code_cache: dict[tuple[int, int], torch.Tensor] = {}
         self.autoencoder = autoencoder.eval()
         for p in self.autoencoder.parameters():
             p.requires_grad_(False)
-        table = autoencoder.quantizer.codebook.detach().clone() if gpt_config.tokens == "codes" else None
-        self.gpt = GPT(gpt_config, code_embeddings=table)
+        if gpt is None:
+            table = autoencoder.quantizer.codebook.detach().clone() if gpt_config.tokens == "codes" else None
+            gpt = GPT(gpt_config, code_embeddings=table)
+        self.gpt = gpt
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -162,15 +167,25 @@ class MeshGPTRun(nn.Module):
         return ce, right, count
 
     @classmethod
-    def load(cls, run: str | Path, device="cpu") -> "MeshGPTRun":
+    def load(cls, run: str | Path, device="cpu", gpt_dtype: torch.dtype | None = None) -> "MeshGPTRun":
+        """The run's checkpoint (``run`` or ``run/checkpoint``), in eval mode, on ``device``.
+
+        The GPT is built on the meta device and its tensors are read one at a time
+        (:func:`~meshgpt_model.nn.weights.load_state`), so loading holds one copy of the
+        weights, not two; ``gpt_dtype`` (``torch.bfloat16`` for sampling) casts the GPT's, on
+        the CPU before they move to ``device``. The autoencoder stays fp32."""
         from ..nn.autoencoder import AutoencoderConfig
+        from ..nn.weights import load_state
 
         ckpt = Path(run) / "checkpoint" if (Path(run) / "checkpoint").is_dir() else Path(run)
         meta = json.loads((ckpt / "config.json").read_text())
         if meta.get("format") != RUN_FORMAT or meta.get("version") != RUN_VERSION:
             raise ValueError(f"{ckpt} is not a {RUN_FORMAT} v{RUN_VERSION} checkpoint")
-        model = cls(MeshAutoencoder(AutoencoderConfig.from_dict(meta["autoencoder"])), GPTConfig.from_dict(meta["gpt"]))
-        load_weights(ckpt, model)
+        config = GPTConfig.from_dict(meta["gpt"])
+        with torch.device("meta"):
+            gpt = GPT(config)
+        model = cls(MeshAutoencoder(AutoencoderConfig.from_dict(meta["autoencoder"])), config, gpt=gpt)
+        load_state(model, ckpt / "model.safetensors", dtype=gpt_dtype, cast_prefix="gpt.")
         return model.to(device).eval()
 
 
@@ -324,15 +339,20 @@ def sample_meshes(
     Decoded meshes have their close vertices merged (``merge_distance``, a fraction of the
     bounding-box diagonal; 0: equal bins only).
 
-    ``precision``: the GPT and the decoder run under :func:`~meshgpt_model.train.loop.autocast`
-    (auto: bf16 on CUDA; the KV cache then holds bf16). ``compile``: torch.compile the GPT
+    ``precision`` (auto: bf16 on CUDA, fp32 elsewhere): bf16 loads the GPT's weights as bf16
+    (half the memory; its activations and KV cache are then bf16, the sampling softmax fp32) and
+    runs the decoder under :func:`~meshgpt_model.train.loop.autocast`. ``compile``: torch.compile the GPT
     (:func:`~meshgpt_model.train.loop.compile_model`; each new sequence length compiles once
     more until dynamic shapes kick in, so it pays off for long runs only).
     """
     if beam and (top_k is not None or top_p is not None):
         raise ValueError("top-k/top-p apply to sampling; beam search (--beam > 0) does not use them (pass --beam 0)")
     dev = resolve_device(device)
-    model = MeshGPTRun.load(run, dev)
+    # bf16: the GPT's weights themselves (and with them its KV cache) are bf16, half the memory
+    # of fp32 weights under autocast (which would also cast them at every step); the decoder
+    # keeps fp32 weights and runs under autocast.
+    bf16 = resolve_precision(precision, dev) == "bf16"
+    model = MeshGPTRun.load(run, dev, gpt_dtype=torch.bfloat16 if bf16 else None)
     if compile:
         compile_model(model, dev, model.gpt.sampling_compile_targets())
     amp = autocast(dev, precision)
