@@ -12,7 +12,8 @@ rest still run):
 - ``gpt``: the paper GPT (context 4608; ``--quick``: tiny) on full-context random code
   sequences: tokens/s, MFU (nanoGPT's FLOPs estimate over the device's dense bf16 peak), peak
   memory, eager and ``torch.compile``.
-- ``sampling``: tokens/s with the KV cache for batch 1 and 32.
+- ``sampling``: tokens/s with the KV cache for batch 1 and 32, from a checkpoint: fp32 weights
+  under autocast, and bf16 weights (``bf16_weights``: ``sample --precision bf16``, the CUDA default).
 - ``chamfer``: the Chamfer matrices of 200 x 200 random point clouds on the device and on the
   CPU (``--quick``: 8 x 8), largest relative difference (float32 agreement expected).
 - ``ddp``: a one-process DistributedDataParallel start-up (NCCL on CUDA, gloo on CPU) in a
@@ -211,6 +212,9 @@ def gpt(device: torch.device, quick: bool, budget_s: float, compile: bool = True
 
 
 def sampling(device: torch.device, quick: bool) -> dict:
+    """Loaded from a checkpoint as ``sample`` loads it: fp32 weights under the precision's autocast
+    (``batch_1``, ``batch_32``), then bf16 weights (``GPT.load(dtype=bf16)``, what ``sample``
+    does under bf16, the CUDA default: ``bf16_weights``)."""
     from meshgpt_model.nn.gpt import GPT, GPTConfig
     from meshgpt_model.train.loop import autocast, resolve_precision
 
@@ -218,20 +222,31 @@ def sampling(device: torch.device, quick: bool) -> dict:
     config = GPTConfig.preset(preset)
     precision = resolve_precision("auto", device)
     torch.manual_seed(0)
-    model = GPT(config, code_embeddings=torch.randn(config.vocab_size - 1, config.code_dim)).to(device).eval()
     new = 24 if quick else 600
     out = {"preset": preset, "precision": precision, "new_tokens": new}
-    for b in (1, 32):
-        g = torch.Generator(device=device).manual_seed(0)
-        _peak_reset(device)
-        _sync(device)
-        t = time.perf_counter()
-        with torch.no_grad(), autocast(device, precision):
-            seqs = model.generate(b, new, temperature=1.0, generator=g)
-        _sync(device)
-        seconds = time.perf_counter() - t
-        total = sum(len(s) for s in seqs)
-        out[f"batch_{b}"] = {"tokens": total, "seconds": round(seconds, 3), "tokens_per_s": round(total / seconds, 1), **_peak_mb(device)}
+    with tempfile.TemporaryDirectory() as tmp:
+        GPT(config, code_embeddings=torch.randn(config.vocab_size - 1, config.code_dim)).save(tmp)
+        for weights in ("fp32", "bf16"):
+            _peak_reset(device)
+            model = GPT.load(tmp, device, dtype=torch.bfloat16 if weights == "bf16" else None)
+            rows = {"weights_mb": round(sum(t.numel() * t.element_size() for t in model.state_dict().values()) / 2**20, 1)}
+            for b in (1, 32):
+                g = torch.Generator(device=device).manual_seed(0)
+                _peak_reset(device)
+                _sync(device)
+                t = time.perf_counter()
+                with torch.no_grad(), autocast(device, precision if weights == "fp32" else "fp32"):
+                    seqs = model.generate(b, new, temperature=1.0, generator=g)
+                _sync(device)
+                seconds = time.perf_counter() - t
+                total = sum(len(q) for q in seqs)
+                rows[f"batch_{b}"] = {"tokens": total, "seconds": round(seconds, 3), "tokens_per_s": round(total / seconds, 1),
+                                      **_peak_mb(device)}
+            del model
+            if weights == "fp32":
+                out.update(rows)
+            else:
+                out["bf16_weights"] = rows
     return out
 
 

@@ -33,6 +33,9 @@ def test_gpu_check_quick_prints_and_writes_one_json(tmp_path):
     assert hier["fine_layers"] == 2 and hier["eager"]["tokens_per_s"] > 0
     assert hier["flops_per_token"] < gpt["flops_per_token"]
     assert report["sampling"]["batch_32"]["tokens"] > report["sampling"]["batch_1"]["tokens"]
+    half = report["sampling"]["bf16_weights"]  # sample --precision bf16's loading: half the weights
+    assert half["batch_32"]["tokens"] > half["batch_1"]["tokens"] > 0
+    assert half["weights_mb"] == pytest.approx(report["sampling"]["weights_mb"] / 2, rel=0.01)
     assert set(report["chamfer"]["metrics_cpu"]) == {"mmd", "cov", "1nna"}
     assert report["ddp"]["backend"] == "gloo" and report["ddp"]["all_reduce"] == 1.0
     assert report["resume"]["bitwise_equal"] and report["resume"]["same_keys"]
