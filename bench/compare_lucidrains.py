@@ -27,7 +27,7 @@ paper-800 preset (codebook 16384, context 4802) at 12 layers x 768 (12 heads of 
 that matches that count (about 98M each; the JSON reports both); "matched-hier": our
 hierarchical GPT in the peer's layout, 12 layers over face tokens and 2 over each face's codes,
 704 wide (11 heads of 64), 98.6M. Ours trains as ``train gpt`` does (``logits=False``: the output
-layer only at scored positions, the loss chunked past 2^26 logits). Each trains on random codes of B meshes of
+layer only at scored positions, the fused loss in chunks of about 2^24 logits). Each trains on random codes of B meshes of
 F faces (6 codes per face; ours adds START and END, theirs SOS and EOS), tokens/s counting the
 B x (6F + 1) predicted tokens, AdamW, fp32; and samples one 100-face mesh (600 codes + END) with
 its KV cache at temperature 1 and top-k 10 % (lucidrains' default filter; ours given the same k).

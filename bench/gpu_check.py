@@ -227,7 +227,6 @@ def sampling(device: torch.device, quick: bool) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         GPT(config, code_embeddings=torch.randn(config.vocab_size - 1, config.code_dim)).save(tmp)
         for weights in ("fp32", "bf16"):
-            _peak_reset(device)
             model = GPT.load(tmp, device, dtype=torch.bfloat16 if weights == "bf16" else None)
             rows = {"weights_mb": round(sum(t.numel() * t.element_size() for t in model.state_dict().values()) / 2**20, 1)}
             for b in (1, 32):
