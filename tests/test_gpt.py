@@ -481,15 +481,17 @@ def test_beam_search_finds_the_likeliest_sequences(fine_layers):
     scores = constrained_log_prob(model, every)
     assert torch.allclose(scores.exp().sum(), torch.tensor(1.0), atol=1e-4)  # a distribution
     ranked = scores.argsort(descending=True)[:20].tolist()
-    beams = model.beam_search(width=81, max_new_tokens=10, num_return=20)
+    # length_penalty 0 ranks finished sequences by total log-probability: a wide enough beam is
+    # the exhaustive search.
+    beams = model.beam_search(width=81, max_new_tokens=10, num_return=20, length_penalty=0.0)
     assert [b for b, _ in beams] == [every[i] for i in ranked]
     assert torch.allclose(torch.tensor([s for _, s in beams]), scores[ranked], atol=1e-4)
-    # Width 1 follows the greedy path and keeps the best of its END branches, so it ends the
-    # greedy sequence at some face boundary and scores at least as high.
+    # Width 1 under the default end rule (END ends a beam when it is the step's best candidate)
+    # is greedy decoding, scored as the full forward pass scores it.
     greedy = model.generate(1, 10, temperature=0)[0]
     (narrow, narrow_score), = model.beam_search(width=1, max_new_tokens=10)
-    assert greedy[: len(narrow) - 1] == narrow[:-1] and narrow[-1] == end
-    assert narrow_score >= constrained_log_prob(model, [greedy]).item() - 1e-5
+    assert narrow == greedy and narrow[-1] == end
+    assert narrow_score == pytest.approx(constrained_log_prob(model, [greedy]).item(), abs=1e-4)
     # A prefix is kept.
     assert all(b[:2] == [2, 1] for b, _ in model.beam_search(width=4, max_new_tokens=10, prefix=[2, 1], num_return=3))
 

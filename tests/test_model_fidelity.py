@@ -255,3 +255,50 @@ def test_rotation_trick_decodes_z_hat_and_rotates_the_gradient(batch):
     assert torch.equal(quantized, q.lookup(codes))
     with pytest.raises(ValueError, match="gradient_estimator"):
         AutoencoderConfig(gradient_estimator="gumbel")
+
+
+# -- every RQ level decodes the vector it selected -------------------------------------------------
+
+
+def library_output(quantizer):
+    """Record the first value ResidualVQ returns (its quantized output, which the library builds
+    from each level's vectors as they were when that level selected)."""
+    seen = []
+    original = quantizer.rvq.forward
+
+    def forward(*args, **kwargs):
+        out = original(*args, **kwargs)
+        seen.append(out[0].detach().clone())
+        return out
+
+    quantizer.rvq.forward = forward
+    return seen
+
+
+@pytest.mark.parametrize("depth", [2, 3])
+def test_every_level_decodes_what_the_library_selected_with_dead_codes_and_kmeans(depth):
+    # Train mode with k-means initialisation and dead-code re-seeding on, data drifting from step
+    # to step (so codes die and are re-seeded between the levels' selections in the library).
+    from meshgpt_model.nn.quantizer import VertexResidualQuantizer
+
+    torch.manual_seed(0)
+    q = VertexResidualQuantizer(32, 512, depth, 0.99, 0.1, True, 10, 0.1).train()
+    seen = library_output(q)
+    vertices = 600
+    ids = torch.arange(vertices).repeat_interleave(3).reshape(-1, 3)  # 3 corners of each vertex
+    reseeded = 0
+    for step in range(6):
+        before = q.codebook.detach().clone()
+        x = torch.randn(vertices, 32) * (1 + step) + 0.5 * step
+        out, codes, _ = q(x[:, None, :].expand(-1, 3, -1).contiguous(), ids)
+        ours, theirs = out[:, 0].detach(), seen[-1][0]  # (V, dim)
+        rel = (ours - theirs).norm(dim=1) / theirs.norm(dim=1).clamp_min(1e-12)
+        assert rel.max() < 1e-5, f"step {step}: {(rel > 0.01).float().mean():.1%} of vertices decode another vector"
+        if step:
+            reseeded += int((q.codebook.detach() - before).norm(dim=1).gt(1e-3).sum())
+    assert reseeded > 100  # the check ran with codes being re-seeded
+    # Eval mode leaves the re-seeding setting as it was.
+    assert q.rvq.layers[0]._codebook.has_dead_code_replacement
+    q.eval()
+    q(x[:, None, :].expand(-1, 3, -1).contiguous(), ids)
+    assert q.rvq.layers[0]._codebook.has_dead_code_replacement

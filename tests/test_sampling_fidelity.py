@@ -41,7 +41,9 @@ def test_beam_sampling_gives_distinct_reproducible_sequences():
 
     def draw(seed: int, n: int = 4) -> list[list[int]]:
         g = torch.Generator().manual_seed(seed)
-        return [model.beam_search(3, 60, temperature=1.0, generator=g)[0][0] for _ in range(n)]
+        # 61 tokens reach the 10-face limit, where END is forced (an untrained model's END is
+        # never the step's best candidate before it)
+        return [model.beam_search(3, 61, temperature=1.0, generator=g)[0][0] for _ in range(n)]
 
     first = draw(0)
     assert len({tuple(s) for s in first}) == len(first)  # distinct within one seed

@@ -1017,30 +1017,45 @@ class GPT(nn.Module):
         num_return: int = 1,
         temperature: float = 0.0,
         generator: torch.Generator | None = None,
+        length_penalty: float | None = None,
     ) -> list[tuple[list[int], float]]:
-        """The likeliest sequences by total log-probability (beam search, the paper's sampling).
+        """Beam search over the constrained distribution (the paper's "beam sampling").
 
-        Keeps ``width`` unfinished beams; each step scores every extension under the same rules
-        as :meth:`generate` (the constrained distribution, renormalised), moves beams that chose
-        END to the finished list, and stops when no unfinished beam can still beat the
-        ``num_return``-th best finished one (log-probabilities only fall as a sequence grows).
+        Keeps ``width`` unfinished beams; each step scores every extension of every beam by its
+        total log-probability under the rules of :meth:`generate` (the constrained
+        distribution, renormalised) and keeps the ``width`` best that do not end. When a beam
+        ends depends on ``length_penalty``:
 
-        ``temperature`` > 0 makes it *beam sampling* (the paper: "beam sampling"): the beams
-        kept at each step are the best by their log-probability plus ``temperature`` x Gumbel
-        noise accumulated along the beam (drawn from ``generator``), so that, like ancestral
-        sampling at width 1, each call with a fresh generator state explores another part of
-        the distribution; finished sequences are still ranked by their true log-probability.
-        ``temperature`` 0 is the plain deterministic beam search.
+        - ``None`` (the default; the authors' ``generate_with_beamsearch`` in audi/MeshGPT): a
+          beam ends only when END is the single best candidate of the step, all beams' extensions
+          together (for ``num_return`` > 1: when its END outranks every continuation of the step);
+          the search returns once ``num_return`` beams ended so. END candidates ranked below a
+          continuation are kept as backups, used only when ``max_new_tokens`` runs out first. Ending on *any* likely END instead returns the shortest plausible mesh:
+          every added token lowers a total log-probability, so an early END outscores every
+          longer continuation.
+        - a number ``a`` >= 0: every END candidate finishes its beam, and finished sequences are
+          ranked by ``log_prob / L ** a`` (``L``: tokens after the prefix, END included); the
+          search stops once no unfinished beam can still reach the ``num_return``-th best
+          finished score. ``a = 0`` is the likeliest sequence of all (MAP), with the bias to
+          short meshes above; ``a = 1`` ranks by the mean log-probability per token.
 
-        Returns up to ``num_return`` ``(tokens, log_prob)`` best first: tokens as
+        ``temperature`` > 0 makes the kept beams random: they are the best by log-probability
+        plus ``temperature`` x Gumbel noise accumulated along the beam (drawn from
+        ``generator``), so each call with a fresh generator state explores another part of the
+        distribution (the authors instead prompt each beam search with a few faces of a training
+        shape: pass them as ``prefix``). ``temperature`` 0 is deterministic.
+
+        Returns up to ``num_return`` ``(tokens, log_prob)``, best first: tokens as
         :meth:`generate` returns them (prefix, codes, END), log_prob of the tokens after the
-        prefix. If ``max_new_tokens`` runs out, unfinished beams fill the list.
+        prefix. If ``max_new_tokens`` runs out, backups and then unfinished beams fill the list.
         """
         c = self.config
         if width < 1 or num_return < 1 or num_return > width:
             raise ValueError("need 1 <= num_return <= width")
         if temperature < 0:
             raise ValueError("temperature must be >= 0")
+        if length_penalty is not None and length_penalty < 0:
+            raise ValueError("length_penalty must be >= 0 (or None for the authors' end rule)")
         was_training = self.training
         self.eval()
         try:
@@ -1051,14 +1066,20 @@ class GPT(nn.Module):
             steps = max(0, min(max_new_tokens, longest - p0))
             if steps == 0:
                 return [(start, 0.0)]
+
+            def normalised(score: float, length: int) -> float:
+                return score / length ** length_penalty if length_penalty else score
+
             cache = self.new_cache(p0 + 1 + steps)
             idx = torch.tensor([[c.start_token, *start]], dtype=torch.long, device=device)
             logits = self._run(idx, torch.arange(p0 + 1, device=device)[None], cache)[:, -1]  # (1, V)
             alive: list[list[int]] = [list(start)]
             scores = torch.zeros(1, device=device)  # (A,) true log-probabilities
             noisy = torch.zeros(1, device=device)  # (A,) the selection scores (= scores at temperature 0)
-            finished: list[tuple[list[int], float]] = []
+            ended: list[tuple[list[int], float]] = []  # returned: ended by the rule in force
+            backups: list[tuple[list[int], float]] = []  # the authors' rule: END, not the step's best
             for step in range(steps):
+                length = step + 1  # tokens after the prefix once this step's token is added
                 pos = torch.full((len(alive),), p0 + step, dtype=torch.long, device=device)
                 logp = self.constrain_logits(logits, pos).float().log_softmax(-1)  # (A, V)
                 candidates = (scores[:, None] + logp).reshape(-1)  # (A * V,)
@@ -1076,30 +1097,40 @@ class GPT(nn.Module):
                         break
                     beam, token = divmod(flat, c.vocab_size)
                     if token == c.end_token:
-                        finished.append((alive[beam] + [token], score))
+                        entry = (alive[beam] + [token], score)
+                        if length_penalty is None and origins:  # a continuation ranks above it
+                            backups.append(entry)
+                        else:
+                            ended.append(entry)
                     elif len(origins) < width:
                         origins.append(beam)
                         tokens.append(token)
                         new_scores.append(score)
                         new_noisy.append(sel)
-                finished = sorted(finished, key=lambda f: -f[1])[:width]
+                if length_penalty is not None:
+                    ended = sorted(ended, key=lambda f: -normalised(f[1], len(f[0]) - p0))[:width]
                 if not origins:  # every beam had to end (the face limit)
                     alive, scores = [], scores[:0]
                     break
                 alive = [alive[o] + [t] for o, t in zip(origins, tokens)]
                 scores = torch.tensor(new_scores, device=device)
                 noisy = torch.tensor(new_noisy, device=device)
-                if len(finished) >= num_return and max(new_scores) <= finished[num_return - 1][1]:
-                    break
+                if len(ended) >= num_return:
+                    if length_penalty is None:
+                        break
+                    # The best an unfinished beam can still reach: its log-probability only falls,
+                    # and the longest length it can have divides it the most.
+                    reachable = normalised(max(new_scores), steps)
+                    if reachable <= normalised(ended[num_return - 1][1], len(ended[num_return - 1][0]) - p0):
+                        break
                 if step == steps - 1:
                     break
                 cache.reorder(torch.tensor(origins, device=device))
                 token_ids = torch.tensor(tokens, device=device)[:, None]  # (A, 1)
                 next_pos = torch.full((len(origins), 1), p0 + step + 1, dtype=torch.long, device=device)
                 logits = self._run(token_ids, next_pos, cache)[:, -1]
-            unfinished = [(a, float(s)) for a, s in zip(alive, scores.tolist())]
-            ranked = finished + sorted(unfinished, key=lambda f: -f[1]) if len(finished) < num_return else finished
-            return ranked[:num_return]
+            unfinished = sorted([(a, float(s)) for a, s in zip(alive, scores.tolist())], key=lambda f: -f[1])
+            return (ended + sorted(backups, key=lambda f: -f[1]) + unfinished)[:num_return]
         finally:
             self.train(was_training)
 

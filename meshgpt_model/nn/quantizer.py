@@ -117,11 +117,30 @@ class VertexResidualQuantizer(nn.Module):
         # some residual of the batch). So z_hat and L_commit come from the codebook as it was at
         # selection: initialised first (k-means, as the library's first level would do it), then
         # snapshotted. Eval mode leaves the codebook alone and needs no copy.
+        #
+        # Dead-code re-seeding runs once, after every level has selected. The library calls it in
+        # each level's codebook update as well (the EMA it defers to the end, the re-seeding not),
+        # so a code re-seeded after level 1 selected could be chosen by level 2 with its new
+        # vector, while z_hat would hold the old one. With it held back, every level selects from
+        # the one codebook snapshotted here, and the library's own output (z_hat built from each
+        # level's vectors at selection) equals this z_hat.
         codebook = self._codebook_at_selection(z)  # (K, dim)
-        _, codes, _ = self.rvq(z[None])  # codes (1, U, depth)
+        shared = self.rvq.layers[0]._codebook
+        configured = shared.has_dead_code_replacement
+        reseed = self.training and configured
+        shared.has_dead_code_replacement = False
+        try:
+            _, codes, _ = self.rvq(z[None])  # codes (1, U, depth)
+        finally:
+            shared.has_dead_code_replacement = configured
         level_codes = codebook[codes[0].T]  # (depth, U, dim) e(t^d), the selected vectors
         partial_sums = level_codes.cumsum(0)  # (depth, U, dim) z_hat^(d) = e(t^1) + ... + e(t^d)
         z_hat = partial_sums[-1]  # (U, dim)
+        if reseed:
+            # What the library re-seeds from at the end of a shared-codebook call: every level's
+            # input residual, (1, U * depth, dim) vertex-major.
+            inputs = torch.cat([z.detach()[None], z.detach()[None] - partial_sums[:-1]])  # (depth, U, dim)
+            self.rvq.layers[0].expire_codes_(inputs.transpose(0, 1).reshape(1, -1, self.dim))
 
         # Appendix, "Fundamentals": L_commit = sum_d || z - sg[z_hat^(d)] ||^2 (mean over entries);
         # the authors' code takes the mean over levels instead (commitment_reduction="mean").
