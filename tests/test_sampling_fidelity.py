@@ -229,3 +229,41 @@ def test_merging_closes_the_cracks_of_one_bin_noise():
     assert nearest.max() <= 1 / 128 + 1e-9
     with pytest.raises(ValueError, match="merge_distance"):
         soup_to_mesh(coords, 128, merge_distance=-1.0)
+
+
+# -- the paper preset's warm-up ends inside the run ---------------------------------------------------
+
+
+def test_a_cosine_schedule_whose_warmup_outlasts_the_run_is_refused(tmp_path, capsys):
+    # The paper preset warms up for 2,000 steps; at the default 1,000 the rate peaked at half of
+    # --lr and the cosine never ran.
+    paper = training.train_config("gpt", "paper", device="cpu")
+    assert (paper.max_steps, paper.warmup_steps, paper.schedule) == (1000, 2000, "cosine")
+    trainer = training.Trainer(make_model(), {}, [], lambda items: items, tmp_path, paper, progress=False)
+    with pytest.raises(ValueError, match="warm-up lasts 2000 steps but the run has 1000 steps"):
+        trainer.train()
+    assert not (tmp_path / "checkpoint").exists()
+    trainer.check_schedule(2001)  # a real schedule passes
+    with pytest.raises(ValueError, match="--decay-steps 1500"):
+        trainer.config = dataclasses.replace(paper, decay_steps=1500)
+        trainer.check_schedule(5000)
+    # A constant schedule (the tiny presets) only warns: short smoke runs stay possible.
+    trainer.config = training.train_config("gpt", "tiny", device="cpu", max_steps=20)
+    trainer.check_schedule(20)
+    assert "warm-up lasts 100 steps, the run 20" in capsys.readouterr().err
+
+
+def test_every_documented_paper_preset_training_command_trains_a_real_schedule():
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).parent.parent
+    texts = [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+    commands = []
+    for path in texts:
+        text = path.read_text().replace("\\\n", " ")
+        commands += [line for line in text.splitlines() if re.search(r"train (autoencoder|gpt)\b.*--preset paper", line)]
+    assert commands  # the README documents the paper preset
+    for line in commands:
+        steps = re.search(r"--max-steps (\d+)", line)
+        assert steps and int(steps.group(1)) > 2000 or "--epochs" in line, line

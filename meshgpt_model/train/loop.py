@@ -752,9 +752,33 @@ class Trainer:
     def _to_device(self, batch: dict) -> dict:
         return {k: v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
+    def check_schedule(self, total: int) -> None:
+        """Refuse a cosine schedule whose warm-up does not end before its decay does (the
+        learning rate would stop short of ``lr`` and never decay: the ``paper`` preset's 2,000
+        warm-up steps against the default 1,000-step run); warn on stderr when a constant
+        schedule's warm-up outlasts the run."""
+        cfg = self.config
+        warm = cfg.warmup_steps
+        if not warm:
+            return
+        end = cfg.decay_steps or total
+        length = f"--decay-steps {end}" if cfg.decay_steps else f"{total} steps"
+        if cfg.schedule == "cosine" and warm >= end:
+            raise ValueError(
+                f"the learning-rate warm-up lasts {warm} steps but the run has {length}: the rate would "
+                f"peak at {min(end, warm) / warm:.0%} of --lr {cfg.lr:g} and its cosine decay never start; "
+                f"train longer (--max-steps above {warm}) or pass a shorter --warmup-steps"
+            )
+        if warm > total and self.dist.main:
+            import sys
+
+            print(f"warning: the learning-rate warm-up lasts {warm} steps, the run {total}: the rate stays "
+                  f"below --lr {cfg.lr:g} (at most {total / warm:.0%} of it)", file=sys.stderr)
+
     def train(self) -> TrainResult:
         cfg = self.config
         total = self.total_steps
+        self.check_schedule(total)
         self.out.mkdir(parents=True, exist_ok=True)
         if self.dist.main:
             (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
