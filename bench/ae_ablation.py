@@ -54,6 +54,8 @@ def main() -> None:
     ap.add_argument("--no-quantizer", action="store_true", help="Diagnostic: decode unquantized features.")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default).")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
+                    help="bf16: autocast (see --precision of train autoencoder).")
     args = ap.parse_args()
 
     import torch
@@ -74,7 +76,8 @@ def main() -> None:
     config = train_config("autoencoder", args.preset, max_steps=args.steps, time_limit=args.minutes,
                           eval_every=args.eval_every,
                           checkpoint_every=10 ** 9, seed=args.seed, lr=args.lr,
-                          batch_size=args.batch_size, schedule=args.schedule, min_lr=args.min_lr, device="cpu")
+                          batch_size=args.batch_size, schedule=args.schedule, min_lr=args.min_lr, device="cpu",
+                          precision=args.precision)
     start = time.perf_counter()
     trainer = train_autoencoder(args.data, args.out, args.preset, config, augment=not args.no_augment,
                                 progress=False, model_options=options)
@@ -85,7 +88,7 @@ def main() -> None:
         "options": {k: list(v) if isinstance(v, tuple) else v for k, v in options.items()},
         "no_quantizer": args.no_quantizer, "augment": not args.no_augment, "steps": trainer.step,
         "parameters": trainer.model.num_parameters(),
-        "seconds": round(seconds, 1), "load_average": os.getloadavg()[0],
+        "seconds": round(seconds, 1), "load_average": os.getloadavg()[0], "precision": args.precision,
         "curve": [{k: row[k] for k in ("step", "test_triangle_accuracy", "test_coordinate_accuracy",
                                        "train_triangle_accuracy", "train_coordinate_accuracy") if k in row}
                   for row in curve],

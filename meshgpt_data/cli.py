@@ -102,16 +102,18 @@ def sample(
     out: Annotated[Path, typer.Argument(help="Directory to write the ShapeNetCore v2-style tree to.")],
     count: Annotated[int, typer.Option(min=1, help="Models per category (chair, table, bench, lamp).")] = 3,
     seed: Annotated[int, typer.Option(help="Seed; the same seed writes byte-identical files.")] = 0,
+    low_poly: Annotated[bool, typer.Option("--low-poly", help="Build each model from a few boxes (24 to 96 triangles, no over-tessellation): a family small enough to learn on a CPU (pipelines/micro_meshgpt.sh).")] = False,
 ) -> None:
     """Write procedurally generated, over-tessellated furniture in the ShapeNetCore v2 layout.
 
     Y-up OBJ files with materials, UVs and seams split, like ShapeNet's, in the paper's four
     fine-tuning categories. Some models stay above 800 faces after decimation, on purpose.
+    With --low-poly, the same categories built from a few boxes instead.
     """
     from .toolkit.sample import write_sample_tree
 
     with user_errors():
-        ids = write_sample_tree(out, count=count, seed=seed)
+        ids = write_sample_tree(out, count=count, seed=seed, low_poly=low_poly)
     err.print(f"wrote {len(ids)} models to {out}")
 
 

@@ -58,12 +58,17 @@ def test_sample_writes_meshes_and_manifest(gpt, tmp_path):
     assert len(records) == 3
     run = MeshGPTRun.load(gpt)
     for rec in records:
-        assert {"faces", "vertices", "tokens", "seconds"} <= set(rec)
+        assert {"faces", "vertices", "tokens", "seconds", "structure"} <= set(rec)
         text = (out / rec["file"]).read_text()
         assert text.count("\nf ") == rec["faces"] <= 24
         assert rec["tokens"] <= 24 * run.per_face + 1
         if rec["ended"]:
             assert (rec["tokens"] - 1) % run.per_face == 0  # END only at a face boundary
+        # The decoded soup's structure, as `evaluate generation` reads it: every decoded face counted
+        # (the written mesh has lost the ones welding dropped).
+        s = rec["structure"]
+        assert s["faces"] == (rec["tokens"] - rec["ended"]) // run.per_face >= rec["faces"]
+        assert s["ended"] == rec["ended"] and isinstance(s["valid"], bool)
     again = tmp_path / "again"
     runner.invoke(app, ["sample", str(gpt), "--out", str(again), *sample])
     assert [(again / r["file"]).read_text() for r in records] == [(out / r["file"]).read_text() for r in records]
@@ -222,8 +227,8 @@ def test_beam_samples_with_one_seed_differ_and_repeat(gpt, tmp_path, monkeypatch
     import meshgpt_model.train.gpt_run as gpt_run
 
     seen = []
-    decode = gpt_run.tokens_to_mesh
-    monkeypatch.setattr(gpt_run, "tokens_to_mesh", lambda model, tokens, *a: (seen.append(tuple(tokens)), decode(model, tokens, *a))[1])
+    decode = gpt_run.decode_tokens
+    monkeypatch.setattr(gpt_run, "decode_tokens", lambda model, tokens: (seen.append(tuple(tokens)), decode(model, tokens))[1])
     args = ["sample", str(gpt), "--num", "3", "--beam", "3", "--seed", "0", "--max-faces", "6", "--device", "cpu"]
     runs = []
     for name in ("a", "b"):

@@ -424,6 +424,119 @@ def _lamp(rng: np.random.Generator, index: int) -> list[_Part]:
 _BUILDERS = {"03001627": _chair, "04379243": _table, "02828884": _bench, "03636649": _lamp}
 
 
+# --------------------------------------------------------------------------- low-poly categories
+#
+# ``low_poly=True``: the same four categories built from a few boxes (and a low-sided lamp
+# shade), written without over-tessellation: 24 to 96 triangles per model, every part a closed
+# surface. A family small enough for a model to learn on a CPU in minutes (the micro benchmark,
+# pipelines/micro_meshgpt.sh), continuous in every size, so that no two models are the same.
+# Every part is at least _LOW_POLY_MIN_PART of the model's longest side thick, about 3 bins of
+# the 7-bit grid, so quantization keeps every box a box.
+
+_LOW_POLY_MIN_PART = 0.025
+
+
+def _low_poly_legs(rng, xs: float, ys: float, top: float, thick: float, material: int = 1) -> list[_Part]:
+    """Four box legs of side ``thick`` at (+-xs, +-ys), from the floor to ``top``."""
+    return [_Part(f"leg{i}", _box([x - thick / 2, y - thick / 2, 0.0], [x + thick / 2, y + thick / 2, top]), material)
+            for i, (x, y) in enumerate([(-xs, -ys), (xs, -ys), (xs, ys), (-xs, ys)])]
+
+
+def _low_poly_table(rng: np.random.Generator, index: int) -> list[_Part]:
+    """A box top on four legs, two trestle panels (and a stretcher) or a pedestal and foot."""
+    h, t = rng.uniform(0.6, 0.8), rng.uniform(0.04, 0.09)
+    l, d = rng.uniform(0.7, 1.6), rng.uniform(0.5, 1.0)
+    parts = [_Part("top", _box([-l / 2, -d / 2, h - t], [l / 2, d / 2, h]), 0)]
+    under = h - t + 0.005
+    base = str(rng.choice(["legs", "legs", "trestle", "pedestal"]))
+    if base == "legs":
+        thick = rng.uniform(0.05, 0.1)
+        inset = rng.uniform(0.0, 0.1) + thick / 2
+        parts += _low_poly_legs(rng, l / 2 - inset, d / 2 - inset, under, thick)
+    elif base == "trestle":
+        pt = rng.uniform(0.04, 0.08)
+        for i, sx in enumerate((-1.0, 1.0)):
+            x0 = sx * (l / 2 - rng.uniform(0.05, 0.2))
+            parts.append(_Part(f"panel{i}", _box([x0 - pt / 2, -d / 2 * 0.85, 0.0], [x0 + pt / 2, d / 2 * 0.85, under]), 1))
+        if rng.random() < 0.6:
+            zs, hs = rng.uniform(0.1, 0.3), rng.uniform(0.05, 0.1)
+            parts.append(_Part("stretcher", _box([-l / 2 + 0.15, -0.03, zs], [l / 2 - 0.15, 0.03, zs + hs]), 1))
+    else:
+        cw, fw = rng.uniform(0.08, 0.2), rng.uniform(0.35, 0.6) * min(l, d)
+        fh = rng.uniform(0.04, 0.08)
+        parts.append(_Part("column", _box([-cw / 2, -cw / 2, fh - 0.005], [cw / 2, cw / 2, under]), 1))
+        parts.append(_Part("foot", _box([-fw / 2, -fw / 2, 0.0], [fw / 2, fw / 2, fh]), 1))
+    return parts
+
+
+def _low_poly_chair(rng: np.random.Generator, index: int) -> list[_Part]:
+    """A box seat on four legs with a solid back, tilted a little; a fifth are backless stools."""
+    stool = rng.random() < 0.2
+    w, d = rng.uniform(0.4, 0.6), rng.uniform(0.4, 0.58)
+    h, t = (rng.uniform(0.55, 0.75) if stool else rng.uniform(0.4, 0.5)), rng.uniform(0.04, 0.08)
+    parts = [_Part("seat", _box([-w / 2, -d / 2, h - t], [w / 2, d / 2, h]), 0)]
+    thick = rng.uniform(0.035, 0.06)
+    inset = rng.uniform(0.0, 0.05) + thick / 2
+    parts += _low_poly_legs(rng, w / 2 - inset, d / 2 - inset, h - t + 0.005, thick)
+    if stool:
+        return parts
+    bh, bt = rng.uniform(0.35, 0.6), rng.uniform(0.03, 0.06)
+    y0 = -d / 2
+    back = [_Part("back", _box([-w / 2, y0, h - 0.005], [w / 2, y0 + bt, h + bh]), 0)]
+    _tilt(back, rng.uniform(0.0, np.radians(12.0)), [0.0, y0, h])
+    return parts + back
+
+
+def _low_poly_bench(rng: np.random.Generator, index: int) -> list[_Part]:
+    """A long box seat on two panels or four legs; half of them with a back board on two posts."""
+    l, d = rng.uniform(1.0, 1.8), rng.uniform(0.32, 0.5)
+    h, t = rng.uniform(0.38, 0.5), rng.uniform(0.04, 0.09)
+    parts = [_Part("seat", _box([-l / 2, -d / 2, h - t], [l / 2, d / 2, h]), 0)]
+    under = h - t + 0.005
+    if rng.random() < 0.5:
+        pt = rng.uniform(0.04, 0.08)
+        for i, sx in enumerate((-1.0, 1.0)):
+            x0 = sx * (l / 2 - rng.uniform(0.05, 0.15))
+            parts.append(_Part(f"panel{i}", _box([x0 - pt / 2, -d / 2 * 0.9, 0.0], [x0 + pt / 2, d / 2 * 0.9, under]), 1))
+    else:
+        thick = rng.uniform(0.04, 0.07)
+        parts += _low_poly_legs(rng, l / 2 - rng.uniform(0.04, 0.12), d / 2 - thick / 2 - 0.01, under, thick)
+    if rng.random() < 0.5:
+        bh, y0 = rng.uniform(0.3, 0.45), -d / 2
+        back = []
+        for i, sx in enumerate((-1.0, 1.0)):
+            x0 = sx * (l / 2 - 0.08)
+            back.append(_Part(f"back_post{i}", _box([x0 - 0.03, y0, h - t], [x0 + 0.03, y0 + 0.045, h + bh]), 1))
+        bz = rng.uniform(0.5, 0.8) * bh
+        back.append(_Part("back_board", _box([-l / 2, y0 + 0.005, h + bz], [l / 2, y0 + 0.04, h + bh]), 0))
+        _tilt(back, rng.uniform(0.0, np.radians(10.0)), [0.0, y0, h])
+        parts += back
+    return parts
+
+
+def _low_poly_lamp(rng: np.random.Generator, index: int) -> list[_Part]:
+    """A box base, a square pole and a closed pyramid or frustum shade of 4 to 6 sides."""
+    rb, hb = rng.uniform(0.08, 0.16), rng.uniform(0.03, 0.06)
+    hp, pw = rng.uniform(0.4, 0.75), rng.uniform(0.025, 0.045)
+    parts = [_Part("base", _box([-rb, -rb * rng.uniform(0.7, 1.0), 0.0], [rb, rb, hb]), 1),
+             _Part("pole", _box([-pw / 2, -pw / 2, hb - 0.005], [pw / 2, pw / 2, hp]), 1)]
+    rs, hs = rng.uniform(0.12, 0.22), rng.uniform(0.12, 0.25)
+    sections = int(rng.integers(4, 7))
+    z0 = hp - hs * 0.6
+    if rng.random() < 0.5:
+        shade = creation.cone(radius=rs, height=hs, sections=sections)
+    else:
+        top = rs * rng.uniform(0.4, 0.8)
+        shade = creation.revolve(np.array([[0.0, 0.0], [rs, 0.0], [top, hs], [0.0, hs]]), sections=sections)
+    shade.apply_transform(trimesh.transformations.rotation_matrix(np.pi / sections, [0.0, 0.0, 1.0]))
+    parts.append(_Part("shade", _translate(shade, [0.0, 0.0, z0]), 0))
+    return parts
+
+
+_LOW_POLY_BUILDERS = {"03001627": _low_poly_chair, "04379243": _low_poly_table, "02828884": _low_poly_bench,
+                      "03636649": _low_poly_lamp}
+
+
 # --------------------------------------------------------------------------- tessellation
 
 
@@ -650,10 +763,13 @@ def _digest(seed: int, synset: str, index: int, salt: str) -> str:
     return hashlib.md5(text.encode(), usedforsecurity=False).hexdigest()
 
 
-def _build_model(synset: str, index: int, seed: int) -> tuple[list[_Part], np.random.Generator]:
-    rng = np.random.default_rng(int(_digest(seed, synset, index, "rng"), 16))
-    parts = _BUILDERS[synset](rng, index)
-    _over_tessellate(parts, rng)
+def _build_model(synset: str, index: int, seed: int, low_poly: bool = False) -> tuple[list[_Part], np.random.Generator]:
+    rng = np.random.default_rng(int(_digest(seed, synset, index, "low-poly-rng" if low_poly else "rng"), 16))
+    if low_poly:
+        parts = _LOW_POLY_BUILDERS[synset](rng, index)
+    else:
+        parts = _BUILDERS[synset](rng, index)
+        _over_tessellate(parts, rng)
     # One or two small flat parts are written with quads; the rest stays triangles.
     total = _triangle_count(parts)
     small = [p for p in parts if p.flat and len(p.mesh.faces) <= 0.15 * total]
@@ -671,8 +787,8 @@ def _build_model(synset: str, index: int, seed: int) -> tuple[list[_Part], np.ra
     return parts, rng
 
 
-def _write_model(directory: Path, synset: str, model: str, index: int, seed: int) -> None:
-    parts, rng = _build_model(synset, index, seed)
+def _write_model(directory: Path, synset: str, model: str, index: int, seed: int, low_poly: bool = False) -> None:
+    parts, rng = _build_model(synset, index, seed, low_poly)
     bounds = np.array([p.mesh.bounds for p in parts])
     extent = float((bounds[:, 1].max(axis=0) - bounds[:, 0].min(axis=0)).max())
     header = [
@@ -695,7 +811,7 @@ def _write_model(directory: Path, synset: str, model: str, index: int, seed: int
     _write(directory / "model_normalized.json", json.dumps(info) + "\n")
 
 
-def write_sample_tree(root: str | os.PathLike, count: int = 3, seed: int = 0) -> list[str]:
+def write_sample_tree(root: str | os.PathLike, count: int = 3, seed: int = 0, low_poly: bool = False) -> list[str]:
     """Write a procedurally generated ShapeNetCore v2-style tree under ``root``.
 
     Parameters
@@ -707,7 +823,11 @@ def write_sample_tree(root: str | os.PathLike, count: int = 3, seed: int = 0) ->
       Models per category (chair, table, bench, lamp); ``count >= 2`` includes at least
       one lamp with a finely tessellated curved shade.
     seed
-      Any integer; the same ``(count, seed)`` writes byte-identical files.
+      Any integer; the same ``(count, seed, low_poly)`` writes byte-identical files.
+    low_poly
+      Build each model from a few boxes and a low-sided lamp shade, without over-tessellation
+      (24 to 96 triangles, every part closed; see the low-poly builders above) instead of the
+      over-tessellated furniture.
 
     Returns
     ----------
@@ -722,8 +842,8 @@ def write_sample_tree(root: str | os.PathLike, count: int = 3, seed: int = 0) ->
     taxonomy = []
     for synset in SAMPLE_CATEGORIES:
         for index in range(count):
-            model = _digest(seed, synset, index, "id")
-            _write_model(root / synset / model / "models", synset, model, index, seed)
+            model = _digest(seed, synset, index, "low-poly-id" if low_poly else "id")
+            _write_model(root / synset / model / "models", synset, model, index, seed, low_poly)
             written.append(f"{synset}/{model}")
         name = SAMPLE_CATEGORIES[synset]
         taxonomy.append({"synsetId": synset, "name": name, "children": [], "numInstances": count})

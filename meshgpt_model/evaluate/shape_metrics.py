@@ -421,11 +421,13 @@ def _row(metrics: dict, gen: PointSet, ref: PointSet) -> dict:
 
 
 def evaluate_sets(gen: PointSet, ref: PointSet, device: str = "cpu", tile_bytes: int | None = None,
-                  progress: bool = True) -> tuple[dict, dict[str, dict], list[str]]:
+                  progress: bool = True, subset: np.ndarray | None = None) -> tuple[dict, dict[str, dict], list[str]] | tuple:
     """Overall and per-category rows for two point sets; Chamfer matrices computed once, sliced.
 
     Returns ``(overall, categories, unmatched)``; ``unmatched`` lists sample categories with no
-    reference shapes (they count in the overall row only).
+    reference shapes (they count in the overall row only). With ``subset`` (a ``(len(gen),)``
+    bool mask, e.g. the valid samples) a fourth value: the overall row of those samples alone
+    against the same reference (None when the mask selects none), from the same matrices.
     """
     if len(gen) == 0:
         raise ValueError("no generated mesh could be sampled (see invalid_samples)")
@@ -435,6 +437,9 @@ def evaluate_sets(gen: PointSet, ref: PointSet, device: str = "cpu", tile_bytes:
     d_gg = chamfer_matrix(gen.points, None, device, tile_bytes, progress, "chamfer gen x gen")
     d_rr = chamfer_matrix(ref.points, None, device, tile_bytes, progress, "chamfer ref x ref")
     overall = _row(metrics_from_distances(d_gr, d_gg, d_rr), gen, ref)
+    selected = None
+    if subset is not None and subset.any():
+        selected = _row(metrics_from_distances(d_gr[subset], d_gg[np.ix_(subset, subset)], d_rr), gen.subset(subset), ref)
     gen_cats = np.asarray(gen.categories, dtype=object)
     ref_cats = np.asarray(ref.categories, dtype=object)
     categories, unmatched = {}, []
@@ -446,7 +451,49 @@ def evaluate_sets(gen: PointSet, ref: PointSet, device: str = "cpu", tile_bytes:
             continue
         sub = metrics_from_distances(d_gr[np.ix_(g, r)], d_gg[np.ix_(g, g)], d_rr[np.ix_(r, r)])
         categories[cat] = _row(sub, gen.subset(g), ref.subset(r))
+    if subset is not None:
+        return overall, categories, unmatched, selected
     return overall, categories, unmatched
+
+
+def sample_structures(samples: str | Path, items) -> dict[str, dict]:
+    """Each generated mesh's structure (:func:`meshgpt_data.mesh.structure.soup_structure`), by key.
+
+    ``sample`` records it in ``manifest.jsonl`` from the decoded faces, before welding and the
+    close-vertex merge drop faces: read from there (any ``manifest.jsonl`` under ``samples``,
+    files named relative to its folder). Meshes no manifest describes are checked as read
+    (``ended`` unknown). ``items``: :data:`ShapeItem` of :func:`sample_items`.
+    """
+    from meshgpt_data.mesh.structure import soup_structure
+
+    samples = Path(samples)
+    recorded = {}
+    for manifest in sorted(samples.rglob("manifest.jsonl")):
+        base = manifest.parent.relative_to(samples)
+        for line in manifest.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(rec, dict) and isinstance(rec.get("structure"), dict) and "file" in rec:
+                recorded[(base / rec["file"]).as_posix()] = rec["structure"]
+    out = {}
+    for item in items:
+        key = item[0]
+        if key in recorded:
+            out[key] = recorded[key]
+        elif len(item) == 4:
+            v, f = np.asarray(item[2], np.float64), np.asarray(item[3], np.int64)
+            out[key] = soup_structure(v[f] if len(f) else np.zeros((0, 3, 3)), ended=None)
+    return out
+
+
+def reference_structures(items) -> list[dict]:
+    """The structure of every reference mesh (:data:`ShapeItem`), as sequences that ended."""
+    from meshgpt_data.mesh.structure import soup_structure
+
+    return [soup_structure(np.asarray(v, np.float64)[np.asarray(f, np.int64)], ended=True)
+            for _, _, v, f in (i for i in items if len(i) == 4)]
 
 
 def evaluate_generation(samples: str | Path, reference: str | Path, split: str | None = "test",
@@ -466,9 +513,21 @@ def evaluate_generation(samples: str | Path, reference: str | Path, split: str |
     # a subfolder named by synset id counts as that category's name
     synsets = {item[0].split("/", 1)[0]: item[1] for item in ref_items if "/" in item[0]}
     gen_items = [(k, synsets.get(c, c), *rest) for k, c, *rest in sample_items(samples, up_axis, default)]
+    from meshgpt_data.mesh.structure import summarize
+
+    structures = sample_structures(samples, gen_items)
     gen = build_point_set(gen_items, points, normalization, seed, progress, "sampling generated")
     ref = build_point_set(ref_items, points, normalization, seed, progress, "sampling reference")
-    overall, categories, unmatched = evaluate_sets(gen, ref, device, tile_bytes, progress)
+    valid = np.array([bool(structures.get(k, {}).get("valid")) for k in gen.keys], dtype=bool)
+    overall, categories, unmatched, valid_row = evaluate_sets(gen, ref, device, tile_bytes, progress, subset=valid)
+    unsampled = [structures[i["key"]] for i in gen.invalid if i["key"] in structures]
+    structure = {
+        # every generated mesh, including those that could not be sampled into points
+        "generated": summarize([structures[k] for k in gen.keys if k in structures] + unsampled),
+        "reference": summarize(reference_structures(ref_items)),
+    }
+    overall = {**overall, "valid_share": structure["generated"]["valid_share"], "valid": valid_row,
+               "structure": structure}
     settings = {
         "samples": str(samples), "reference": str(reference), "split": split or "all",
         "category": list(category) if category else None, "points": points, "normalization": normalization,
@@ -495,6 +554,9 @@ def markdown_table(report: GenerationReport, method: str = "MeshGPT") -> str:
     only = next(iter(report.categories.values())) if len(report.categories) == 1 else None
     if only is None or (only["generated"], only["reference"]) != (report.overall["generated"], report.overall["reference"]):
         lines.append(line("All", report.overall))  # unless it repeats the one category's row
+    valid_row = report.overall.get("valid")
+    if valid_row is not None:
+        lines.append(line("All, valid samples only", valid_row))
     s = report.settings
     lines += [
         "",
@@ -504,6 +566,24 @@ def markdown_table(report: GenerationReport, method: str = "MeshGPT") -> str:
         + (f"; {len(report.invalid_samples)} generated meshes could not be sampled and are left out" if report.invalid_samples else "")
         + ". FID/KID: `meshgpt-model evaluate fid`.",
     ]
+    structure = report.overall.get("structure")
+    if structure:
+        g, r = structure["generated"], structure["reference"]
+
+        def median(summary: dict, key: str, fmt: str) -> str:
+            q = summary.get(key)
+            return fmt.format(q["median"]) if q else "–"
+
+        failed = ", ".join(f"{k} {v}" for k, v in g["reasons"].items() if v) or "none"
+        lines += [
+            "",
+            f"Valid (ended with END, >= 4 faces, no face repeating a vertex, no duplicate face, >= 80 % of edge uses "
+            f"on two-face edges after the 1 % close-vertex merge): {g['valid']} of {g['meshes']} generated "
+            f"({100 * g['valid_share']:.1f} %; failed: {failed}), {r['valid']} of {r['meshes']} reference. "
+            f"Median edge uses on two-face edges: generated {median(g, 'manifold_edge_share', '{:.2f}')}, reference "
+            f"{median(r, 'manifold_edge_share', '{:.2f}')}; vertices per face: generated "
+            f"{median(g, 'vertices_per_face', '{:.2f}')}, reference {median(r, 'vertices_per_face', '{:.2f}')}.",
+        ]
     return "\n".join(lines) + "\n"
 
 

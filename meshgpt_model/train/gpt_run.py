@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from meshgpt_data.mesh.quantize import dequantize
+from meshgpt_data.mesh.structure import soup_structure
 from meshgpt_data.toolkit.export import obj_text
 
 from ..nn.autoencoder import MeshAutoencoder
@@ -294,24 +296,33 @@ def check_same_autoencoder(source: MeshAutoencoder, target: MeshAutoencoder, sou
         )
 
 
-def tokens_to_mesh(model: MeshGPTRun, tokens: list[int], merge_distance: float = MERGE_DISTANCE) -> tuple[np.ndarray, np.ndarray]:
-    """Decode one generated sequence (whole faces; END and anything after it dropped) into a
-    welded mesh, close vertices merged (:func:`~meshgpt_model.train.autoencoder_run.soup_to_mesh`)."""
+def decode_tokens(model: MeshGPTRun, tokens: list[int]) -> np.ndarray:
+    """The decoded faces of one generated sequence (whole faces; END and anything after it
+    dropped): ``(F, 9)`` int64 coordinate bins, the autoencoder's decoding of codes or the
+    coordinates themselves."""
     per_face = model.per_face
     end = model.gpt.config.end_token
     if end in tokens:
         tokens = tokens[: tokens.index(end)]
     n = len(tokens) // per_face
     if n == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+        return np.zeros((0, 9), np.int64)
     t = torch.tensor(tokens[: n * per_face]).view(1, n, per_face)
-    levels = model.autoencoder.config.levels
     if model.gpt.config.tokens == "codes":
         device = next(model.autoencoder.parameters()).device
         coords = model.autoencoder.decode_codes(t.to(device), torch.ones(1, n, dtype=torch.bool, device=device))["coordinates"][0].cpu().numpy()
     else:
         coords = t[0].numpy()
-    return soup_to_mesh(coords, levels, merge_distance)
+    return np.asarray(coords, dtype=np.int64).reshape(n, 9)
+
+
+def tokens_to_mesh(model: MeshGPTRun, tokens: list[int], merge_distance: float = MERGE_DISTANCE) -> tuple[np.ndarray, np.ndarray]:
+    """Decode one generated sequence (:func:`decode_tokens`) into a welded mesh, close vertices
+    merged (:func:`~meshgpt_model.train.autoencoder_run.soup_to_mesh`)."""
+    coords = decode_tokens(model, tokens)
+    if len(coords) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    return soup_to_mesh(coords, model.autoencoder.config.levels, merge_distance)
 
 
 #: The CLI's default beam width: the paper samples with beam search ("beam sampling"), the
@@ -368,6 +379,7 @@ def sample_meshes(
         if max_new < 1:
             raise ValueError(f"the prefix already holds {len(prefix or []) // model.per_face} faces, max_faces is {max_faces}")
     done = 0
+    levels = model.autoencoder.config.levels
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -387,14 +399,21 @@ def sample_meshes(
                                               prefix=prefix, generator=generator)
             seconds = (time.perf_counter() - t) / len(seqs)
             for seq in seqs:
+                seq = list(seq)
                 with amp:
-                    v, f = tokens_to_mesh(model, list(seq), merge_distance)
+                    coords = decode_tokens(model, seq)
+                ended = model.gpt.config.end_token in seq
+                if len(coords):
+                    v, f = soup_to_mesh(coords, levels, merge_distance)
+                else:
+                    v, f = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
                 path = out / f"{stem}-{done:04d}.obj"
                 path.write_text(obj_text(v, f, f"meshgpt sample {done} from {run}"))
-                seq = list(seq)
                 rec = {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)), "tokens": len(seq),
-                       "ended": model.gpt.config.end_token in seq, "beam": beam, "temperature": temperature,
-                       "seconds": round(seconds, 4)}
+                       "ended": ended, "beam": beam, "temperature": temperature,
+                       "seconds": round(seconds, 4),
+                       # the decoded soup's structure (meshgpt_data.mesh.structure), read by `evaluate generation`
+                       "structure": soup_structure(dequantize(coords.reshape(-1, 3), levels).reshape(-1, 3, 3), ended)}
                 manifest.write(json.dumps(rec) + "\n")
                 records.append(rec)
                 done += 1
