@@ -122,6 +122,7 @@ TopKOpt = Annotated[Optional[int], typer.Option(min=1, help="Sampling only (--be
 TopPOpt = Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="Sampling only (--beam 0): nucleus mass (the authors: 0.95).")]
 MaxFacesOpt = Annotated[int, typer.Option(min=0, help="Stop each mesh at this many faces, prefix included (0: the model's limit, 767 for the paper preset, 800 for paper-800).")]
 BeamOpt = Annotated[int, typer.Option(min=0, help="Beam width of beam sampling (default 6: the paper samples with beam search, width 6 is the authors'); 0: plain sampling.")]
+LengthPenaltyOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Beam search only: rank finished beams by log-probability / length^a (0: the likeliest sequence, which favours short meshes; 1: mean per token). Default: the authors' rule, a beam ends when END is the step's best candidate.")]
 
 
 @train_app.command("autoencoder")
@@ -261,6 +262,9 @@ def sample(
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "auto",
     compile: CompileOpt = False,
+    length_penalty: LengthPenaltyOpt = None,
+    prompt_from: Annotated[Optional[Path], typer.Option(exists=True, file_okay=False, help="A tokenized dataset: prompt each mesh with the first --prompt-faces faces of one of its training shapes, drawn at random (the authors' inference; the prompt stays in the mesh).")] = None,
+    prompt_faces: Annotated[int, typer.Option(min=1, help="Faces of each prompt (with --prompt-from; the authors: 4).")] = 4,
 ) -> None:
     """Generate meshes: beam sampling of width 6 by default (the paper samples with beam search;
     width 6 is the authors'), or --beam 0 for plain sampling (the authors' alternative: --top-k
@@ -271,7 +275,8 @@ def sample(
     try:
         records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size,
                                 merge_distance=merge_distance, max_faces=max_faces,
-                                precision=_precision(precision), compile=compile)
+                                precision=_precision(precision), compile=compile, length_penalty=length_penalty,
+                                prompt_from=prompt_from, prompt_faces=prompt_faces)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"wrote {len(records)} meshes to {out}", err=True)
@@ -293,6 +298,7 @@ def complete(
     max_faces: MaxFacesOpt = 0,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "auto",
+    length_penalty: LengthPenaltyOpt = None,
 ) -> None:
     """Complete a partial mesh: normalise, order and encode it, use its codes as the prefix, then
     beam-sample (default width 6) or sample (--beam 0) the rest; close vertices merged."""
@@ -302,7 +308,7 @@ def complete(
         prefix = partial_prefix(run, partial, up_axis=up_axis, device=device)
         records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, prefix=prefix,
                                 stem="completion", merge_distance=merge_distance, max_faces=max_faces,
-                                precision=_precision(precision))
+                                precision=_precision(precision), length_penalty=length_penalty)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"wrote {len(records)} completions of {partial} ({len(prefix)} prefix tokens) to {out}", err=True)

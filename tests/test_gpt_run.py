@@ -11,6 +11,7 @@ from typer.testing import CliRunner  # noqa: E402
 
 from meshgpt_data.formats.tokenized import TokenizedDataset  # noqa: E402
 from meshgpt_model.cli import app  # noqa: E402
+from meshgpt_model.train.data import collate_meshes  # noqa: E402
 from meshgpt_model.train.gpt_run import MeshGPTRun, tokens_to_mesh  # noqa: E402
 
 runner = CliRunner()
@@ -330,3 +331,33 @@ def test_gpt_step_profile_bench_reports_its_parts(autoencoder, tokenized):
     assert all(v > 0 for v in seconds.values())
     assert out["gpt_step_tokens_per_s"] == round(out["tokens_per_batch_median"] / seconds["gpt_step"])
     assert out["tokens_per_batch_median"] > 0 and out["batch_size"] == 2
+
+
+def test_sample_prompted_with_training_shapes_keeps_each_prompt(gpt, tokenized, tmp_path, monkeypatch):
+    # The authors' inference: every mesh starts with the first faces of a random training shape.
+    import meshgpt_model.train.gpt_run as gpt_run
+    from meshgpt_model.train.data import MeshTokenDataset
+
+    seen = []
+    decode = gpt_run.decode_tokens
+    monkeypatch.setattr(gpt_run, "decode_tokens", lambda model, tokens: (seen.append(list(tokens)), decode(model, tokens))[1])
+    args = ["sample", str(gpt), "--num", "3", "--beam", "0", "--seed", "2", "--max-faces", "6", "--device", "cpu",
+            "--prompt-from", str(tokenized), "--prompt-faces", "2"]
+    r = runner.invoke(app, [*args, "--out", str(tmp_path / "a")])
+    assert r.exit_code == 0, r.output
+    records = [json.loads(x) for x in (tmp_path / "a" / "manifest.jsonl").read_text().splitlines()]
+    run = MeshGPTRun.load(gpt)
+    train = MeshTokenDataset(tokenized, split=["train", "pretrain"])
+    ids = [train.data[i].id for i in range(len(train))]
+    d = run.per_face
+    for rec, tokens in zip(records, seen):
+        assert rec["prompt"]["faces"] == 2 and rec["prompt"]["id"] in ids
+        batch = collate_meshes([train[ids.index(rec["prompt"]["id"])]])
+        assert tokens[: 2 * d] == run.sequences(batch)[0].tolist()[: 2 * d]  # the prompt is kept
+    seen.clear()
+    runner.invoke(app, [*args, "--out", str(tmp_path / "b")])
+    assert [json.loads(x)["prompt"] for x in (tmp_path / "b" / "manifest.jsonl").read_text().splitlines()] == \
+        [rec["prompt"] for rec in records]  # the seed picks the same shapes
+    r = runner.invoke(app, ["sample", str(gpt), "--out", str(tmp_path / "c"), "--beam", "0", "--length-penalty", "1",
+                            "--device", "cpu"])
+    assert r.exit_code == 2 and "--beam" in r.output

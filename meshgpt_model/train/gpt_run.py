@@ -336,8 +336,15 @@ def sample_meshes(
     top_p: float | None = None, beam: int = 0, seed: int = 0, device: str = "auto", batch_size: int = 8,
     prefix: list[int] | None = None, stem: str = "sample", progress: bool = True,
     merge_distance: float = MERGE_DISTANCE, max_faces: int = 0, precision: str = "auto", compile: bool = False,
+    length_penalty: float | None = None, prompt_from: str | Path | None = None, prompt_faces: int = 4,
 ) -> list[dict]:
     """Generate ``num`` meshes, write ``out/<stem>-<i>.obj`` and ``out/manifest.jsonl``.
+
+    ``prompt_from`` (a tokenized dataset, its training splits): the authors' inference, each
+    mesh prompted with the first ``prompt_faces`` faces of a training shape drawn at random
+    (seeded; :func:`training_prompts`), kept in the result. ``prefix`` instead continues one
+    given partial mesh (``complete``). ``length_penalty``: beam search's end rule
+    (:meth:`GPT.beam_search`; None: the authors').
 
     ``max_faces`` > 0 stops a mesh at that many faces (prefix included; a mesh cut there has
     ``ended`` false), 0 at the model's limit (:attr:`GPTConfig.max_generated_faces`: 767 for
@@ -358,6 +365,10 @@ def sample_meshes(
     """
     if beam and (top_k is not None or top_p is not None):
         raise ValueError("top-k/top-p apply to sampling; beam search (--beam > 0) does not use them (pass --beam 0)")
+    if length_penalty is not None and not beam:
+        raise ValueError("--length-penalty ranks beams; it needs --beam > 0")
+    if prompt_from is not None and prefix is not None:
+        raise ValueError("give a prefix (a partial mesh) or training prompts, not both")
     dev = resolve_device(device)
     # bf16: the GPT's weights themselves (and with them its KV cache) are bf16, half the memory
     # of fp32 weights under autocast (which would also cast them at every step); the decoder
@@ -371,13 +382,16 @@ def sample_meshes(
     out.mkdir(parents=True, exist_ok=True)
     generator = torch.Generator(device=dev).manual_seed(seed)
     records = []
-    max_new = model.gpt.config.context_length - 1 - len(prefix or [])
     if max_faces < 0:
         raise ValueError("max_faces must be >= 0 (0: the model's limit)")
+    prompts = training_prompts(model, prompt_from, num, prompt_faces, seed) if prompt_from is not None else None
+    prefixes = [p["tokens"] for p in prompts] if prompts else [list(prefix or [])] * num
+    longest_prefix = max(len(p) for p in prefixes)
+    max_new = model.gpt.config.context_length - 1 - longest_prefix
     if max_faces:
-        max_new = min(max_new, max_faces * model.per_face + 1 - len(prefix or []))
+        max_new = min(max_new, max_faces * model.per_face + 1 - longest_prefix)
         if max_new < 1:
-            raise ValueError(f"the prefix already holds {len(prefix or []) // model.per_face} faces, max_faces is {max_faces}")
+            raise ValueError(f"the prefix already holds {longest_prefix // model.per_face} faces, max_faces is {max_faces}")
     done = 0
     levels = model.autoencoder.config.levels
     from rich.console import Console
@@ -392,11 +406,11 @@ def sample_meshes(
             t = time.perf_counter()
             with amp:
                 if beam:
-                    seqs = [model.gpt.beam_search(beam, max_new, prefix=prefix, temperature=temperature,
-                                                  generator=generator)[0][0]]
+                    seqs = [model.gpt.beam_search(beam, max_new, prefix=prefixes[done], temperature=temperature,
+                                                  generator=generator, length_penalty=length_penalty)[0][0]]
                 else:
                     seqs = model.gpt.generate(n, max_new, temperature=temperature, top_k=top_k, top_p=top_p,
-                                              prefix=prefix, generator=generator)
+                                              prefix=prefixes[done : done + n], generator=generator)
             seconds = (time.perf_counter() - t) / len(seqs)
             for seq in seqs:
                 seq = list(seq)
@@ -412,6 +426,7 @@ def sample_meshes(
                 rec = {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)), "tokens": len(seq),
                        "ended": ended, "beam": beam, "temperature": temperature,
                        "seconds": round(seconds, 4),
+                       **({"prompt": {k: prompts[done][k] for k in ("id", "faces")}} if prompts else {}),
                        # the decoded soup's structure (meshgpt_data.mesh.structure), read by `evaluate generation`
                        "structure": soup_structure(dequantize(coords.reshape(-1, 3), levels).reshape(-1, 3, 3), ended)}
                 manifest.write(json.dumps(rec) + "\n")
@@ -419,6 +434,35 @@ def sample_meshes(
                 done += 1
                 bar.update(task, completed=done)
     return records
+
+
+def training_prompts(model: MeshGPTRun, data: str | Path, num: int, faces: int, seed: int = 0,
+                     splits=("train", "pretrain")) -> list[dict]:
+    """``num`` prompts for the authors' inference: each the tokens of the first ``faces`` faces of
+    a training mesh (its stored selected variant, un-augmented, encoded as in training), the
+    meshes drawn with replacement from ``seed``. Returns ``{"id", "faces", "tokens"}`` per prompt;
+    a mesh with no more than ``faces`` faces gives all but its last face."""
+    if faces < 1:
+        raise ValueError("prompt_faces must be at least 1")
+    dataset = MeshTokenDataset(data, split=list(splits))
+    if len(dataset) == 0:
+        raise ValueError(f"{data} has no meshes in splits {list(splits)} to prompt with")
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, len(dataset), size=num)
+    device = next(model.parameters()).device
+    cache: dict[int, list[int]] = {}
+    prompts = []
+    for i in picks.tolist():
+        if i not in cache:
+            batch = collate_meshes([dataset[i]])
+            batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+            cache[i] = [int(t) for t in model.sequences(batch)[0].tolist()]
+        tokens = cache[i]
+        n = min(faces, len(tokens) // model.per_face - 1)
+        if n < 1:
+            raise ValueError(f"training mesh {dataset.data[i].id} has a single face: nothing to prompt with")
+        prompts.append({"id": dataset.data[i].id, "faces": n, "tokens": tokens[: n * model.per_face]})
+    return prompts
 
 
 def partial_prefix(run: str | Path, mesh_path: str | Path, up_axis: str = "y", device: str = "auto") -> list[int]:
