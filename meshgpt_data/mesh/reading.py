@@ -1,11 +1,15 @@
 """Reading mesh files into plain arrays, and the full read-clean-normalise step.
 
 Only geometry is read: OBJ groups, objects and materials are ignored and textures are never
-loaded. Polygons are fan-triangulated by the loader (trimesh).
+loaded. OBJ text goes through :func:`prepare_obj_text` before trimesh parses it: indented lines
+and tabs are read, relative indices are made absolute, a face using index 0 is invalid geometry,
+and concave polygons are ear-clipped (mapbox_earcut); convex polygons are left to trimesh, which
+fans them from their first corner.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import logging
 import os
@@ -32,19 +36,29 @@ def mesh_files(root: str | Path) -> list[Path]:
     return sorted(files, key=lambda p: p.relative_to(root).as_posix())
 
 
-def read_regular_file(path: Path) -> bytes:
+def read_regular_file(path: Path, fingerprint: dict | None = None) -> bytes:
     """The bytes of ``path`` if it is a regular file (symlinks followed); a FIFO, socket or
     device is never read (it could block forever or never end): :class:`GeometryError`
-    ``not_regular``. Opened non-blocking so that even a FIFO's open returns at once."""
+    ``not_regular``. Opened non-blocking so that even a FIFO's open returns at once.
+
+    ``fingerprint``, if given, receives ``size``, ``mtime_ns`` (from the open file) and
+    ``sha256`` (hex) of the bytes read: the provenance of what was processed.
+    """
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except OSError as e:
         raise GeometryError("unreadable", f"cannot open {path}: {e.strerror}") from e
     try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
             raise GeometryError("not_regular", f"{path} is not a regular file")
         with os.fdopen(fd, "rb", closefd=False) as f:
-            return f.read()
+            data = f.read()
+        if fingerprint is not None:
+            fingerprint.update(
+                size=len(data), mtime_ns=st.st_mtime_ns, sha256=hashlib.sha256(data).hexdigest()
+            )
+        return data
     except OSError as e:
         raise GeometryError("unreadable", f"cannot read {path}: {e.strerror}") from e
     finally:
@@ -83,14 +97,28 @@ def count_faces(data: bytes, suffix: str) -> int | None:
     return None
 
 
-def read_mesh(path: str | Path, max_faces: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def looks_binary(data: bytes) -> bool:
+    """True when the first 64 KiB of ``data`` are not text: over 10 % of them control bytes
+    (other than tab, newline, carriage return, form feed) or bytes that are not UTF-8."""
+    head = data[:65536]
+    if not head:
+        return False
+    control = sum(head.count(bytes([b])) for b in range(32) if b not in (9, 10, 12, 13))
+    invalid = head.decode("utf-8", errors="replace").count("\ufffd")
+    return control + invalid > 0.1 * len(head)
+
+
+def read_mesh(
+    path: str | Path, max_faces: int = 0, fingerprint: dict | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Read the triangles of a mesh file.
 
     Returns ``vertices : (V, 3) float64`` and ``faces : (F, 3) int64`` exactly as the file has
     them (no welding, no cleaning). ``max_faces`` > 0 rejects larger files (``too_large``),
     before parsing where :func:`count_faces` can tell. Raises :class:`GeometryError` with reason
     ``missing``, ``not_regular``, ``too_large``, ``empty``, ``unreadable`` or
-    ``invalid_geometry``.
+    ``invalid_geometry``. ``fingerprint``: see :func:`read_regular_file` (filled as soon as the
+    bytes are read, so also for a file that is then rejected).
     """
     path = Path(path)
     if not path.exists():
@@ -100,7 +128,7 @@ def read_mesh(path: str | Path, max_faces: int = 0) -> tuple[np.ndarray, np.ndar
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise GeometryError("unreadable", f"unsupported file type {suffix!r}")
-    data = read_regular_file(path)
+    data = read_regular_file(path, fingerprint)
     if not data.strip():
         raise GeometryError("empty", "the file is empty")
     hint = "raise --max-source-faces to process it"
@@ -125,6 +153,8 @@ def read_mesh(path: str | Path, max_faces: int = 0) -> tuple[np.ndarray, np.ndar
     faces = getattr(loaded, "faces", None)
     vertices = getattr(loaded, "vertices", None)
     if faces is None or vertices is None or len(faces) == 0:
+        if looks_binary(data):
+            raise GeometryError("unreadable", f"binary data, not {suffix[1:].upper()} text or geometry")
         raise GeometryError("empty", "the file holds no faces")
     if max_faces > 0 and len(faces) > max_faces:
         raise GeometryError(
@@ -162,6 +192,147 @@ def absolute_obj_indices(text: str) -> str:
     return "\n".join(out) + "\n"
 
 
+#: Lines trimesh would not read as geometry: indented, or a tab after the keyword.
+_NEEDS_NORMALIZING = re.compile(r"^[ \t]+\S|^(?:v|vt|vn|vp|f)\t", re.M)
+_GEOMETRY_KEYWORDS = frozenset(("v", "vt", "vn", "vp", "f"))
+#: A face line with a corner whose vertex index is 0 (OBJ counts from 1).
+_ZERO_INDEX = re.compile(r"^f[ \t](?:[^\n]*?[ \t])?[+]?0+(?=[/ \t\r\n]|$)", re.M)
+#: A face line with four or more corners.
+_POLYGON = re.compile(r"^f(?:[ \t]+[^ \t\r\n]+){4,}[ \t]*\r?$", re.M)
+_VERTEX = re.compile(r"^v[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)", re.M)
+
+
+def normalize_obj_lines(text: str) -> str:
+    """Strip the indentation of every line and write geometry lines (``v``, ``vt``, ``vn``,
+    ``vp``, ``f``) with single spaces, so that ``v<TAB>1 2 3`` and ``  f 1 2 3`` are read."""
+    out = []
+    for line in text.splitlines():
+        words = line.split()
+        if words and words[0] in _GEOMETRY_KEYWORDS:
+            out.append(" ".join(words))
+        else:
+            out.append(line.lstrip())
+    return "\n".join(out) + "\n"
+
+
+def prepare_obj_text(text: str) -> str:
+    """OBJ text as trimesh must see it to read what the file means.
+
+    Indented lines and tabs are normalized (:func:`normalize_obj_lines`), indices relative to the
+    end are made absolute (:func:`absolute_obj_indices`), a face using vertex index 0 raises
+    :class:`GeometryError` ``invalid_geometry`` (OBJ indices start at 1; trimesh would wrap it
+    to the last vertex), and concave polygons are replaced by their ear-clipping triangulation
+    (:func:`triangulate_concave_polygons`). Each step runs only where a fast search finds its
+    case, so an ordinary triangle file is passed through untouched.
+    """
+    if _NEEDS_NORMALIZING.search(text):
+        text = normalize_obj_lines(text)
+    if _RELATIVE_FACE.search(text):
+        text = absolute_obj_indices(text)
+    zero = _ZERO_INDEX.search(text)
+    if zero:
+        line = text.count("\n", 0, zero.start()) + 1
+        raise GeometryError(
+            "invalid_geometry", f"the face on line {line} uses vertex index 0 (OBJ indices start at 1)"
+        )
+    if _POLYGON.search(text):
+        text = triangulate_concave_polygons(text)
+    return text
+
+
+def polygon_is_convex(points: np.ndarray) -> np.ndarray:
+    """Which polygons a fan from their first corner triangulates correctly.
+
+    Parameters
+    ----------
+    points : (P, n, 3) float, the corners of P polygons of n corners each, in order.
+
+    Returns ``(P,) bool``: True for convex polygons (every corner turns the same way about the
+    polygon's Newell normal, within a relative 1e-9), for degenerate ones (zero normal), which
+    no triangulation can improve, and for ones with NaN or Inf corners (left for validation to
+    reject).
+    """
+    nxt = np.roll(points, -1, axis=1)
+    prv = np.roll(points, 1, axis=1)
+    normal = np.cross(points, nxt).sum(axis=1)  # (P, 3) Newell normal, length = 2 * area
+    turn = np.einsum("pnk,pk->pn", np.cross(points - prv, nxt - points), normal)
+    scale = (
+        np.linalg.norm(points - prv, axis=2) * np.linalg.norm(nxt - points, axis=2)
+        * np.linalg.norm(normal, axis=1)[:, None]
+    )
+    with np.errstate(invalid="ignore", over="ignore"):
+        degenerate = ~(np.linalg.norm(normal, axis=1) > 0) | ~np.isfinite(points).all(axis=(1, 2))
+        return degenerate | (turn >= -1e-9 * scale).all(axis=1)
+
+
+def ear_clip(points: np.ndarray) -> np.ndarray:
+    """Triangulate one simple polygon by ear clipping (mapbox_earcut), keeping its winding.
+
+    Parameters
+    ----------
+    points : (n, 3) float, the corners in order.
+
+    Returns ``(n - 2, 3) int64`` corner positions (fewer for a self-touching polygon). The polygon
+    is projected onto the plane of its Newell normal; every triangle is wound like the polygon.
+    """
+    import mapbox_earcut
+
+    normal = np.cross(points, np.roll(points, -1, axis=0)).sum(axis=0)
+    axis = int(np.argmax(np.abs(normal)))
+    u, v = [(1, 2), (2, 0), (0, 1)][axis]  # dropping the dominant axis keeps (u, v, axis) right-handed
+    flat = np.ascontiguousarray(points[:, [u, v]], dtype=np.float64)
+    if normal[axis] < 0:
+        flat[:, 0] = -flat[:, 0]  # mirror so that the polygon is counter-clockwise in the plane
+    tri = mapbox_earcut.triangulate_float64(flat, np.array([len(flat)], np.uint32))
+    tri = tri.astype(np.int64).reshape(-1, 3)
+    a, b, c = flat[tri[:, 0]], flat[tri[:, 1]], flat[tri[:, 2]]
+    signed = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    tri[signed < 0] = tri[signed < 0][:, [0, 2, 1]]
+    return tri
+
+
+def triangulate_concave_polygons(text: str) -> str:
+    """Replace every concave polygon line of OBJ text by the triangles of its ear clipping.
+
+    trimesh fans a polygon from its first corner, which is right for a convex polygon and wrong
+    for a concave one (an L-shaped cap fans into overlapping, inverted triangles). Convex
+    polygons and lines this cannot resolve (an index out of range, unparsable coordinates) are
+    left as they are, for trimesh to read or reject. Corner tokens (``v/vt/vn``) are kept.
+    """
+    try:
+        vertices = np.array(_VERTEX.findall(text), dtype=np.float64).reshape(-1, 3)
+    except ValueError:
+        return text
+    polygons: dict[int, list[tuple[re.Match, list[str], list[int]]]] = {}
+    for match in _POLYGON.finditer(text):
+        corners = match.group(0).split()[1:]
+        try:
+            index = [int(c.split("/", 1)[0]) - 1 for c in corners]
+        except ValueError:
+            continue
+        if min(index) < 0 or max(index) >= len(vertices):
+            continue
+        polygons.setdefault(len(corners), []).append((match, corners, index))
+    edits = []
+    for group in polygons.values():
+        points = vertices[np.array([index for _, _, index in group])]
+        for (match, corners, _), convex, pts in zip(group, polygon_is_convex(points), points):
+            if convex:
+                continue
+            tri = ear_clip(pts)
+            lines = "\n".join("f " + " ".join(corners[i] for i in t) for t in tri)
+            edits.append((match.start(), match.end(), lines))
+    if not edits:
+        return text
+    edits.sort()
+    parts, pos = [], 0
+    for start, end, lines in edits:
+        parts += [text[pos:start], lines]
+        pos = end
+    parts.append(text[pos:])
+    return "".join(parts)
+
+
 def _load(data: bytes, suffix: str):
     """Parse file bytes with trimesh; OBJ groups and materials ignored, textures never loaded."""
     import trimesh
@@ -172,8 +343,7 @@ def _load(data: bytes, suffix: str):
     text = data.decode("utf-8", errors="replace")
     if "\x00" in text:
         raise GeometryError("unreadable", "binary data (NUL bytes) in an OBJ file")
-    if _RELATIVE_FACE.search(text):
-        text = absolute_obj_indices(text)
+    text = prepare_obj_text(text)
     return trimesh.load(
         io.BytesIO(text.encode("utf-8")),
         file_type="obj",
