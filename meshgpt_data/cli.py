@@ -31,19 +31,31 @@ def _fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
-def os_error_text(e: OSError) -> str:
-    """One line for an error of the file system (disk full, permission denied, ...)."""
+def os_error_text(e: OSError, out: Path | None = None) -> str:
+    """One line for an error of the file system (disk full, permission denied, ...). ``out``:
+    the output directory of the command, if any: only a path in it gets the advice to choose
+    another ``--out``."""
     where = f": {e.filename}" if e.filename else ""
     text = f"{e.strerror or e}{where}"
     if e.errno == errno.ENOSPC:
         text += " (disk full: finished work is kept; free space and rerun the same command)"
     elif e.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
-        text += " (no permission to write there; choose another --out)"
+        in_out = out is None or not e.filename or _inside(Path(str(e.filename)), out)
+        text += (" (no permission to write there; choose another --out)" if in_out
+                 else " (no permission to read it)")
     return text
 
 
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        path.absolute().relative_to(folder.absolute())
+        return True
+    except ValueError:
+        return folder.absolute().is_relative_to(path.absolute())  # a parent of --out
+
+
 @contextmanager
-def user_errors():
+def user_errors(out: Path | None = None):
     """Turn the errors a user's environment causes into one line and exit code 1 (a damaged
     dataset: exit code 2); warnings from the library (e.g. a suspicious source tree) become one
     line each on stderr."""
@@ -57,7 +69,7 @@ def user_errors():
         try:
             yield
         except OSError as e:
-            _fail(os_error_text(e), code=1)
+            _fail(os_error_text(e, out), code=1)
         except FormatError as e:  # a damaged or hand-edited dataset
             _fail(str(e))
 
@@ -115,49 +127,54 @@ def sample(
     err.print(f"wrote {len(ids)} models to {out}")
 
 
-class _RichProgress:
-    """Progress bar on stderr with kept/rejected counts and an ETA."""
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a batch scheduler stopping the job, ``kill``), raised in the main thread so that a
+    run unwinds as on Ctrl-C: workers stopped, finished work kept."""
 
-    def __init__(self, console: Console):
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
+
+@contextmanager
+def sigterm_stops():
+    """Turn SIGTERM into :class:`Terminated` while the block runs (main thread only)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Terminated()
+
+    before = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+def _stopped(e: KeyboardInterrupt, work: str = "models") -> None:
+    if isinstance(e, Terminated):
+        stopped = "workers stopped; " if work == "models" else ""
+        err.print(f"[yellow]terminated[/] (SIGTERM): {stopped}finished {work} are saved; "
+                  "rerun the same command to resume", soft_wrap=True)
+        raise typer.Exit(143) from None
+    err.print(f"[yellow]interrupted[/]: finished {work} are saved; rerun the same command to resume")
+    raise typer.Exit(130) from None
+
+
+def parse_retry(text: str) -> tuple[str, ...]:
+    """``"timeout,crashed"`` -> ("timeout", "crashed"); ``"all"``: every retryable reason."""
+    from .formats.spec import RETRYABLE_REASONS
+
+    words = tuple(w.strip().lower() for w in text.split(",") if w.strip())
+    if words == ("all",):
+        return RETRYABLE_REASONS
+    unknown = [w for w in words if w not in RETRYABLE_REASONS]
+    if unknown:
+        raise typer.BadParameter(
+            f"{', '.join(unknown)}: only {', '.join(RETRYABLE_REASONS)} (or 'all') can be retried"
         )
-
-        self.progress = Progress(
-            TextColumn("[bold]decimate"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("kept [green]{task.fields[kept]}[/] rejected [red]{task.fields[rejected]}[/]"),
-            TimeElapsedColumn(),
-            TextColumn("eta"),
-            TimeRemainingColumn(),
-            console=console,
-            transient=False,
-        )
-        self.task = None
-
-    def __enter__(self):
-        self.progress.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.progress.stop()
-
-    def start(self, total, done, kept, rejected):
-        self.kept, self.rejected = kept, rejected
-        self.task = self.progress.add_task("decimate", total=total, completed=done, kept=kept, rejected=rejected)
-
-    def advance(self, result):
-        if result.kept:
-            self.kept += 1
-        else:
-            self.rejected += 1
-        self.progress.update(self.task, advance=1, kept=self.kept, rejected=self.rejected)
+    return words
 
 
 @app.command()
@@ -172,7 +189,7 @@ def decimate(
     category: Annotated[
         Optional[list[str]], typer.Option(help="Only this category: name or synset id (repeatable).")
     ] = None,
-    limit: Annotated[int, typer.Option(min=0, help="Process only the first N models by id (0: all).")] = 0,
+    limit: Annotated[int, typer.Option(min=0, help="Process only N models, spread over the categories (0: all).")] = 0,
     delta: Annotated[float, typer.Option(help="Hausdorff threshold, canonical units (longest side 1).")] = 0.01,
     max_faces: Annotated[int, typer.Option(min=1, help="Keep a model only if its selected variant has at most this many faces.")] = 800,
     angles: Annotated[str, typer.Option(help="Dissolve angles in degrees: a range '1-60', a list '1,5,10', or both.")] = "1-60",
@@ -185,27 +202,38 @@ def decimate(
     worker_memory: Annotated[str, typer.Option(help="Address-space cap per worker process (RLIMIT_AS), e.g. 8G, 4096M; a model that exceeds it is 'crashed'. 0: no cap.")] = "8G",
     workers: Annotated[Optional[int], typer.Option(min=1, help="Worker processes (default: all cores).")] = None,
     ray: Annotated[Optional[str], typer.Option("--ray", help="Run on an existing Ray cluster at this address (e.g. 'auto', 'host:6379').")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Delete an existing dataset in --out and start again.")] = False,
+    select: Annotated[str, typer.Option("--select", help="Selection rule: 'paper' (the largest Hausdorff distance below --delta, then drop models over --max-faces) or 'within-limit' (the largest distance below --delta among the variants with at most --max-faces faces).")] = "paper",
+    retry: Annotated[str, typer.Option(help="Also process again the earlier results with these reasons, whatever the limits: comma-separated from timeout, crashed, worker_memory, or 'all'. (They are retried anyway when --timeout / --worker-memory was raised.)")] = "",
+    plan: Annotated[bool, typer.Option("--plan", "--dry-run", help="Write nothing: discover, show per category what a run would reuse and process, the rejections already known, and a cost estimate from timing --plan-sample models.")] = False,
+    plan_sample: Annotated[int, typer.Option(min=0, help="With --plan: how many models to time (spread over the categories; 0: no estimate).")] = 6,
+    overwrite: Annotated[bool, typer.Option(help="Delete an existing dataset in --out and start again (a rerun without it reuses every result whose source is unchanged).")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON summary on stdout (progress stays on stderr).")] = False,
-    progress: Annotated[bool, typer.Option(help="Show a progress bar on stderr.")] = True,
+    progress: Annotated[bool, typer.Option(help="Show progress on stderr: a live bar on a terminal, else a log line every --log-every seconds.")] = True,
+    log_every: Annotated[float, typer.Option(min=0, help="Without a terminal: seconds between progress lines (0: only the first and last).")] = 30.0,
 ) -> None:
     """Planar-decimate every model, select by Hausdorff distance, write sharded zarr.
 
     Each model is cleaned and moved to the canonical frame (z up, longest side 1), dissolved in
     Blender at every angle, measured against the original (pymeshlab Hausdorff), and the variant
     with the largest distance below --delta is selected; models whose selection has more than
-    --max-faces faces are rejected with a reason. Rerunning the same command resumes an
-    interrupted run, and the result equals an uninterrupted run for any worker count.
+    --max-faces faces are rejected with a reason.
+
+    Rerunning over the same --out resumes: results whose source is unchanged (size, mtime,
+    SHA-256) are reused, new models and changed sources are processed, removed ones are dropped,
+    and timeouts / crashes are retried when --timeout / --worker-memory was raised (or with
+    --retry). The result equals a fresh run over the same tree, for any worker count.
     """
     from .decimate.config import DecimateConfig
     from .decimate.discovery import DiscoveryError
     from .decimate.stage import DecimateError, decimate_tree
+    from .toolkit.progress import make_progress
 
     try:
         config = DecimateConfig(
             angles=parse_angles(angles),
             delta=delta,
             max_faces=max_faces,
+            selection=select,
             up_axis=up_axis,
             delimit=parse_delimit(delimit),
             hausdorff_samples=hausdorff_samples,
@@ -218,19 +246,22 @@ def decimate(
         )
     except ValueError as e:
         _fail(str(e))
-    hook = _RichProgress(err) if progress else None
+    retry_reasons = parse_retry(retry)
+    if plan:
+        _decimate_plan(src, out, config, workers, retry_reasons, plan_sample, as_json, progress, log_every)
+        return
+    hook = make_progress(err, progress, log_every, "decimate")
     try:
-        with user_errors():
+        with user_errors(out), sigterm_stops():
             if hook:
                 with hook:
-                    summary = decimate_tree(src, out, config, workers=workers, ray_address=ray, overwrite=overwrite, progress=hook)
+                    summary = decimate_tree(src, out, config, workers=workers, ray_address=ray, overwrite=overwrite, progress=hook, retry=retry_reasons)
             else:
-                summary = decimate_tree(src, out, config, workers=workers, ray_address=ray, overwrite=overwrite)
+                summary = decimate_tree(src, out, config, workers=workers, ray_address=ray, overwrite=overwrite, retry=retry_reasons)
     except (DecimateError, DiscoveryError) as e:
         _fail(str(e))
-    except KeyboardInterrupt:
-        err.print("[yellow]interrupted[/]: finished models are saved; rerun the same command to resume")
-        raise typer.Exit(130) from None
+    except KeyboardInterrupt as e:
+        _stopped(e)
     report = summary.to_dict()
     if as_json:
         sys.stdout.write(json.dumps(report) + "\n")
@@ -240,10 +271,62 @@ def decimate(
     table.add_column("models", justify="right")
     for key in ("discovered", "kept", "rejected", "resumed", "processed"):
         table.add_row(key, str(report[key]))
+    for key in ("new", "changed", "retried"):
+        if report[key]:
+            table.add_row(f"  processed: {key}", str(report[key]))
+    if report["removed"]:
+        table.add_row("removed (no longer in the source)", str(report["removed"]))
     for reason, n in report["rejection_counts"].items():
         table.add_row(f"  rejected: {reason}", str(n))
     table.add_row("seconds", f"{report['seconds']:.1f}")
     Console().print(table)
+
+
+def _decimate_plan(src, out, config, workers, retry, sample, as_json, progress, log_every) -> None:
+    """``decimate --plan``: what a run would do, and what it would cost; writes nothing."""
+    from .decimate.discovery import DiscoveryError
+    from .decimate.stage import DecimateError, plan_tree
+    from .toolkit.progress import LineProgress, duration, plan_text
+
+    hook = LineProgress(err, log_every if progress else 0.0, "plan") if progress else None
+    try:
+        with user_errors(out), sigterm_stops():
+            report = plan_tree(src, out, config, workers=workers, retry=retry, sample=sample, progress=hook)
+    except (DecimateError, DiscoveryError) as e:
+        _fail(str(e))
+    except KeyboardInterrupt as e:
+        _stopped(e)
+    if as_json:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    console = Console()
+    if report["refusal"]:
+        console.print(f"[red]a run would be refused:[/] {report['refusal']}", soft_wrap=True)
+    console.print("plan: " + plan_text(report["plan"]), soft_wrap=True, highlight=False)
+    table = Table(title=f"decimate --plan: {src} → {out}")
+    for col in ("category", "models", "done earlier", "unreadable by discovery", "to process"):
+        table.add_column(col, justify="left" if col == "category" else "right")
+    for name, c in report["categories"].items():
+        table.add_row(name or "(root)", str(c["models"]), str(c["reuse"]), str(c["problem"]), str(c["to_process"]))
+    console.print(table)
+    if report["known_rejections"]:
+        console.print("rejections already known: " + ", ".join(f"{k} {v}" for k, v in report["known_rejections"].items()))
+    if report["removed_ids"]:
+        console.print(f"would remove {len(report['removed_ids'])} models no longer in the source: "
+                      + ", ".join(report["removed_ids"][:5]) + (" ..." if len(report["removed_ids"]) > 5 else ""))
+    est = report["estimate"]
+    if est:
+        for m in report["sample"]:
+            console.print(f"  sampled {m['id']} ({m['category'] or 'root'}): {m['seconds']:.2f} s, "
+                          + ("kept" if m["kept"] else f"rejected {m['reason']}"), highlight=False)
+        console.print(
+            f"estimate: {est['models']:,} models × {est['seconds_per_model_mean']:.2f} s "
+            f"(sampled {est['sampled']}: {est['seconds_per_model_min']:.2f}–{est['seconds_per_model_max']:.2f} s) "
+            f"/ {report['workers']} workers ≈ [bold]{duration(est['wall_seconds'])}[/] "
+            f"({est['cpu_seconds'] / 3600:.2f} CPU hours)", soft_wrap=True, highlight=False,
+        )
+    elif report["plan"]["to_process"]:
+        console.print("no estimate (--plan-sample 0)")
 
 
 @app.command()
@@ -258,20 +341,35 @@ def tokenize(
         Optional[list[str]], typer.Option(help="Categories split train/test (synset or name, repeatable; default chair, table, bench, lamp).")
     ] = None,
     compression: Annotated[str, typer.Option(help="Shard storage: none (memory-mapped by the reader, fastest), lz4 (about 1/3 the disk) or zstd.")] = "none",
+    drop_faces: Annotated[str, typer.Option(help="Leave out faces that 7-bit discretization spoils: 'zero-area' (three distinct vertices on one grid line), 'flipped' (the discretized normal points against the original's), both comma-separated, or 'none' (default: keep them; datasets.md, 'Faces that discretization spoils').")] = "none",
     overwrite: Annotated[bool, typer.Option(help="Delete an existing tokenized dataset in --out first.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON summary on stdout.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show progress on stderr: a live bar on a terminal, else a log line every --log-every seconds.")] = True,
+    log_every: Annotated[float, typer.Option(min=0, help="Without a terminal: seconds between progress lines.")] = 30.0,
 ) -> None:
     """Order and discretize every kept mesh (z-y-x vertices, PolyGen face order, 7 bits), with
-    face adjacency and the paper's 9:1 split, into sharded zarr."""
+    face adjacency and the paper's 9:1 split, into sharded zarr. Reports how many faces the
+    discretization collapses to zero area or flips."""
     from .formats.spec import FormatError
     from .tokenize.stage import FINETUNE_SYNSETS, TokenizeConfig, TokenizeError, tokenize_dataset
+    from .toolkit.progress import make_progress
 
+    drop = () if drop_faces.strip().lower() in ("", "none") else tuple(
+        w.strip().lower().replace("-", "_") for w in drop_faces.split(",") if w.strip()
+    )
+    hook = make_progress(err, progress, log_every, "tokenize")
     try:
-        config = TokenizeConfig(levels, max_faces, test_fraction, split_seed, tuple(finetune_category or FINETUNE_SYNSETS), compression)
-        with user_errors():
-            summary = tokenize_dataset(src, out, config, overwrite=overwrite)
+        config = TokenizeConfig(levels, max_faces, test_fraction, split_seed, tuple(finetune_category or FINETUNE_SYNSETS), compression, drop)
+        with user_errors(out), sigterm_stops():
+            if hook:
+                with hook:
+                    summary = tokenize_dataset(src, out, config, overwrite=overwrite, progress=hook)
+            else:
+                summary = tokenize_dataset(src, out, config, overwrite=overwrite)
     except (TokenizeError, FormatError, ValueError) as e:
         _fail(str(e))
+    except KeyboardInterrupt as e:
+        _stopped(e, "shards")
     report = summary.to_dict()
     if as_json:
         sys.stdout.write(json.dumps(report) + "\n")
@@ -283,6 +381,12 @@ def tokenize(
         table.add_row(key, str(report[key]))
     for split, n in report["splits"].items():
         table.add_row(f"  split: {split}", str(n))
+    faces = report["faces"]
+    if faces.get("faces_distinct"):
+        for key, label in (("faces_zero_area", "zero-area"), ("faces_flipped", "flipped")):
+            table.add_row(f"  faces {label}", f"{faces[key]} ({100 * faces[key] / faces['faces_distinct']:.2f} %)")
+        if config.drop_faces:
+            table.add_row("  faces dropped", str(faces["faces_dropped"]))
     Console().print(table)
 
 
@@ -333,15 +437,63 @@ def info(
 @app.command()
 def stats(
     dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Any dataset this project writes.")],
-    plot: Annotated[Path, typer.Option(help="PNG file to write the histograms to.")],
+    plot: Annotated[Optional[Path], typer.Option(help="PNG file to write the histograms to.")] = None,
+    slowest: Annotated[int, typer.Option(min=0, help="How many of the slowest models to list.")] = 10,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
-    """Histograms per category: faces and vertices per mesh, chosen angle, Hausdorff distance, and
-    faces before vs after decimation."""
-    from .toolkit.stats import plot_stats
+    """Where the decimate time went (seconds by stage, the slowest models), what the selection
+    rule cost near the face limit, the quantization face counts of a tokenized dataset; with
+    --plot, histograms per category (faces, vertices, chosen angle, Hausdorff distance, faces
+    before vs after decimation)."""
+    from .toolkit.stats import plot_stats, run_report
 
     _open_or_fail(dataset)
     with user_errors():
-        err.print(f"wrote {plot_stats(dataset, plot)}")
+        report = run_report(dataset, slowest)
+        if plot:
+            report["plot"] = str(plot_stats(dataset, plot))
+    if as_json:
+        sys.stdout.write(json.dumps(report) + "\n")
+        return
+    console = Console()
+    if "quantization" in report:
+        q = report["quantization"]
+        if q.get("zero_area_share") is not None:
+            console.print(
+                f"quantization: of {q['faces_distinct']:,} faces with 3 distinct vertices, {q['faces_zero_area']:,} zero-area "
+                f"({100 * q['zero_area_share']:.2f} %), {q['faces_flipped']:,} flipped normals "
+                f"({100 * q['flipped_share']:.2f} %); dropped: {', '.join(q['drop_faces']) or 'none'}",
+                highlight=False,
+            )
+    if isinstance(report.get("timings"), str):
+        console.print(report["timings"])
+    if "time_by_stage" in report:
+        table = Table(title=f"decimate time by stage ({report['models_timed']:,} models, "
+                            f"{report['seconds_total'] / 3600:.2f} CPU hours)")
+        table.add_column("stage")
+        table.add_column("seconds", justify="right")
+        table.add_column("share", justify="right")
+        for step, v in report["time_by_stage"].items():
+            table.add_row(step, f"{v['seconds']:.1f}", f"{100 * v['share']:.1f} %")
+        console.print(table)
+        if report["slowest"]:
+            table = Table(title="slowest models")
+            table.add_column("model")
+            table.add_column("seconds", justify="right")
+            table.add_column("outcome")
+            for m in report["slowest"]:
+                table.add_row(m["id"], f"{m['seconds']:.2f}", m["outcome"])
+            console.print(table)
+        sel = report["selection"]
+        console.print(
+            f"selection ({sel['rule']}): {sel['kept']:,} kept; {sel['rejected_with_variant_within_delta_and_limit']:,} "
+            "rejected too_many_faces although a variant within delta fits the face limit "
+            f"(--select within-limit keeps them); {sel['kept_with_fewer_faces_variant_within_delta']:,} kept "
+            "with a variant within delta of fewer faces than the selected one",
+            highlight=False,
+        )
+    if plot:
+        err.print(f"wrote {report['plot']}")
 
 
 @app.command()

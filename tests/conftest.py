@@ -80,16 +80,21 @@ def copy_without_last_shard(dataset: Path, out: Path) -> dict:
 
 
 def fingerprint(dataset: Path) -> dict:
-    """Everything a dataset stores, as comparable values (shard attributes carry checksums)."""
+    """Everything a dataset stores, as comparable values (shard attributes carry checksums),
+    except what differs between runs by design (timings, mtimes, limits: spec.VOLATILE_*)."""
     import json
 
     import zarr
+
+    from meshgpt_data.formats.spec import VOLATILE_INDEX_KEYS, VOLATILE_SHARD_ATTRIBUTES
 
     index = json.loads((dataset / "index.json").read_text())
     shards = {}
     for entry in index["shards"]:
         attrs = dict(zarr.open_group(str(dataset / entry["path"]), mode="r").attrs)
-        shards[entry["name"]] = attrs
+        shards[entry["name"]] = {k: v for k, v in attrs.items() if k not in VOLATILE_SHARD_ATTRIBUTES}
+    index = {k: v for k, v in index.items() if k not in VOLATILE_INDEX_KEYS}
+    index.get("decimate", {}).pop("runs", None)  # a tokenized index embeds its source's
     return {"index": index, "shards": shards}
 
 

@@ -127,7 +127,7 @@ def test_ctrl_c_then_rerun_equals_uninterrupted(decimated, sample_tree, small_co
     cmd = cli_command(sample_tree, out, small_config)
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
-    while time.time() < deadline and not list((out / "staging").glob("*/*.npz")):
+    while time.time() < deadline and not list((out / "staging").glob("*.npz")):
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGINT)  # what a terminal sends to the whole process group
     _, stderr = proc.communicate(timeout=120)
@@ -160,10 +160,14 @@ def test_second_writer_is_refused(sample_tree, small_config, tmp_path):
 
 def test_damaged_staged_file_is_redone(decimated, sample_tree, small_config, tmp_path):
     """A staged result torn by a crash (not possible with rename, but disks lie) is redone."""
+    from meshgpt_data.formats.decimated import Shard
+    from meshgpt_data.formats.spec import staged_name
+
     out = tmp_path / "ds"
     last = copy_without_last_shard(decimated, out)
-    (out / "staging" / last["name"]).mkdir(parents=True)
-    (out / "staging" / last["name"] / "00000.npz").write_bytes(b"torn")
+    first_id = Shard(decimated / last["path"]).attrs["sources"][0]["id"]
+    (out / "staging").mkdir(exist_ok=True)
+    (out / "staging" / staged_name(first_id)).write_bytes(b"torn")
     summary = decimate_tree(sample_tree, out, small_config, workers=1)
     assert summary.processed == last["models"]
     assert fingerprint(out) == fingerprint(decimated)

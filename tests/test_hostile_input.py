@@ -147,12 +147,13 @@ def test_hostile_tree_run_finishes_and_records_every_reason(tmp_path):
     reasons = {r["id"]: r["reason"] for r in summary.rejections}
     assert {k: reasons[k] for k in EXPECTED} == EXPECTED
     assert reasons["big"] == "too_large"
-    assert reasons["good/hog"] == "crashed"
+    assert reasons["good/hog"] == "worker_memory"
     hog = next(r for r in summary.rejections if r["id"] == "good/hog")
     assert "out of memory" in hog["detail"] and "3 GiB" in hog["detail"], hog
     assert summary.kept == 1 and DecimatedDataset(tmp_path / "out").ids == ["good/cube"]
     index = json.loads((tmp_path / "out" / "index.json").read_text())
-    assert index["complete"] and index["config"]["worker_memory"] == 3 << 30
+    assert index["complete"] and index["runs"][-1]["worker_memory"] == 3 << 30
+    assert "worker_memory" not in index["config"]  # a run's limit, not the dataset's identity
     # the workers' real pymeshlab version, not "unknown"
     assert index["provenance"]["worker_versions"]["pymeshlab"] == metadata.version("pymeshlab")
     # every rejection reason is one the format documents

@@ -7,6 +7,18 @@ from dataclasses import dataclass, field
 from typing import Any
 
 DEFAULT_ANGLES: tuple[float, ...] = tuple(float(a) for a in range(1, 61))
+#: Settings that limit a run's resources, not what a model becomes: not part of a dataset's
+#: identity (the index's ``config`` leaves them out), recorded per model instead, so that a
+#: rerun may change them (and retries the models they failed, see RETRYABLE_REASONS).
+RUN_LIMITS: tuple[str, ...] = ("timeout", "worker_memory")
+#: Settings that choose which models a run covers: recorded in the index's ``config``, but a
+#: rerun may change them (models it adds are processed, models it drops are removed).
+MODEL_SELECTION: tuple[str, ...] = ("categories", "limit")
+#: How a model's variant is selected (``selection``). "paper": the largest Hausdorff distance
+#: below delta, then the model is kept only if that variant has at most max_faces faces (MeshGPT's
+#: rule). "within-limit": the largest distance below delta among the variants with at most
+#: max_faces faces, so a model is kept whenever any variant within delta fits.
+SELECTION_RULES: tuple[str, ...] = ("paper", "within-limit")
 #: The smallest worker memory cap accepted: a worker that imported bpy and pymeshlab maps ~1.3 GiB.
 MIN_WORKER_MEMORY = 2 << 30
 
@@ -26,6 +38,8 @@ class DecimateConfig:
     delta: float = 0.01
     #: A model is kept only if its selected variant has at most this many faces (paper: 800).
     max_faces: int = 800
+    #: The selection rule, one of :data:`SELECTION_RULES` (default: the paper's).
+    selection: str = "paper"
     #: Vertical axis of the source files; it is rotated onto z (ShapeNet is Y-up).
     up_axis: str = "y"
     #: Vertices closer than this (canonical units) are welded before decimation.
@@ -101,6 +115,8 @@ class DecimateConfig:
             )
         if self.quad_method not in ("BEAUTY", "FIXED", "ALTERNATE", "SHORT_EDGE", "LONG_EDGE"):
             raise ValueError(f"unknown quad_method {self.quad_method!r}")
+        if self.selection not in SELECTION_RULES:
+            raise ValueError(f"selection must be one of {', '.join(SELECTION_RULES)}, not {self.selection!r}")
         if self.ngon_method not in ("BEAUTY", "EAR_CLIP"):
             raise ValueError(f"unknown ngon_method {self.ngon_method!r}")
         unknown = set(self.delimit) - {"NORMAL", "MATERIAL", "SEAM", "SHARP", "UV"}
@@ -113,6 +129,10 @@ class DecimateConfig:
             if isinstance(v, tuple):
                 d[k] = list(v)
         return d
+
+    def dataset_dict(self) -> dict[str, Any]:
+        """What the index records as the dataset's ``config``: everything but :data:`RUN_LIMITS`."""
+        return {k: v for k, v in self.to_dict().items() if k not in RUN_LIMITS}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "DecimateConfig":

@@ -63,16 +63,22 @@ def decimation_variants(vertices, faces, config: DecimateConfig, timings: dict |
     return variants
 
 
-def select_variants(measured, delta: float, max_faces: int):
+def _rank(m):
+    return (m[1], -len(m[3]), -m[0])  # largest distance, then fewer faces, then smaller angle
+
+
+def select_variants(measured, delta: float, max_faces: int, rule: str = "paper"):
     """Apply the selection rule to ``(angle, distance, vertices, faces)`` tuples.
 
-    The selected variant is the one with the largest distance still below ``delta`` (ties: fewer
-    faces, then smaller angle); the original (angle 0, distance 0) always qualifies. Returns
-    ``(selected, augmentation)``: augmentation holds every other variant below ``delta`` with at
-    most ``max_faces`` faces, in angle order.
+    ``rule="paper"``: the selected variant is the one with the largest distance still below
+    ``delta`` (ties: fewer faces, then smaller angle); the original (angle 0, distance 0) always
+    qualifies. ``rule="within-limit"``: the same among the variants with at most ``max_faces``
+    faces, if there is one (else as "paper"). Returns ``(selected, augmentation)``: augmentation
+    holds every other variant below ``delta`` with at most ``max_faces`` faces, in angle order.
     """
     below = [m for m in measured if m[1] < delta]
-    selected = max(below, key=lambda m: (m[1], -len(m[3]), -m[0]))
+    fitting = [m for m in below if len(m[3]) <= max_faces]
+    selected = max(fitting if rule == "within-limit" and fitting else below, key=_rank)
     augmentation = [m for m in below if m is not selected and len(m[3]) <= max_faces]
     return selected, augmentation
 
@@ -109,11 +115,28 @@ def orient_variants(vertices, faces, chosen):
 
 
 def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateConfig) -> ModelResult:
-    """Run the whole selection for one model; bad input becomes a rejection, never an exception."""
+    """Run the whole selection for one model; bad input becomes a rejection, never an exception.
+
+    The result carries the fingerprint of the bytes read (size, mtime, SHA-256) and the seconds
+    of each step (``timings``, ``total`` included), for rejections too.
+    """
+    t0 = time.perf_counter()
     result = ModelResult(entry.id, entry.category, entry.path)
     if entry.problem:
         result.reason, result.detail = entry.reason, entry.problem
         return result
+    fingerprint: dict = {}
+    try:
+        _select(entry, source_root, config, result, fingerprint)
+    finally:
+        result.source_size = fingerprint.get("size", -1)
+        result.source_mtime_ns = fingerprint.get("mtime_ns", -1)
+        result.source_sha256 = fingerprint.get("sha256", "")
+        result.timings["total"] = time.perf_counter() - t0
+    return result
+
+
+def _select(entry, source_root, config: DecimateConfig, result: ModelResult, fingerprint: dict) -> None:
     t0 = time.perf_counter()
     try:
         vertices, faces, (result.source_faces, result.source_vertices) = load_clean_mesh(
@@ -122,10 +145,11 @@ def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateCo
             weld_tolerance=config.weld_tolerance,
             min_face_area=config.min_face_area,
             max_source_faces=config.max_source_faces,
+            fingerprint=fingerprint,
         )
     except GeometryError as e:
         result.reason, result.detail = e.reason, e.detail
-        return result
+        return
     t1 = time.perf_counter()
     result.timings["load"] = t1 - t0
     if config.reorient_source:
@@ -144,7 +168,7 @@ def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateCo
             f"(source {result.source_faces} faces)"
         )
         result.timings["hausdorff"] = 0.0
-        return result
+        return
 
     meter = hausdorff.HausdorffMeter(
         vertices, faces, config.hausdorff_samples, config.hausdorff_seed
@@ -168,23 +192,27 @@ def process_model(entry: ModelEntry, source_root: str | Path, config: DecimateCo
             f"Hausdorff >= {closest[1]:.4g})"
         )
         result.timings["hausdorff"] = time.perf_counter() - t2
-        return result
-    for angle, v, f in large:
-        measured.append((angle, meter.distance(v, f, stop_at=config.delta), v, f))
+        return
+    if config.selection == "paper":  # a larger variant may be selected: measure them too
+        for angle, v, f in large:
+            measured.append((angle, meter.distance(v, f, stop_at=config.delta), v, f))
     measured.sort(key=lambda m: m[0])
     t3 = time.perf_counter()
 
-    selected, augmentation = select_variants(measured, config.delta, config.max_faces)
+    selected, augmentation = select_variants(measured, config.delta, config.max_faces, config.selection)
     if len(selected[3]) > config.max_faces:
+        fits = max((m for m in eligible if m[1] < config.delta), key=_rank)
+        result.within_delta = {"angle": fits[0], "faces": len(fits[3]), "hausdorff": fits[1]}
         result.reason = "too_many_faces"
         result.detail = (
             f"selected variant (angle {selected[0]:g}, Hausdorff {selected[1]:.4g}) has "
-            f"{len(selected[3])} faces > {config.max_faces}"
+            f"{len(selected[3])} faces > {config.max_faces}; a variant within delta has "
+            f"{len(fits[3])} faces (angle {fits[0]:g}, Hausdorff {fits[1]:.4g}): "
+            "--select within-limit keeps it"
         )
         result.timings["hausdorff"] = t3 - t2
-        return result
+        return
     result.timings["hausdorff"] = t3 - t2
     stored, _ = orient_variants(vertices, faces, [selected, *augmentation])
     result.variants = [Variant(a, d, v, f) for a, d, v, f in stored]
     result.timings["orient"] = time.perf_counter() - t3
-    return result

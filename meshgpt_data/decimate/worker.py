@@ -129,7 +129,8 @@ def outcome(entry: ModelEntry, future: Future, timeout: float, memory: int = 0) 
         detail = f"{type(e).__name__}: {e}{where}"
         if isinstance(e, MemoryError):
             cap = f"the worker memory cap of {memory_text(memory)}" if memory else "memory"
-            detail = f"out of memory: the model needs more than {cap} ({detail})"
+            detail = f"out of memory: the model needs more than {cap} ({detail}); raise --worker-memory"
+            return ModelResult(entry.id, entry.category, entry.path, "worker_memory", detail)
         return ModelResult(entry.id, entry.category, entry.path, "crashed", detail)
 
 

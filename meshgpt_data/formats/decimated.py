@@ -105,6 +105,52 @@ class Shard:
                     )
         return arrays
 
+    def records(self) -> list:
+        """Every model of the block (kept and rejected, id order) as a
+        :class:`~meshgpt_data.formats.results.ModelResult` without meshes: reason, detail,
+        source fingerprint and run record (version 2 shards; a version 1 shard gives ``[]``)."""
+        from .results import ModelResult
+
+        a = self.attrs
+        if "sources" not in a:
+            return []
+        kept = {model_id: i for i, model_id in enumerate(self.ids)}
+        rejected = {r["id"]: r for r in a["rejections"]}
+        out = []
+        for source, record in zip(a["sources"], a["run_records"]):
+            model_id = source["id"]
+            r = ModelResult(
+                model_id, "", source["path"], source_size=source["size"],
+                source_sha256=source["sha256"], source_mtime_ns=record["mtime_ns"],
+                run=record["run"], timeout=record["timeout"], worker_memory=record["worker_memory"],
+                timings=dict(record["seconds"]),
+            )
+            if model_id in kept:
+                r.category = a["model_categories"][kept[model_id]]
+            else:
+                rej = rejected[model_id]
+                r.category, r.reason, r.detail = rej["category"], rej["reason"], rej["detail"]
+                r.within_delta = rej.get("within_delta")
+            out.append(r)
+        return out
+
+    def results(self) -> list:
+        """:meth:`records` with the meshes of the kept models: exactly what the shard was written
+        from (the decimate stage uses it to carry models over into a rebuilt shard)."""
+        from .results import Variant
+
+        out = self.records()
+        kept = {model_id: i for i, model_id in enumerate(self.ids)}
+        for r in out:
+            if r.id in kept:
+                m = self.model(kept[r.id])
+                r.source_faces, r.source_vertices = m.source_faces, m.source_vertices
+                r.variants = [
+                    Variant(float(np.float32(v.angle)), v.hausdorff, v.vertices.copy(), v.faces.copy())
+                    for v in m.variants
+                ]
+        return out
+
     def model(self, i: int) -> StoredModel:
         a = self.arrays
         lo, hi = a["model_variant_offsets"][i], a["model_variant_offsets"][i + 1]

@@ -28,17 +28,26 @@ from typing import Any
 import numpy as np
 
 FORMAT_NAME = "meshgpt-decimated"
-FORMAT_VERSION = 1
+#: Version 2 added per-model source fingerprints and run records (``sources``, ``run_records``)
+#: and the index's ``runs``; version 1 datasets are still read, but not resumed.
+FORMAT_VERSION = 2
 TOKENIZED_FORMAT_NAME = "meshgpt-tokenized"
 TOKENIZED_FORMAT_VERSION = 1
 #: Code sequences written by ``meshgpt-model encode`` (see meshgpt_model.train.autoencoder_run).
 CODES_FORMAT_NAME = "meshgpt-codes"
 CODES_FORMAT_VERSION = 1
-#: Every format this code reads, with the one version it reads.
+#: Every format this code reads, with the version it writes.
 FORMATS: dict[str, int] = {
     FORMAT_NAME: FORMAT_VERSION,
     TOKENIZED_FORMAT_NAME: TOKENIZED_FORMAT_VERSION,
     CODES_FORMAT_NAME: CODES_FORMAT_VERSION,
+}
+#: The versions of each format this code reads (a decimated dataset of version 1 lacks only the
+#: provenance attributes that version 2 added).
+READABLE_VERSIONS: dict[str, tuple[int, ...]] = {
+    FORMAT_NAME: (1, FORMAT_VERSION),
+    TOKENIZED_FORMAT_NAME: (TOKENIZED_FORMAT_VERSION,),
+    CODES_FORMAT_NAME: (CODES_FORMAT_VERSION,),
 }
 INDEX_FILE = "index.json"
 SHARDS_DIR = "shards"
@@ -48,12 +57,15 @@ LOGS_DIR = "logs"
 #: Reasons a model is rejected. Every rejection in a dataset carries one of these and a detail.
 REJECTION_REASONS: dict[str, str] = {
     "missing": "the model's mesh file is not there (no models/ folder, no file, a directory)",
-    "unreadable": "the file could not be parsed as a mesh (garbage, unsupported content)",
+    "unreadable": "the file could not be parsed as a mesh (garbage, binary data, unsupported "
+    "content), or the file or its folder cannot be read (no permission); a folder that cannot "
+    "be listed is one record, under the folder's path",
     "empty": "the file holds no vertices or no faces",
     "invalid_geometry": "NaN/Inf coordinates, face indices out of range, zero extent, "
     "or every face degenerate",
     "too_many_faces": "the selected decimation variant has more than max_faces faces",
     "crashed": "the worker died (e.g. Blender segfaulted) or raised an unexpected error",
+    "worker_memory": "the worker ran out of memory under its worker_memory cap (MemoryError)",
     "timeout": "processing took longer than the per-model timeout",
     "too_large": "the source file has more faces than max_source_faces; not loaded into Blender",
     "not_regular": "the mesh path is not a regular file (a FIFO, socket, device, or a symlink to "
@@ -61,7 +73,13 @@ REJECTION_REASONS: dict[str, str] = {
     "bad_name": "the file or folder name cannot be a model id (not valid UTF-8, control "
     "characters, a backslash)",
     "ambiguous": "several mesh files map to the same model id (e.g. x.obj beside x.off)",
+    "linked_folder": "a symlinked folder leading to a folder already walked (a loop, or a second "
+    "path to the same files); not entered again",
 }
+#: Rejections that depend on the run's resource limits, not on the model alone: a rerun retries
+#: them when the limit was raised (``timeout``; ``worker_memory`` for the other two), or when
+#: ``--retry`` names them.
+RETRYABLE_REASONS: tuple[str, ...] = ("timeout", "crashed", "worker_memory")
 
 
 @dataclass(frozen=True)
@@ -125,9 +143,27 @@ SHARD_ATTRIBUTES: dict[str, str] = {
     "model_ids": "list of M model ids, in the order of the model arrays",
     "model_categories": "list of M category names",
     "model_sources": "list of M source paths, relative to the source root",
-    "rejections": "list of {id, category, reason, detail} for rejected models of this block",
+    "rejections": "list of {id, category, reason, detail} for rejected models of this block; "
+    "a too_many_faces rejection of the paper's rule that had a variant within delta of at most "
+    "max_faces faces adds within_delta: {angle, faces, hausdorff} of the best such variant",
+    "sources": "list of {id, path, size, sha256} for every model of the block (kept and "
+    "rejected, in id order): the source bytes that built it (size -1 and sha256 empty where no "
+    "file was read)",
+    "run_records": "list of {id, run, mtime_ns, timeout, worker_memory, seconds} for every model "
+    "of the block: the run that processed it (a position in the index's runs), the source's "
+    "modification time, the limits it ran under, and the seconds of each step; the only "
+    "attribute that differs between runs",
     "checksums": "{array name: SHA-256 hex digest of the array's C-order bytes}",
 }
+#: What differs between two runs that write the same dataset (timings, mtimes, limits, the runs'
+#: log); everything else is determined by the source tree and the config.
+VOLATILE_SHARD_ATTRIBUTES: tuple[str, ...] = ("run_records",)
+VOLATILE_INDEX_KEYS: tuple[str, ...] = ("runs",)
+
+
+def staged_name(model_id: str) -> str:
+    """The staging file of a model, named by its id (its shard and position can change)."""
+    return hashlib.sha256(model_id.encode("utf-8", "backslashreplace")).hexdigest()[:32] + ".npz"
 
 
 #: Splits of a tokenized dataset, by code (the value of ``model_split``). The paper: 9:1
@@ -316,15 +352,16 @@ def read_index(dataset: Path, expected: str | None = None) -> dict[str, Any]:
 
 def check_version(meta: dict[str, Any], where: str, expected: str | None = FORMAT_NAME) -> None:
     """Raise :class:`FormatError` unless ``meta`` names a format (``expected``, or any known one
-    when None) at the version this code reads. Not an assert: ``python -O`` must not skip it."""
+    when None) at a version this code reads. Not an assert: ``python -O`` must not skip it."""
     name = meta.get("format")
     if (expected is not None and name != expected) or name not in FORMATS:
         wanted = repr(expected) if expected else " or ".join(map(repr, FORMATS))
         raise FormatError(f"{where}: format is {name!r}, expected {wanted}")
     version = meta.get("version")
-    if version != FORMATS[name]:
+    if version not in READABLE_VERSIONS[name]:
+        versions = " and ".join(map(str, READABLE_VERSIONS[name]))
         raise FormatError(
             f"{where}: format version {version!r} is not supported by this meshgpt "
-            f"(reads {name} version {FORMATS[name]}); use the meshgpt release that wrote it, "
+            f"(reads {name} version {versions}); use the meshgpt release that wrote it, "
             "or re-run the stage"
         )

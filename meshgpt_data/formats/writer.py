@@ -114,6 +114,8 @@ def write_shard(directory: Path, name: str, results: list[ModelResult]) -> dict:
             "model_categories": [r.category for r in kept],
             "model_sources": [r.source for r in kept],
             "rejections": [r.rejection() for r in rejected],
+            "sources": [r.source_record() for r in results],
+            "run_records": [r.run_record() for r in results],
         },
     )
     return {
@@ -139,18 +141,17 @@ def _fsync_tree(root: Path) -> None:
 # -- staging: one file per finished model, while its shard is incomplete ----------------------
 
 
+_STAGED_FIELDS = (
+    "id", "category", "source", "reason", "detail", "source_faces", "source_vertices", "timings",
+    "source_size", "source_mtime_ns", "source_sha256", "within_delta", "run", "timeout",
+    "worker_memory",
+)
+
+
 def stage_result(path: Path, result: ModelResult) -> None:
     """Write a model's result to ``path`` (``.npz``) by rename: it is there whole or not at all."""
-    meta = {
-        "id": result.id,
-        "category": result.category,
-        "source": result.source,
-        "reason": result.reason,
-        "detail": result.detail,
-        "source_faces": result.source_faces,
-        "source_vertices": result.source_vertices,
-        "variants": [[v.angle, v.hausdorff] for v in result.variants],
-    }
+    meta = {name: getattr(result, name) for name in _STAGED_FIELDS}
+    meta["variants"] = [[v.angle, v.hausdorff] for v in result.variants]
     arrays = {"meta": np.frombuffer(json.dumps(meta).encode("utf-8"), dtype=np.uint8)}
     for i, v in enumerate(result.variants):
         arrays[f"v{i}"] = v.vertices
@@ -159,13 +160,15 @@ def stage_result(path: Path, result: ModelResult) -> None:
         np.savez(f, **arrays)
 
 
-def load_staged(path: Path) -> ModelResult:
-    """Read a staged result (raises on a damaged file; the caller then re-processes the model)."""
+def load_staged(path: Path, arrays: bool = True) -> ModelResult:
+    """Read a staged result (raises on a damaged file; the caller then re-processes the model).
+    ``arrays=False`` reads the metadata only (the variants come back without meshes)."""
     with np.load(path, allow_pickle=False) as z:
         meta = json.loads(z["meta"].tobytes().decode("utf-8"))
+        pairs = meta.pop("variants")
         variants = [
-            Variant(float(a), float(d), z[f"v{i}"], z[f"f{i}"])
-            for i, (a, d) in enumerate(meta.pop("variants"))
+            Variant(float(a), float(d), z[f"v{i}"] if arrays else None, z[f"f{i}"] if arrays else None)
+            for i, (a, d) in enumerate(pairs)
         ]
     return ModelResult(**meta, variants=variants)
 
@@ -181,15 +184,20 @@ class OutputError(RuntimeError):
 class DatasetDir:
     """An output dataset directory, held by one writing process (``.lock``) until ``close``.
 
-    A new directory gets ``fresh_index``; an existing dataset of the same format is resumed if
-    its ``config`` and ``plan_digest`` equal the fresh ones, else refused (``overwrite`` deletes
-    it first). ``index.json`` is rewritten atomically whenever a shard is added.
+    A new directory gets ``fresh_index``; an existing dataset of the same format and version is
+    resumed if its ``config`` (the keys not in ``free_keys``) and, with ``same_plan``, its
+    ``plan_digest`` equal the fresh ones, else refused (``overwrite`` deletes it first).
+    ``index.json`` is rewritten atomically whenever a shard is added.
     """
 
     SUBDIRS = (SHARDS_DIR, STAGING_DIR, LOGS_DIR)
 
-    def __init__(self, out: Path, fresh_index: dict, overwrite: bool = False):
-        self.out = out = Path(out)
+    @staticmethod
+    def check(out: Path, fresh_index: dict) -> bool:
+        """Raise :class:`OutputError` if ``out`` cannot hold a dataset of ``fresh_index``'s format
+        (not a directory, foreign files, another format, a damaged index); True if it holds one.
+        Creates nothing."""
+        out = Path(out)
         if out.exists() and not out.is_dir():
             raise OutputError(f"--out {out} exists and is not a directory")
         is_dataset = (out / INDEX_FILE).is_file()
@@ -209,6 +217,45 @@ class DatasetDir:
                 f"--out {out} exists, is not empty and is not a meshgpt dataset; "
                 "choose another directory"
             )
+        return is_dataset
+
+    @staticmethod
+    def check_resumable(out: Path, index: dict, fresh: dict, same_plan: bool = True,
+                        free_keys: tuple[str, ...] = ()) -> None:
+        """Raise :class:`OutputError` unless ``index`` (the dataset in ``out``) may be resumed
+        with ``fresh``: same version, same config (but ``free_keys``), and with ``same_plan``
+        the same plan digest."""
+        if index.get("version") != fresh["version"]:
+            raise OutputError(
+                f"--out {out} holds a {fresh['format']} dataset of format version "
+                f"{index.get('version')}, written by an earlier meshgpt; it cannot be resumed (it "
+                f"records no source fingerprints), though info, export and tokenize still read "
+                "it; pass --overwrite to rebuild it, or choose another --out"
+            )
+        old = {k: v for k, v in index.get("config", {}).items() if k not in free_keys}
+        new = {k: v for k, v in fresh["config"].items() if k not in free_keys}
+        if old != new:
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            raise OutputError(
+                f"{out} was written with a different config ({', '.join(diff)} differ); "
+                "rerun with the original options to resume, or pass --overwrite"
+            )
+        if same_plan and index.get("plan_digest") != fresh["plan_digest"]:
+            raise OutputError(
+                f"the inputs differ from those of the run that wrote {out}; "
+                "use another --out, or pass --overwrite"
+            )
+    def __init__(
+        self,
+        out: Path,
+        fresh_index: dict,
+        overwrite: bool = False,
+        same_plan: bool = True,
+        free_keys: tuple[str, ...] = (),
+    ):
+        self.same_plan, self.free_keys = same_plan, free_keys
+        self.out = out = Path(out)
+        is_dataset = self.check(out, fresh_index)
         out.mkdir(parents=True, exist_ok=True)
         self._lock = open(out / ".lock", "w")
         try:
@@ -242,19 +289,9 @@ class DatasetDir:
         if not is_dataset:
             return {**fresh, "complete": False, "shards": []}
         index = read_index(out, fresh["format"])
-        old, new = index.get("config", {}), fresh["config"]
-        if old != new:
-            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-            raise OutputError(
-                f"{out} was written with a different config ({', '.join(diff)} differ); "
-                "rerun with the original options to resume, or pass --overwrite"
-            )
-        if index.get("plan_digest") != fresh["plan_digest"]:
-            raise OutputError(
-                f"the inputs differ from those of the run that wrote {out}; "
-                "use another --out, or pass --overwrite"
-            )
+        self.check_resumable(out, index, fresh, self.same_plan, self.free_keys)
         return index
+
 
     def save(self) -> None:
         self.index["shards"].sort(key=lambda s: s["name"])
@@ -269,6 +306,12 @@ class DatasetDir:
     def add_shard(self, entry: dict) -> None:
         self.index["shards"] = [s for s in self.index["shards"] if s["name"] != entry["name"]]
         self.index["shards"].append(entry)
+        self.save()
+
+    def drop_shards(self, names: set[str]) -> None:
+        """Take shards out of the index (their directories stay until replaced or removed)."""
+        self.index["shards"] = [s for s in self.index["shards"] if s["name"] not in names]
+        self.index["complete"] = False
         self.save()
 
     def finish(self, planned_shards: int, total_keys: tuple[str, ...]) -> None:

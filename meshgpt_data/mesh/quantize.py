@@ -344,10 +344,46 @@ def _order_checked(qvertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     return np.take(unique, np.flatnonzero(used), axis=0), remap[out].astype(np.int32)
 
 
-def quantize_mesh(vertices, faces, levels: int = DEFAULT_LEVELS) -> tuple[np.ndarray, np.ndarray]:
+#: Faces that discretization spoils without merging their vertices (see
+#: :func:`quantization_defects`); :func:`quantize_mesh` can drop them.
+FACE_DEFECTS: tuple[str, ...] = ("zero_area", "flipped")
+
+
+def quantization_defects(vertices, faces, levels: int = DEFAULT_LEVELS) -> dict[str, np.ndarray]:
+    """Which faces keep three distinct vertices when discretized, and which of those it spoils.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, canonical frame.
+    faces : (F, 3) int
+
+    Returns ``{"distinct", "zero_area", "flipped"}``, each ``(F,) bool``: ``distinct``, the
+    face's three discretized vertices differ (the others collapse and :func:`order_mesh` drops
+    them); ``zero_area``, distinct but collinear on the integer grid (exactly: integer cross
+    product zero); ``flipped``, distinct, not zero-area, and its discretized normal points
+    against the float face's (negative dot product): the face now shows its back.
+    """
+    vertices = _as_points(vertices, "vertices")
+    faces = _check_faces(faces, len(vertices))
+    q = discretize(vertices, levels).astype(np.int64)
+    a, b, c = q[faces[:, 0]], q[faces[:, 1]], q[faces[:, 2]]
+    distinct = ~((a == b).all(axis=1) | (b == c).all(axis=1) | (c == a).all(axis=1))
+    normal_q = np.cross(b - a, c - a)  # exact in int64: coordinates < 2^16
+    v = vertices.astype(np.float64)
+    normal_f = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    zero_area = distinct & ~normal_q.any(axis=1)
+    flipped = distinct & ~zero_area & (np.einsum("ij,ij->i", normal_q.astype(np.float64), normal_f) < 0)
+    return {"distinct": distinct, "zero_area": zero_area, "flipped": flipped}
+
+
+def quantize_mesh(
+    vertices, faces, levels: int = DEFAULT_LEVELS, drop: tuple[str, ...] = ()
+) -> tuple[np.ndarray, np.ndarray]:
     """Discretize a canonical-frame mesh and put it in canonical order.
 
-    ``order_mesh(discretize(vertices, levels), faces)``; see those two functions.
+    ``order_mesh(discretize(vertices, levels), faces)``; see those two functions. ``drop`` names
+    :data:`FACE_DEFECTS` to remove first (see :func:`quantization_defects`); by default every
+    face with three distinct discretized vertices is kept.
 
     Parameters
     ----------
@@ -357,6 +393,8 @@ def quantize_mesh(vertices, faces, levels: int = DEFAULT_LEVELS) -> tuple[np.nda
         Vertex indices.
     levels : int
         Bins per axis (default 128).
+    drop : tuple of str
+        Defects whose faces are left out, from :data:`FACE_DEFECTS`.
 
     Returns
     -------
@@ -365,6 +403,15 @@ def quantize_mesh(vertices, faces, levels: int = DEFAULT_LEVELS) -> tuple[np.nda
     """
     vertices = _as_points(vertices, "vertices")
     faces = _check_faces(faces, len(vertices))
+    if drop:
+        unknown = set(drop) - set(FACE_DEFECTS)
+        if unknown:
+            raise ValueError(f"drop: unknown defects {sorted(unknown)}; known: {', '.join(FACE_DEFECTS)}")
+        defects = quantization_defects(vertices, faces, levels)
+        bad = np.zeros(len(faces), dtype=bool)
+        for name in drop:
+            bad |= defects[name]
+        faces = faces[~bad]
     return _order_checked(discretize(vertices, levels), faces)
 
 

@@ -360,15 +360,17 @@ def load_clean_mesh(
     weld_tolerance: float = 1e-7,
     min_face_area: float = 1e-12,
     max_source_faces: int = 0,
+    fingerprint: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """Read, validate, clean and move a mesh to the canonical frame.
 
     Welding and the degenerate-area test run in canonical units (longest side 1). Returns
     ``vertices : (V, 3) float64``, ``faces : (F, 3) int64`` and the source ``(faces, vertices)``
     counts. Raises :class:`GeometryError` (``invalid_geometry`` when no face survives cleaning,
-    ``too_large`` for a source with more than ``max_source_faces`` > 0 faces).
+    ``too_large`` for a source with more than ``max_source_faces`` > 0 faces). ``fingerprint``:
+    see :func:`read_regular_file`.
     """
-    vertices, faces = read_mesh(path, max_source_faces)
+    vertices, faces = read_mesh(path, max_source_faces, fingerprint)
     source_counts = (len(faces), len(vertices))
     validate(vertices, faces)
     # First in source units (exact duplicates), which also settles the bounding box, then in

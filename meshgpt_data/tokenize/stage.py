@@ -23,7 +23,7 @@ import numpy as np
 from ..formats import spec as fmt
 from ..formats.decimated import Shard
 from ..formats.writer import DatasetDir, OutputError, write_group
-from ..mesh.quantize import DEFAULT_LEVELS, face_adjacency, quantize_mesh
+from ..mesh.quantize import DEFAULT_LEVELS, FACE_DEFECTS, face_adjacency, quantization_defects, quantize_mesh
 
 #: The paper's fine-tuning categories: chair, table, bench, lamp.
 FINETUNE_SYNSETS: tuple[str, ...] = ("03001627", "04379243", "02828884", "03636649")
@@ -69,6 +69,10 @@ class TokenizeConfig:
     #: Storage of the shards (:data:`COMPRESSIONS`): "none" is about 3x the disk of "lz4" and the
     #: fastest to read (memory-mapped).
     compression: str = "none"
+    #: Faces to leave out of the discretized meshes, from ``FACE_DEFECTS``: "zero_area" (three
+    #: distinct vertices on one grid line) and "flipped" (the discretized normal points against
+    #: the float face's). Default: none, every face with three distinct vertices is kept.
+    drop_faces: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "levels", int(self.levels))
@@ -76,6 +80,12 @@ class TokenizeConfig:
         object.__setattr__(self, "test_fraction", float(self.test_fraction))
         object.__setattr__(self, "split_seed", int(self.split_seed))
         object.__setattr__(self, "finetune_categories", tuple(self.finetune_categories))
+        object.__setattr__(self, "drop_faces", tuple(sorted(set(self.drop_faces))))
+        unknown = set(self.drop_faces) - set(FACE_DEFECTS)
+        if unknown:
+            raise ValueError(
+                f"drop_faces: unknown {', '.join(sorted(unknown))}; choose from {', '.join(FACE_DEFECTS)}"
+            )
         if not 2 <= self.levels <= 1 << 16:
             raise ValueError("levels must be between 2 and 65536")
         if not 0.0 <= self.test_fraction <= 1.0:
@@ -88,6 +98,7 @@ class TokenizeConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["finetune_categories"] = list(self.finetune_categories)
+        d["drop_faces"] = list(self.drop_faces)
         return d
 
 
@@ -118,13 +129,22 @@ class TokenizeSummary:
     splits: dict[str, int]
     seconds: float
     rejections: list[dict[str, str]] = field(default_factory=list)
+    #: over the stored meshes: faces with three distinct discretized vertices, of those the
+    #: zero-area and flipped ones, and the faces removed by drop_faces
+    faces: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self) | {"seconds": round(self.seconds, 3)}
 
 
-def tokenize_shard(shard: Shard, config: TokenizeConfig) -> tuple[dict[str, np.ndarray], dict]:
-    """Arrays and attributes of the tokenized version of one decimated shard.
+def tokenize_shard(shard: Shard, config: TokenizeConfig) -> tuple[dict[str, np.ndarray], dict, dict]:
+    """Arrays, attributes and quantization face counts of the tokenized version of one
+    decimated shard.
+
+    The counts, over the stored meshes: ``faces_distinct`` (faces whose three discretized
+    vertices differ), of those ``faces_zero_area`` and ``faces_flipped``
+    (:func:`~meshgpt_data.mesh.quantize.quantization_defects`), and ``faces_dropped`` (removed by
+    ``drop_faces``).
 
     The shard's arrays are checked against their stored checksums first: a damaged source shard
     raises :class:`meshgpt_data.formats.spec.FormatError` naming it, rather than being tokenized.
@@ -132,11 +152,13 @@ def tokenize_shard(shard: Shard, config: TokenizeConfig) -> tuple[dict[str, np.n
     shard.load(verify=True)
     model_rows, mesh_rows = [], []
     rejections, dropped = [], []
+    defect_counts = dict.fromkeys(("faces_distinct", "faces_zero_area", "faces_flipped", "faces_dropped"), 0)
     for m in range(len(shard.ids)):
         model = shard.model(m)
         meshes = []
         for v in model.variants:
-            q, f = quantize_mesh(v.vertices, v.faces, config.levels)
+            defects = quantization_defects(v.vertices, v.faces, config.levels)
+            q, f = quantize_mesh(v.vertices, v.faces, config.levels, config.drop_faces)
             reason = ""
             if len(f) == 0:
                 reason = "empty"
@@ -156,6 +178,10 @@ def tokenize_shard(shard: Shard, config: TokenizeConfig) -> tuple[dict[str, np.n
                 dropped.append({"id": model.id, "angle": v.angle, "reason": reason})
                 continue
             meshes.append((0 if v.selected else 1, v, q, f, face_adjacency(f)))
+            defect_counts["faces_distinct"] += int(defects["distinct"].sum())
+            defect_counts["faces_zero_area"] += int(defects["zero_area"].sum())
+            defect_counts["faces_flipped"] += int(defects["flipped"].sum())
+            defect_counts["faces_dropped"] += int(sum(defects[d].sum() for d in config.drop_faces))
         else:
             model_rows.append((model, split_of(model.id, model.category, config)))
             mesh_rows.append(meshes)
@@ -196,7 +222,7 @@ def tokenize_shard(shard: Shard, config: TokenizeConfig) -> tuple[dict[str, np.n
         "rejections": rejections,
         "dropped_variants": dropped,
     }
-    return arrays, attrs
+    return arrays, attrs, defect_counts
 
 
 def _plan_digest(decimate_index: dict, config: TokenizeConfig) -> str:
@@ -248,7 +274,7 @@ def tokenize_dataset(
         for entry in todo:
             try:
                 shard = Shard(source / entry["path"])
-                arrays, attrs = tokenize_shard(shard, config)
+                arrays, attrs, defect_counts = tokenize_shard(shard, config)
             except fmt.FormatError as e:
                 raise TokenizeError(
                     f"{e}; stopped before tokenizing it (delete that shard directory and re-run "
@@ -266,12 +292,14 @@ def tokenize_dataset(
                     "rejected": len(attrs["rejections"]),
                     "dropped_variants": len(attrs["dropped_variants"]),
                     "faces": int(len(arrays["faces"])),
+                    **defect_counts,
                     **{f"split_{name}": int(n) for name, n in zip(fmt.SPLITS, splits)},
                 }
             )
             if progress:
                 progress.advance(len(shard.ids))
-        keys = ("models", "meshes", "rejected", "dropped_variants", "faces")
+        keys = ("models", "meshes", "rejected", "dropped_variants", "faces", "faces_distinct",
+                "faces_zero_area", "faces_flipped", "faces_dropped")
         directory.finish(len(decimate_index["shards"]), keys + tuple(f"split_{s}" for s in fmt.SPLITS))
         index = directory.index
     finally:
@@ -290,4 +318,5 @@ def tokenize_dataset(
         splits={s: totals[f"split_{s}"] for s in fmt.SPLITS},
         seconds=time.perf_counter() - t0,
         rejections=rejections,
+        faces={k: totals.get(k, 0) for k in ("faces", "faces_distinct", "faces_zero_area", "faces_flipped", "faces_dropped")},
     )
