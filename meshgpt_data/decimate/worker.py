@@ -66,6 +66,7 @@ def init_worker(log_path: str | None, memory: int = 0) -> None:
     sys.path[:] = [p for p in sys.path if not _is_blender_script_path(p)]
     from .. import blender  # noqa: F401, I001  (the package imports bpy: before pymeshlab)
     import pymeshlab  # noqa: F401
+    import trimesh  # noqa: F401  (at start, not in the first model's time)
 
 
 def _is_blender_script_path(entry: str) -> bool:
