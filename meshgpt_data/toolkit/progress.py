@@ -98,9 +98,11 @@ class LineProgress:
         self._discover_t0 = None
         self._discover_last = 0.0
         self._known: dict[str, int] = {}
+        self._last = ""
 
     def print(self, text: str) -> None:
         with self._lock:
+            self._last = text
             self.console.print(text, soft_wrap=True, highlight=False, markup=False)
             self.console.file.flush()
 
@@ -111,8 +113,10 @@ class LineProgress:
         self._stop.set()
         if self._thread:
             self._thread.join(timeout=5)
-            if exc[0] is None:
-                self.print(self.counts.line())
+        if exc[0] is None and self.counts.total:
+            line = self.counts.line()
+            if line.rsplit(" [", 1)[0] != self._last.rsplit(" [", 1)[0]:  # not the same numbers again
+                self.print(line)
 
     # -- discovery and plan (decimate) ----------------------------------------------------------
     def discovering(self, found: int, where: str) -> None:
