@@ -235,7 +235,7 @@ def test_tokenize_stops_at_a_damaged_source_shard(decimated, tmp_path):
         tokenize_dataset(copy, tmp_path / "tok")
     index = json.loads((tmp_path / "tok" / "index.json").read_text())
     assert [s["name"] for s in index["shards"]] == ["shard-00000"] and not index["complete"]
-    r = runner.invoke(app, ["tokenize", str(copy), "--out", str(tmp_path / "tok")])
+    r = runner.invoke(app, ["tokenize", str(copy), "--out", str(tmp_path / "tok"), "--no-progress"])
     assert r.exit_code == 2 and "shard-00001" in one_line_error(r)
 
 
@@ -296,7 +296,7 @@ def test_disk_full_during_tokenize_keeps_finished_shards(decimated, tmp_path, mo
         return real(*args, **kwargs)
 
     monkeypatch.setattr(tok, "write_group", full_disk)
-    r = runner.invoke(app, ["tokenize", str(decimated), "--out", str(tmp_path / "tok")])
+    r = runner.invoke(app, ["tokenize", str(decimated), "--out", str(tmp_path / "tok"), "--no-progress"])
     assert r.exit_code == 1 and "No space left on device" in one_line_error(r)
     monkeypatch.setattr(tok, "write_group", real)
     r = runner.invoke(app, ["tokenize", str(decimated), "--out", str(tmp_path / "tok"), "--json"])
