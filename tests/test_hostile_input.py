@@ -147,12 +147,13 @@ def test_hostile_tree_run_finishes_and_records_every_reason(tmp_path):
     reasons = {r["id"]: r["reason"] for r in summary.rejections}
     assert {k: reasons[k] for k in EXPECTED} == EXPECTED
     assert reasons["big"] == "too_large"
-    assert reasons["good/hog"] == "crashed"
+    assert reasons["good/hog"] == "worker_memory"
     hog = next(r for r in summary.rejections if r["id"] == "good/hog")
     assert "out of memory" in hog["detail"] and "3 GiB" in hog["detail"], hog
     assert summary.kept == 1 and DecimatedDataset(tmp_path / "out").ids == ["good/cube"]
     index = json.loads((tmp_path / "out" / "index.json").read_text())
-    assert index["complete"] and index["config"]["worker_memory"] == 3 << 30
+    assert index["complete"] and index["runs"][-1]["worker_memory"] == 3 << 30
+    assert "worker_memory" not in index["config"]  # a run's limit, not the dataset's identity
     # the workers' real pymeshlab version, not "unknown"
     assert index["provenance"]["worker_versions"]["pymeshlab"] == metadata.version("pymeshlab")
     # every rejection reason is one the format documents
@@ -234,7 +235,7 @@ def test_tokenize_stops_at_a_damaged_source_shard(decimated, tmp_path):
         tokenize_dataset(copy, tmp_path / "tok")
     index = json.loads((tmp_path / "tok" / "index.json").read_text())
     assert [s["name"] for s in index["shards"]] == ["shard-00000"] and not index["complete"]
-    r = runner.invoke(app, ["tokenize", str(copy), "--out", str(tmp_path / "tok")])
+    r = runner.invoke(app, ["tokenize", str(copy), "--out", str(tmp_path / "tok"), "--no-progress"])
     assert r.exit_code == 2 and "shard-00001" in one_line_error(r)
 
 
@@ -295,7 +296,7 @@ def test_disk_full_during_tokenize_keeps_finished_shards(decimated, tmp_path, mo
         return real(*args, **kwargs)
 
     monkeypatch.setattr(tok, "write_group", full_disk)
-    r = runner.invoke(app, ["tokenize", str(decimated), "--out", str(tmp_path / "tok")])
+    r = runner.invoke(app, ["tokenize", str(decimated), "--out", str(tmp_path / "tok"), "--no-progress"])
     assert r.exit_code == 1 and "No space left on device" in one_line_error(r)
     monkeypatch.setattr(tok, "write_group", real)
     r = runner.invoke(app, ["tokenize", str(decimated), "--out", str(tmp_path / "tok"), "--json"])

@@ -66,6 +66,7 @@ def init_worker(log_path: str | None, memory: int = 0) -> None:
     sys.path[:] = [p for p in sys.path if not _is_blender_script_path(p)]
     from .. import blender  # noqa: F401, I001  (the package imports bpy: before pymeshlab)
     import pymeshlab  # noqa: F401
+    import trimesh  # noqa: F401  (at start, not in the first model's time)
 
 
 def _is_blender_script_path(entry: str) -> bool:
@@ -129,7 +130,8 @@ def outcome(entry: ModelEntry, future: Future, timeout: float, memory: int = 0) 
         detail = f"{type(e).__name__}: {e}{where}"
         if isinstance(e, MemoryError):
             cap = f"the worker memory cap of {memory_text(memory)}" if memory else "memory"
-            detail = f"out of memory: the model needs more than {cap} ({detail})"
+            detail = f"out of memory: the model needs more than {cap} ({detail}); raise --worker-memory"
+            return ModelResult(entry.id, entry.category, entry.path, "worker_memory", detail)
         return ModelResult(entry.id, entry.category, entry.path, "crashed", detail)
 
 
