@@ -191,8 +191,8 @@ def train_autoencoder_cmd(
 @train_app.command("gpt")
 def train_gpt_cmd(
     data: DataOpt,
-    autoencoder: Annotated[Path, typer.Option(exists=True, file_okay=False, help="A trained autoencoder run (frozen; its codes are the tokens).")],
     out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, curves.")],
+    autoencoder: Annotated[Optional[Path], typer.Option(exists=True, file_okay=False, help="A trained autoencoder run (frozen; its codes are the tokens). Not needed with --tokens coordinates.")] = None,
     preset: Annotated[str, typer.Option(help="'tiny' (CPU), 'paper' (24 layers, 16 heads, 768 wide, context 4608: at most 767 faces) or 'paper-800' (context 4802: the dataset's 800 faces).")] = "tiny",
     tokens: Annotated[str, typer.Option(help="'codes' (the paper) or 'coordinates' (the naive 9 tokens per face baseline).")] = "codes",
     category: Annotated[Optional[list[str]], typer.Option("--categories", help="Only these categories (fine-tuning; repeatable).")] = None,
@@ -231,6 +231,8 @@ def train_gpt_cmd(
 
     if preset not in ("tiny", "paper", "paper-800") or tokens not in ("codes", "coordinates"):
         _fail("--preset must be tiny, paper or paper-800, --tokens codes or coordinates")
+    if autoencoder is None and tokens == "codes":
+        _fail("--autoencoder is required with --tokens codes (the GPT learns that autoencoder's codes)")
     config = _train_config("gpt", preset, **_run_length(max_steps, epochs, time_limit, eval_every),
                            batch_size=batch_size, grad_accum=grad_accum,
                            lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,

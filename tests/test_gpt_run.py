@@ -361,3 +361,25 @@ def test_sample_prompted_with_training_shapes_keeps_each_prompt(gpt, tokenized, 
     r = runner.invoke(app, ["sample", str(gpt), "--out", str(tmp_path / "c"), "--beam", "0", "--length-penalty", "1",
                             "--device", "cpu"])
     assert r.exit_code == 2 and "--beam" in r.output
+
+
+def test_coordinates_baseline_needs_no_autoencoder(tokenized, tmp_path):
+    # Its tokens are the coordinates themselves: it trains without an autoencoder run (so it can
+    # train beside one), takes its bins from the dataset, samples and fine-tunes.
+    out = tmp_path / "coords"
+    r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--out", str(out), "--tokens", "coordinates",
+                            "--max-steps", "2", *COMMON])
+    assert r.exit_code == 0, r.output
+    run = MeshGPTRun.load(out)
+    assert run.autoencoder is None and run.levels == TokenizedDataset(tokenized).levels == run.gpt.config.levels
+    assert json.loads((out / "checkpoint" / "config.json").read_text())["autoencoder"] is None
+    r = runner.invoke(app, ["sample", str(out), "--out", str(tmp_path / "s"), "--num", "2", "--beam", "0",
+                            "--max-faces", "6", "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    assert len((tmp_path / "s" / "manifest.jsonl").read_text().splitlines()) == 2
+    r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--out", str(tmp_path / "tuned"), "--tokens",
+                            "coordinates", "--init-from", str(out), "--categories", "chair", "--max-steps", "1", *COMMON,
+                            "--batch-size", "1"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--out", str(tmp_path / "codes"), "--max-steps", "1", *COMMON])
+    assert r.exit_code == 2 and "--autoencoder is required" in r.output

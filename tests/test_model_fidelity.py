@@ -302,3 +302,51 @@ def test_every_level_decodes_what_the_library_selected_with_dead_codes_and_kmean
     q.eval()
     q(x[:, None, :].expand(-1, 3, -1).contiguous(), ids)
     assert q.rvq.layers[0]._codebook.has_dead_code_replacement
+
+
+# -- k-means initialisation from enough vectors ------------------------------------------------------
+
+
+def test_kmeans_initialises_the_codebook_from_several_batches_before_the_first_step(batch, tokenized, tmp_path):
+    # One micro-batch holds far fewer vertices than the codebook has codes: the library then
+    # initialised most codes as duplicates of a few hundred vectors.
+    config = dataclasses.replace(TINY, codebook_size=256, kmeans_init_vectors=500)
+    model = model_for(config).train()
+    norms = {k: v.clone() for k, v in model.state_dict().items() if "running" in k or "num_batches" in k}
+    rng = np.random.default_rng(0)
+    batches = []
+    for i in range(20):  # different boxes and cylinders: different vertices in every batch
+        meshes = [trimesh.creation.box(extents=rng.uniform(0.2, 1.0, 3)),
+                  trimesh.creation.cylinder(radius=rng.uniform(0.1, 0.4), height=rng.uniform(0.3, 1.0), sections=12)]
+        batches.append(collate_meshes([item(m, j) for j, m in enumerate(meshes)]))
+    assert int(batches[0]["vertex_counts"].sum()) < 256  # one batch alone could not fill the codebook
+    used = model.initialise_codebook(batches)
+    assert used == 500 and bool(model.quantizer.rvq.layers[0]._codebook.initted)
+    codebook = model.quantizer.codebook
+    distinct = len(torch.unique(codebook.round(decimals=5), dim=0))
+    assert distinct == 256  # no duplicated codes
+    for k, v in model.state_dict().items():  # the pass leaves the batch norms as they were
+        if k in norms:
+            assert torch.equal(v, norms[k]), k
+    assert model.initialise_codebook([batch]) == 0  # once only
+    # The training run does it before its first step, and a resumed run does not do it again.
+    from meshgpt_model.train.autoencoder_run import train_autoencoder
+    from meshgpt_model.train.loop import train_config
+
+    cfg = train_config("autoencoder", "tiny", max_steps=2, device="cpu", batch_size=2, log_every=1)
+    options = {"codebook_size": 64, "kmeans_init_vectors": 300}
+    trainer = train_autoencoder(tokenized, tmp_path / "ae", "tiny", cfg, progress=False, evaluate=False,
+                                model_options=options)
+    assert bool(trainer.model.quantizer.rvq.layers[0]._codebook.initted)
+    import meshgpt_model.nn.autoencoder as ae_module
+
+    calls = []
+    original = ae_module.MeshAutoencoder.initialise_codebook
+    ae_module.MeshAutoencoder.initialise_codebook = lambda self, b: calls.append(original(self, b)) or calls[-1]
+    try:
+        more = train_config("autoencoder", "tiny", max_steps=3, device="cpu", batch_size=2, log_every=1)
+        train_autoencoder(tokenized, tmp_path / "ae", "tiny", more, progress=False, evaluate=False, resume=True,
+                          model_options=options)
+    finally:
+        ae_module.MeshAutoencoder.initialise_codebook = original
+    assert calls == []  # resumed at step 2: the codebook came from the checkpoint

@@ -72,8 +72,12 @@ class AutoencoderConfig:
     - ``smoothing_kernel`` (2, 10, 200, 10, 2): official; the paper says only "a smoothening
       kernel applied across the one-hot probability distribution".
     - ``kmeans_init`` and ``dead_code_threshold``: not in the paper; codebook initialisation by
-      k-means on the first batch and re-seeding of codes used less than 0.1 of the mean, which
-      keep a 16384-code EMA codebook from collapsing to a few codes.
+      k-means and re-seeding of codes used less than 0.1 of the mean, which keep a 16384-code EMA
+      codebook from collapsing to a few codes. ``kmeans_init_vectors`` (2 x the codebook size;
+      the k-means holds a vectors x codes distance matrix, 2 GB here): how many vertex features it sees, gathered from as many training meshes as it
+      takes before the first step (:meth:`MeshAutoencoder.initialise_codebook`); one
+      micro-batch holds ~3,000 (the library then draws most of 16,384 codes as duplicates).
+      Without that call the library k-means the first batch it quantizes.
     """
 
     levels: int = 128
@@ -86,6 +90,7 @@ class AutoencoderConfig:
     sample_temperature: float = 0.1
     kmeans_init: bool = True
     kmeans_iters: int = 10
+    kmeans_init_vectors: int = 32768
     dead_code_threshold: float = 0.1
     commitment_weight: float = 1.0
     commitment_reduction: str = "sum"
@@ -163,6 +168,7 @@ PRESETS = {
         encoder_widths=(192, 192, 96),
         code_dim=32,
         codebook_size=4096,
+        kmeans_init_vectors=16384,
         rq_depth=3,
         sample_temperature=0.0,
         gradient_estimator="rotation",
@@ -347,6 +353,44 @@ class MeshAutoencoder(nn.Module):
             "codes": padded_codes,
             "triangle_accuracy": triangle_accuracy,
         }
+
+    @torch.no_grad()
+    def initialise_codebook(self, batches) -> int:
+        """k-means initialisation of the codebook from the vertex features of several batches
+        (an iterable of :func:`~meshgpt_model.train.data.collate_meshes` batches, read until
+        ``config.kmeans_init_vectors`` vertices are gathered), before the first training step.
+
+        The features are the encoder's in train mode, as the first step will see them; the batch
+        norms' running statistics are restored afterwards, so the pass leaves no trace but the
+        codebook. Returns the number of vectors used; 0 (nothing done) when ``kmeans_init`` is
+        off or the codebook is initialised already (a resumed run, a loaded checkpoint)."""
+        shared = self.quantizer.rvq.layers[0]._codebook
+        if not self.config.kmeans_init or bool(shared.initted):
+            return 0
+        norms = [m for m in self.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        saved = [{k: v.clone() for k, v in m.state_dict().items()} for m in norms]
+        was_training = self.training
+        self.train()
+        vectors, count = [], 0
+        try:
+            with torch.autocast(self.target_smoothing.device.type, enabled=False):
+                for batch in batches:
+                    batch = self._prepare(batch)
+                    corners = self._encode(batch).float().reshape(-1, 3, self.config.code_dim)
+                    z, _ = self.quantizer.vertex_means(corners, corner_vertex_ids(batch))  # (U, dim)
+                    vectors.append(z)
+                    count += len(z)
+                    if count >= self.config.kmeans_init_vectors:
+                        break
+        finally:
+            for m, state in zip(norms, saved):
+                m.load_state_dict(state)
+            self.train(was_training)
+        if not vectors:
+            return 0
+        data = torch.cat(vectors)[: self.config.kmeans_init_vectors]
+        self.quantizer.initialise(data)
+        return len(data)
 
     @torch.no_grad()
     def encode(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:

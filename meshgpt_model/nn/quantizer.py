@@ -36,8 +36,9 @@ class VertexResidualQuantizer(nn.Module):
         ema_decay: decay of the codebook's moving averages, 0.99.
         sample_temperature: temperature of stochastic code sampling in training (Gumbel noise
             on the negative distances), 0.1; eval always takes the nearest code.
-        kmeans_init: initialise the codebook by k-means on the first batch it sees (the library
-            does this in eval mode too, so warm a fresh model up in train mode).
+        kmeans_init: initialise the codebook by k-means: on the vectors given to
+            :meth:`initialise`, else on the first batch it sees (the library does this in eval
+            mode too, so warm a fresh model up in train mode).
         kmeans_iters: k-means iterations for that initialisation.
         dead_code_threshold: a code whose moving-average use falls below this fraction of the
             mean use is re-seeded from the batch's residuals (0 disables it).
@@ -183,6 +184,11 @@ class VertexResidualQuantizer(nn.Module):
         # The first level's input is z itself; the library would k-means it the same way.
         shared.init_embed_(z.detach().float()[None])  # a no-op once initialised
         return shared.embed[0].detach().clone()  # the EMA update writes into embed in place
+
+    def initialise(self, vectors: torch.Tensor) -> None:
+        """k-means the codebook on ``vectors (M, dim)`` (the library's own initialisation, run on
+        these vectors instead of the first batch it sees); a no-op once initialised."""
+        self.rvq.layers[0]._codebook.init_embed_(vectors.detach().float()[None])
 
     def lookup(self, codes: torch.Tensor) -> torch.Tensor:
         """Sum of the code embeddings at each corner, the decoder's input for given codes.

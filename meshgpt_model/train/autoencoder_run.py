@@ -74,6 +74,8 @@ def train_autoencoder(
     trainer = Trainer(model, meta, dataset, collate_meshes, out, config, progress=progress, evaluator=evaluator)
     if resume and not trainer.resume():
         raise FileNotFoundError(f"--resume: {out} has no checkpoint to resume from")
+    if trainer.step == 0:
+        model.initialise_codebook(kmeans_batches(dataset, config.batch_size, trainer.device))
     if trainer.dist.main:
         Path(out).mkdir(parents=True, exist_ok=True)
         (Path(out) / "data.json").write_text(
@@ -81,6 +83,16 @@ def train_autoencoder(
         )
     trainer.train()
     return trainer
+
+
+def kmeans_batches(dataset: MeshTokenDataset, batch_size: int, device):
+    """Batches for :meth:`MeshAutoencoder.initialise_codebook`: the training meshes in their
+    first epoch's order and augmentation (the same on every rank, so every rank gets the same
+    codebook), on ``device``; the dataset draws from no global RNG, so training is unaffected."""
+    order = np.random.default_rng(dataset.seed).permutation(len(dataset))
+    for start in range(0, len(order), batch_size):
+        batch = collate_meshes([dataset[int(i)] for i in order[start : start + batch_size]])
+        yield {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
 def _batches(dataset: TokenizedDataset, batch_size: int, limit: int = 0):

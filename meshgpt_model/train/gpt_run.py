@@ -42,13 +42,17 @@ class MeshGPTRun(nn.Module):
     batch, so the cache gives the same sequences whenever it is filled, resumed runs included).
     """
 
-    def __init__(self, autoencoder: MeshAutoencoder, gpt_config: GPTConfig, gpt: GPT | None = None):
+    def __init__(self, autoencoder: MeshAutoencoder | None, gpt_config: GPTConfig, gpt: GPT | None = None):
         """``gpt``: a GPT built already (:meth:`load` builds it on the meta device, to be filled
-        from the checkpoint); by default a fresh one with the autoencoder's codebook as its table."""
+        from the checkpoint); by default a fresh one with the autoencoder's codebook as its table.
+        ``autoencoder`` None: the coordinates baseline, which needs none (its tokens are the
+        coordinates themselves, ``gpt_config.levels`` bins)."""
         super().__init__()
         self._code_cache: dict[tuple[int, int], torch.Tensor] = {}
-        self.autoencoder = autoencoder.eval()
-        for p in self.autoencoder.parameters():
+        if autoencoder is None and gpt_config.tokens == "codes":
+            raise ValueError("a GPT on learned tokens needs the autoencoder whose codes they are")
+        self.autoencoder = autoencoder.eval() if autoencoder is not None else None
+        for p in self.autoencoder.parameters() if autoencoder is not None else []:
             p.requires_grad_(False)
         if gpt is None:
             table = autoencoder.quantizer.codebook.detach().clone() if gpt_config.tokens == "codes" else None
@@ -57,12 +61,18 @@ class MeshGPTRun(nn.Module):
 
     def train(self, mode: bool = True):
         super().train(mode)
-        self.autoencoder.eval()  # frozen: no stochastic codes, no EMA updates
+        if self.autoencoder is not None:
+            self.autoencoder.eval()  # frozen: no stochastic codes, no EMA updates
         return self
 
     @property
     def per_face(self) -> int:
         return self.gpt.config.tokens_per_face
+
+    @property
+    def levels(self) -> int:
+        """Coordinate bins per axis of the decoded meshes."""
+        return self.autoencoder.config.levels if self.autoencoder is not None else self.gpt.config.levels
 
     def sequences(self, batch: dict, cache: bool = False) -> list[torch.Tensor]:
         """Each mesh's token sequence (without START/END): codes (F * D) or coordinates (F * 9).
@@ -141,7 +151,7 @@ class MeshGPTRun(nn.Module):
         return {
             "format": RUN_FORMAT,
             "version": RUN_VERSION,
-            "autoencoder": self.autoencoder.config.to_dict(),
+            "autoencoder": self.autoencoder.config.to_dict() if self.autoencoder is not None else None,
             "gpt": self.gpt.config.to_dict(),
         }
 
@@ -186,7 +196,8 @@ class MeshGPTRun(nn.Module):
         config = GPTConfig.from_dict(meta["gpt"])
         with torch.device("meta"):
             gpt = GPT(config)
-        model = cls(MeshAutoencoder(AutoencoderConfig.from_dict(meta["autoencoder"])), config, gpt=gpt)
+        ae = MeshAutoencoder(AutoencoderConfig.from_dict(meta["autoencoder"])) if meta.get("autoencoder") else None
+        model = cls(ae, config, gpt=gpt)
         load_state(model, ckpt / "model.safetensors", dtype=gpt_dtype, cast_prefix="gpt.")
         return model.to(device).eval()
 
@@ -231,7 +242,7 @@ class GPTEvaluator(Evaluator):
 
 def train_gpt(
     data: str | Path,
-    autoencoder: str | Path,
+    autoencoder: str | Path | None,
     out: str | Path,
     preset: str = "tiny",
     config: TrainConfig = TrainConfig(),
@@ -251,12 +262,21 @@ def train_gpt(
     (:class:`GPTEvaluator`, in ``trainer.result.final``). ``augment_draws`` > 0 cycles that many
     augmentations per mesh and caches their codes (see :class:`MeshGPTRun`). ``fine_layers`` > 0
     trains the hierarchical GPT (:attr:`GPTConfig.fine_layers`: the preset's layers over face
-    tokens, that many over each face's tokens)."""
+    tokens, that many over each face's tokens). ``autoencoder`` may be None for
+    ``tokens="coordinates"``: the baseline then takes its bins from the dataset and holds no
+    autoencoder (with one given, its levels, and it is kept in the run as before)."""
     device = resolve_device(config.device)
     init_distributed(device)
-    ae = MeshAutoencoder.load(checkpoint_of(autoencoder), "cpu")
+    if autoencoder is None and tokens == "codes":
+        raise ValueError("training on learned tokens needs --autoencoder (a trained autoencoder run)")
+    ae = MeshAutoencoder.load(checkpoint_of(autoencoder), "cpu") if autoencoder is not None else None
     base = GPTConfig.preset(preset)
-    gpt_config = base.with_autoencoder(ae.config) if tokens == "codes" else base.with_coordinates(ae.config.levels)
+    if tokens == "codes":
+        gpt_config = base.with_autoencoder(ae.config)
+    else:
+        from meshgpt_data.formats.tokenized import TokenizedDataset
+
+        gpt_config = base.with_coordinates(ae.config.levels if ae is not None else TokenizedDataset(data).levels)
     gpt_config = gpt_config.with_fine_layers(fine_layers)
     torch.manual_seed(config.seed)
     model = MeshGPTRun(ae, gpt_config)
@@ -264,7 +284,8 @@ def train_gpt(
         source = MeshGPTRun.load(init_from)
         if source.gpt.config.to_dict() != gpt_config.to_dict():
             raise ValueError(f"--init-from {init_from} has another GPT configuration")
-        check_same_autoencoder(source.autoencoder, ae, f"--init-from {init_from}", f"--autoencoder {autoencoder}")
+        if tokens == "codes":
+            check_same_autoencoder(source.autoencoder, ae, f"--init-from {init_from}", f"--autoencoder {autoencoder}")
         model.gpt.load_state_dict(source.gpt.state_dict())
     dataset = MeshTokenDataset(data, split=list(splits), category=categories, augment=augment, seed=config.seed,
                                augment_draws=augment_draws)
@@ -322,7 +343,7 @@ def tokens_to_mesh(model: MeshGPTRun, tokens: list[int], merge_distance: float =
     coords = decode_tokens(model, tokens)
     if len(coords) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    return soup_to_mesh(coords, model.autoencoder.config.levels, merge_distance)
+    return soup_to_mesh(coords, model.levels, merge_distance)
 
 
 #: The CLI's default beam width: the paper samples with beam search ("beam sampling"), the
@@ -393,7 +414,7 @@ def sample_meshes(
         if max_new < 1:
             raise ValueError(f"the prefix already holds {longest_prefix // model.per_face} faces, max_faces is {max_faces}")
     done = 0
-    levels = model.autoencoder.config.levels
+    levels = model.levels
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -472,7 +493,7 @@ def partial_prefix(run: str | Path, mesh_path: str | Path, up_axis: str = "y", d
 
     model = MeshGPTRun.load(run, resolve_device(device))
     v, f, _ = load_clean_mesh(mesh_path, up_axis=up_axis)
-    q, qf = quantize_mesh(v, f, model.autoencoder.config.levels)
+    q, qf = quantize_mesh(v, f, model.levels)
     batch = collate_meshes([mesh_item(q, qf, face_adjacency(qf))])
     batch = {k: v.to(next(model.parameters()).device) if torch.is_tensor(v) else v for k, v in batch.items()}
     return [int(x) for x in model.sequences(batch)[0].tolist()]
