@@ -410,6 +410,7 @@ def evaluate_novelty_cmd(
     strips: Annotated[bool, typer.Option(help="Render a PNG strip per sample: the sample beside its neighbours (Blender).")] = True,
     strip_size: Annotated[int, typer.Option(min=32, help="Pixels per cell of a strip.")] = 256,
     as_json: Annotated[bool, typer.Option("--json", help="Print novelty.json's summary as JSON.")] = False,
+    candidates: Annotated[int, typer.Option(min=0, help="0: score every sample against every training shape. N > 0: score all pairs on 256 points first, then each sample's N best at full resolution (much faster for large training sets; exact when the true neighbours are among them).")] = 0,
 ) -> None:
     """Shape novelty (paper Sec. 4.3): each sample's nearest training shapes by Chamfer distance.
 
@@ -421,7 +422,7 @@ def evaluate_novelty_cmd(
     split_name = _split_arg(split)
     try:
         result = novelty(samples, train, out, k, split_name, category, points, up_axis, seed, device,
-                         strips=strips, strip_size=strip_size)
+                         strips=strips, strip_size=strip_size, candidates=candidates)
     except (OSError, ValueError, RuntimeError) as e:
         _fail(str(e))
     summary = {"samples": len(result["samples"]), "nearest_chamfer": result["nearest_chamfer"],

@@ -381,3 +381,22 @@ def test_strips_of_same_named_files_do_not_collide(tokenized, tmp_path):
     trimesh.Trimesh(*box([0, 0, 0], [3, 1, 1]), process=False).export(tmp_path / "gen" / "a.ply")
     sm.novelty(tmp_path / "gen", tokenized, tmp_path / "nov", k=1, strip_size=32, progress=False)
     assert sorted(p.name for p in (tmp_path / "nov" / "strips").iterdir()) == ["a.obj.png", "a.ply.png"]
+
+
+def test_two_stage_nearest_neighbours_match_the_exhaustive_search():
+    rng = np.random.default_rng(3)
+    # 40 "shapes": noisy copies of 8 base clouds, so each has close and far neighbours.
+    base = rng.random((8, 1024, 3))
+    clouds = np.concatenate([base + rng.normal(0, s, base.shape) for s in (0.002, 0.01, 0.03, 0.05, 0.08)])
+    clouds = clouds[rng.permutation(len(clouds))].astype(np.float32)
+    queries = (base[[1, 4]] + rng.normal(0, 0.02, (2, 1024, 3))).astype(np.float32)
+    d_all, i_all = sm.nearest_references(queries, clouds, k=3, progress=False)
+    full = sm.chamfer_matrix(queries, clouds, progress=False)
+    assert np.array_equal(i_all, np.argsort(full, 1, kind="stable")[:, :3])
+    d_two, i_two = sm.nearest_references(queries, clouds, k=3, candidates=8, coarse_points=128, progress=False)
+    assert np.array_equal(i_two, i_all) and np.allclose(d_two, d_all)
+    # Within one set: a cloud is not its own neighbour, in either search.
+    d_self, i_self = sm.nearest_references(clouds, None, k=2, progress=False)
+    assert not (i_self == np.arange(len(clouds))[:, None]).any()
+    d_s2, i_s2 = sm.nearest_references(clouds, None, k=2, candidates=6, coarse_points=128, progress=False)
+    assert np.array_equal(i_s2, i_self) and np.allclose(d_s2, d_self)

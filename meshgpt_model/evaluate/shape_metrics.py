@@ -340,6 +340,51 @@ def chamfer_matrix(a: np.ndarray, b: np.ndarray | None = None, device: str = "cp
     return out
 
 
+def nearest_references(query: np.ndarray, reference: np.ndarray | None = None, k: int = 1, candidates: int = 0,
+                       coarse_points: int = 256, device: str = "cpu", tile_bytes: int | None = None,
+                       progress: bool = True, label: str = "nearest") -> tuple[np.ndarray, np.ndarray]:
+    """Each query cloud's ``k`` nearest reference clouds by Chamfer distance, nearest first.
+
+    query : (N, P, 3) float; reference : (M, Q, 3) float, or None for the query set itself (a
+    cloud is then not its own neighbour). Returns distances (N, k) float64 and indices (N, k)
+    int64 into ``reference``.
+
+    ``candidates`` 0: every pair at full resolution (:func:`chamfer_matrix`). ``candidates`` C > 0:
+    every pair is scored first on the clouds' first ``coarse_points`` points (the points of
+    :func:`surface_points` are drawn independently, so a prefix is a smaller uniform sample of
+    the same surface; about (P / coarse_points)^2 times cheaper), and only each query's C best
+    (at least ``k``) at full resolution. The distances returned are always full-resolution
+    Chamfer distances; the neighbours are the exhaustive ones whenever each query's true ``k``
+    nearest are among its C best coarse ones (check with ``candidates=0`` on a subset).
+    """
+    same = reference is None
+    ref = query if same else reference
+    n, m = len(query), len(ref)
+    k = min(k, m - 1 if same else m)
+    if n == 0 or k < 1:
+        return np.zeros((n, 0)), np.zeros((n, 0), np.int64)
+    if candidates <= 0 or candidates >= (m - 1 if same else m):
+        d = chamfer_matrix(query, None if same else ref, device, tile_bytes, progress, label)
+        if same:
+            np.fill_diagonal(d, np.inf)
+        order = np.argsort(d, axis=1, kind="stable")[:, :k]
+        return np.take_along_axis(d, order, 1), order.astype(np.int64)
+    coarse = chamfer_matrix(query[:, :coarse_points], None if same else ref[:, :coarse_points], device, tile_bytes,
+                            progress, f"{label} (coarse, {coarse_points} points)")
+    if same:
+        np.fill_diagonal(coarse, np.inf)
+    short = np.argsort(coarse, axis=1, kind="stable")[:, : max(candidates, k)]  # (N, C)
+    distances, indices = np.empty((n, k)), np.empty((n, k), np.int64)
+    with _progress(progress) as bar:
+        task = bar.add_task(f"{label} (full, {candidates} candidates)", total=n)
+        for i in range(n):
+            exact = chamfer_matrix(query[i : i + 1], ref[short[i]], device, tile_bytes, False)[0]  # (C,)
+            order = np.argsort(exact, kind="stable")[:k]
+            distances[i], indices[i] = exact[order], short[i][order]
+            bar.advance(task)
+    return distances, indices
+
+
 @contextlib.contextmanager
 def _full_fp32_matmul():
     """Full float32 matmuls for the duration: TF32 (10-bit mantissa; on when a process set
@@ -593,7 +638,7 @@ def markdown_table(report: GenerationReport, method: str = "MeshGPT") -> str:
 def novelty(samples: str | Path, train: str | Path, out: str | Path, k: int = 3, split: str | None = "train",
             category: Sequence[str] | None = None, points: int = NUM_POINTS, up_axis: str = "z", seed: int = 0,
             device: str = "cpu", tile_bytes: int | None = None, strips: bool = True, strip_size: int = 256,
-            progress: bool = True) -> dict:
+            progress: bool = True, candidates: int = 0) -> dict:
     """Shape novelty (paper Sec. 4.3): each sample's ``k`` nearest training shapes by Chamfer distance.
 
     Both sets are normalised per axis into [0,1]^3. Writes ``out/novelty.json`` (settings, per sample
@@ -601,6 +646,7 @@ def novelty(samples: str | Path, train: str | Path, out: str | Path, k: int = 3,
     (histogram of nearest distances) and, unless ``strips`` is False, ``out/strips/<sample path>.png``
     (e.g. ``strips/chair/s1.obj.png``):
     the sample beside its neighbours (rendered by Blender, shapes shown at their own aspect).
+    ``candidates`` > 0 searches the neighbours in two stages (:func:`nearest_references`).
     Returns the JSON object.
     """
     out = Path(out)
@@ -614,20 +660,22 @@ def novelty(samples: str | Path, train: str | Path, out: str | Path, k: int = 3,
     if len(ref) == 0:
         raise ValueError("no training mesh could be sampled")
     k = min(k, len(ref))
-    d = chamfer_matrix(gen.points, ref.points, device, tile_bytes, progress, "chamfer gen x train")
-    order = np.argsort(d, axis=1, kind="stable")[:, :k]
+    dist, order = nearest_references(gen.points, ref.points, k, candidates, device=device, tile_bytes=tile_bytes,
+                                     progress=progress, label="chamfer gen x train")
     records = []
     for i, key in enumerate(gen.keys):
         records.append({
             "sample": key,
-            "nearest": [{"id": ref.keys[j], "category": ref.categories[j], "chamfer": float(d[i, j])} for j in order[i]],
+            "nearest": [{"id": ref.keys[j], "category": ref.categories[j], "chamfer": float(c)}
+                        for j, c in zip(order[i], dist[i])],
         })
-    nearest = d[np.arange(len(gen)), order[:, 0]]
+    nearest = dist[:, 0]
     summary = {f"p{q}": float(np.percentile(nearest, q)) for q in (5, 25, 50, 75, 95)}
     summary.update(mean=float(nearest.mean()), min=float(nearest.min()), max=float(nearest.max()))
     result = {
         "settings": {"samples": str(samples), "train": str(train), "split": split or "all",
                      "category": list(category) if category else None, "k": k, "points": points,
+                     "candidates": candidates,
                      "normalization": "per-axis [0,1]^3", "up_axis": up_axis, "seed": seed,
                      "distance": "chamfer (mean squared nearest-neighbour distance, both directions summed)"},
         "nearest_chamfer": summary,
