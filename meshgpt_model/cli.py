@@ -129,7 +129,7 @@ LengthPenaltyOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Beam s
 def train_autoencoder_cmd(
     data: DataOpt,
     out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, curves.")],
-    preset: Annotated[str, typer.Option(help="'tiny' (CPU in minutes) or 'paper' (the paper's sizes).")] = "tiny",
+    preset: Annotated[str, typer.Option(help="'tiny' (CPU in minutes), 'micro' (the micro benchmark's) or 'paper' (the paper's sizes).")] = "tiny",
     max_steps: MaxStepsOpt = None,
     epochs: EpochsOpt = None,
     time_limit: TimeLimitOpt = None,
@@ -164,8 +164,8 @@ def train_autoencoder_cmd(
     """
     from .train.autoencoder_run import train_autoencoder
 
-    if preset not in ("tiny", "paper"):
-        _fail("--preset must be tiny or paper")
+    if preset not in ("tiny", "micro", "paper"):
+        _fail("--preset must be tiny, micro or paper")
     if face_graph not in (None, "edge", "vertex"):
         _fail("--face-graph must be edge or vertex")
     if commitment_reduction not in (None, "sum", "mean"):
@@ -193,7 +193,7 @@ def train_gpt_cmd(
     data: DataOpt,
     out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, curves.")],
     autoencoder: Annotated[Optional[Path], typer.Option(exists=True, file_okay=False, help="A trained autoencoder run (frozen; its codes are the tokens). Not needed with --tokens coordinates.")] = None,
-    preset: Annotated[str, typer.Option(help="'tiny' (CPU), 'paper' (24 layers, 16 heads, 768 wide, context 4608: at most 767 faces) or 'paper-800' (context 4802: the dataset's 800 faces).")] = "tiny",
+    preset: Annotated[str, typer.Option(help="'tiny' (CPU), 'micro' (the micro benchmark's: at most 96 faces), 'paper' (24 layers, 16 heads, 768 wide, context 4608: at most 767 faces) or 'paper-800' (context 4802: the dataset's 800 faces).")] = "tiny",
     tokens: Annotated[str, typer.Option(help="'codes' (the paper) or 'coordinates' (the naive 9 tokens per face baseline).")] = "codes",
     category: Annotated[Optional[list[str]], typer.Option("--categories", help="Only these categories (fine-tuning; repeatable).")] = None,
     init_from: Annotated[Optional[Path], typer.Option(help="Start from this GPT run's weights (pretrain -> fine-tune).")] = None,
@@ -229,8 +229,8 @@ def train_gpt_cmd(
     """
     from .train.gpt_run import train_gpt
 
-    if preset not in ("tiny", "paper", "paper-800") or tokens not in ("codes", "coordinates"):
-        _fail("--preset must be tiny, paper or paper-800, --tokens codes or coordinates")
+    if preset not in ("tiny", "micro", "paper", "paper-800") or tokens not in ("codes", "coordinates"):
+        _fail("--preset must be tiny, micro, paper or paper-800, --tokens codes or coordinates")
     if autoencoder is None and tokens == "codes":
         _fail("--autoencoder is required with --tokens codes (the GPT learns that autoencoder's codes)")
     config = _train_config("gpt", preset, **_run_length(max_steps, epochs, time_limit, eval_every),

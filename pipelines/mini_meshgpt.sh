@@ -64,7 +64,7 @@ evaluate_samples() {  # evaluate_samples NAME: generation vs test, novelty vs tr
         --split test --device "$device" --json > "$out/generation_$1.json" 2> "$out/generation_$1.err" \
         || echo "{\"error\": \"$(tail -1 "$out/generation_$1.err" | tr -d '"\\')\"}" > "$out/generation_$1.json"
     meshgpt-model evaluate novelty --samples "$out/samples_$1" --train "$out/tokenized" --split train \
-        --out "$out/novelty_$1" --no-strips --device "$device" --json > /dev/null 2> "$out/novelty_$1.err" \
+        --out "$out/novelty_$1" --no-strips --candidates 16 --device "$device" --json > /dev/null 2> "$out/novelty_$1.err" \
         || echo "[mini] novelty of $1 failed: $(tail -1 "$out/novelty_$1.err")" >&2
 }
 

@@ -50,13 +50,14 @@ def test_mini_pipeline_runs_resumes_and_summarises(decimated, tmp_path):
     assert 0.0 <= ae["triangle_accuracy"] <= 1.0 and ae["meshes"] == splits.count("test")
     for name in ("codes", "coordinates"):
         m = summary["methods"][name]
-        assert m["validity"]["samples"] == 2 and 0 <= m["validity"]["valid"] <= 2
-        if m["generation"] is None:  # an untrained model may write nothing measurable: recorded, not fatal
-            assert m["generation_error"]
-        else:
-            generation = json.loads((out / f"generation_{name}.json").read_text())
-            assert m["generation"]["generated"] + len(generation["invalid_samples"]) == 2
-            assert m["copies"]["samples"] == m["generation"]["generated"]
+        if "error" in m:  # an untrained model may write nothing measurable: recorded, not fatal
+            assert m["error"]
+            continue
+        generation = json.loads((out / f"generation_{name}.json").read_text())
+        assert m["samples"] == 2 and 0.0 <= m["valid_share"] <= 1.0
+        assert generation["generated"] + len(generation["invalid_samples"]) == 2
+        assert (m["cov"] is None) == (m["valid_share"] == 0.0)  # the metrics over valid samples need one
+    assert summary["split"]["test_near_train_share"] is not None and summary["split"]["train_median_nearest_chamfer"] > 0
     table = (out / "table.md").read_text()
     assert "w/o Learned Tokens" in table and "MeshGPT (learned tokens)" in table
     # a rerun skips every finished stage

@@ -426,61 +426,56 @@ _BUILDERS = {"03001627": _chair, "04379243": _table, "02828884": _bench, "036366
 
 # --------------------------------------------------------------------------- low-poly categories
 #
-# ``low_poly=True``: the same four categories built from a few boxes (and a low-sided lamp
-# shade), written without over-tessellation: 24 to 96 triangles per model, every part a closed
-# surface. A family small enough for a model to learn on a CPU in minutes (the micro benchmark,
-# pipelines/micro_meshgpt.sh), continuous in every size, so that no two models are the same.
-# Every part is at least _LOW_POLY_MIN_PART of the model's longest side thick, about 3 bins of
-# the 7-bit grid, so quantization keeps every box a box.
-
-_LOW_POLY_MIN_PART = 0.025
-
-
-def _low_poly_legs(rng, xs: float, ys: float, top: float, thick: float, material: int = 1) -> list[_Part]:
-    """Four box legs of side ``thick`` at (+-xs, +-ys), from the floor to ``top``."""
-    return [_Part(f"leg{i}", _box([x - thick / 2, y - thick / 2, 0.0], [x + thick / 2, y + thick / 2, top]), material)
-            for i, (x, y) in enumerate([(-xs, -ys), (xs, -ys), (xs, ys), (-xs, ys)])]
+# ``low_poly=True``: the same four categories built from two to four closed parts (boxes, and a
+# low-sided pyramid or frustum for the lamp shade), written without over-tessellation: 32 to 48
+# triangles per model. A family small enough for a model to learn on a CPU in minutes (the micro
+# benchmark, pipelines/micro_meshgpt.sh), continuous in every size. Parts are chunky: none is
+# thinner than about 1/16 of the model's longest side, two bins of a 5-bit grid, so coarse
+# quantization keeps every box a box.
 
 
 def _low_poly_table(rng: np.random.Generator, index: int) -> list[_Part]:
-    """A box top on four legs, two trestle panels (and a stretcher) or a pedestal and foot."""
-    h, t = rng.uniform(0.6, 0.8), rng.uniform(0.04, 0.09)
-    l, d = rng.uniform(0.7, 1.6), rng.uniform(0.5, 1.0)
+    """A box top on a pedestal (a column, with a square foot half of the time) or on two trestle
+    panels."""
+    h, t = rng.uniform(0.6, 0.8), rng.uniform(0.06, 0.12)
+    l, d = rng.uniform(0.7, 1.4), rng.uniform(0.5, 1.0)
     parts = [_Part("top", _box([-l / 2, -d / 2, h - t], [l / 2, d / 2, h]), 0)]
     under = h - t + 0.005
-    base = str(rng.choice(["legs", "legs", "trestle", "pedestal"]))
-    if base == "legs":
-        thick = rng.uniform(0.05, 0.1)
-        inset = rng.uniform(0.0, 0.1) + thick / 2
-        parts += _low_poly_legs(rng, l / 2 - inset, d / 2 - inset, under, thick)
-    elif base == "trestle":
-        pt = rng.uniform(0.04, 0.08)
+    if rng.random() < 0.5:
+        cw = rng.uniform(0.1, 0.25) * min(l, d) / 0.5
+        foot = rng.random() < 0.5
+        fh = rng.uniform(0.06, 0.12) if foot else 0.0
+        parts.append(_Part("column", _box([-cw / 2, -cw / 2, max(fh - 0.005, 0.0)], [cw / 2, cw / 2, under]), 1))
+        if foot:
+            fw = rng.uniform(0.45, 0.8) * min(l, d)
+            parts.append(_Part("foot", _box([-fw / 2, -fw / 2, 0.0], [fw / 2, fw / 2, fh]), 1))
+    else:
+        pt = rng.uniform(0.07, 0.12)
         for i, sx in enumerate((-1.0, 1.0)):
             x0 = sx * (l / 2 - rng.uniform(0.05, 0.2))
-            parts.append(_Part(f"panel{i}", _box([x0 - pt / 2, -d / 2 * 0.85, 0.0], [x0 + pt / 2, d / 2 * 0.85, under]), 1))
-        if rng.random() < 0.6:
-            zs, hs = rng.uniform(0.1, 0.3), rng.uniform(0.05, 0.1)
-            parts.append(_Part("stretcher", _box([-l / 2 + 0.15, -0.03, zs], [l / 2 - 0.15, 0.03, zs + hs]), 1))
-    else:
-        cw, fw = rng.uniform(0.08, 0.2), rng.uniform(0.35, 0.6) * min(l, d)
-        fh = rng.uniform(0.04, 0.08)
-        parts.append(_Part("column", _box([-cw / 2, -cw / 2, fh - 0.005], [cw / 2, cw / 2, under]), 1))
-        parts.append(_Part("foot", _box([-fw / 2, -fw / 2, 0.0], [fw / 2, fw / 2, fh]), 1))
+            panel = _box([x0 - pt / 2, -d / 2 * rng.uniform(0.7, 0.95), 0.0], [x0 + pt / 2, d / 2 * 0.85, under])
+            parts.append(_Part(f"panel{i}", panel, 1))
     return parts
 
 
 def _low_poly_chair(rng: np.random.Generator, index: int) -> list[_Part]:
-    """A box seat on four legs with a solid back, tilted a little; a fifth are backless stools."""
-    stool = rng.random() < 0.2
-    w, d = rng.uniform(0.4, 0.6), rng.uniform(0.4, 0.58)
-    h, t = (rng.uniform(0.55, 0.75) if stool else rng.uniform(0.4, 0.5)), rng.uniform(0.04, 0.08)
+    """A box seat on two side panels with a solid back, tilted a little; a quarter are backless
+    stools on a column and foot."""
+    w, d = rng.uniform(0.4, 0.6), rng.uniform(0.4, 0.6)
+    if rng.random() < 0.25:
+        h, t = rng.uniform(0.55, 0.8), rng.uniform(0.06, 0.1)
+        cw, fw, fh = rng.uniform(0.08, 0.15), rng.uniform(0.3, 0.5), rng.uniform(0.05, 0.1)
+        return [_Part("seat", _box([-w / 2, -d / 2, h - t], [w / 2, d / 2, h]), 0),
+                _Part("column", _box([-cw / 2, -cw / 2, fh - 0.005], [cw / 2, cw / 2, h - t + 0.005]), 1),
+                _Part("foot", _box([-fw / 2, -fw / 2, 0.0], [fw / 2, fw / 2, fh]), 1)]
+    h, t = rng.uniform(0.4, 0.5), rng.uniform(0.06, 0.1)
     parts = [_Part("seat", _box([-w / 2, -d / 2, h - t], [w / 2, d / 2, h]), 0)]
-    thick = rng.uniform(0.035, 0.06)
-    inset = rng.uniform(0.0, 0.05) + thick / 2
-    parts += _low_poly_legs(rng, w / 2 - inset, d / 2 - inset, h - t + 0.005, thick)
-    if stool:
-        return parts
-    bh, bt = rng.uniform(0.35, 0.6), rng.uniform(0.03, 0.06)
+    pt = rng.uniform(0.06, 0.1)
+    for i, sx in enumerate((-1.0, 1.0)):
+        x0 = sx * (w / 2 - pt / 2 - rng.uniform(0.0, 0.04))
+        panel = _box([x0 - pt / 2, -d / 2 * rng.uniform(0.8, 1.0), 0.0], [x0 + pt / 2, d / 2 * rng.uniform(0.8, 1.0), h - t + 0.005])
+        parts.append(_Part(f"side{i}", panel, 1))
+    bh, bt = rng.uniform(0.35, 0.6), rng.uniform(0.06, 0.1)
     y0 = -d / 2
     back = [_Part("back", _box([-w / 2, y0, h - 0.005], [w / 2, y0 + bt, h + bh]), 0)]
     _tilt(back, rng.uniform(0.0, np.radians(12.0)), [0.0, y0, h])
@@ -488,27 +483,17 @@ def _low_poly_chair(rng: np.random.Generator, index: int) -> list[_Part]:
 
 
 def _low_poly_bench(rng: np.random.Generator, index: int) -> list[_Part]:
-    """A long box seat on two panels or four legs; half of them with a back board on two posts."""
-    l, d = rng.uniform(1.0, 1.8), rng.uniform(0.32, 0.5)
-    h, t = rng.uniform(0.38, 0.5), rng.uniform(0.04, 0.09)
+    """A long box seat on two panels; half of them with a back board standing on the seat."""
+    l, d = rng.uniform(0.9, 1.4), rng.uniform(0.35, 0.55)
+    h, t = rng.uniform(0.38, 0.5), rng.uniform(0.07, 0.12)
     parts = [_Part("seat", _box([-l / 2, -d / 2, h - t], [l / 2, d / 2, h]), 0)]
-    under = h - t + 0.005
+    pt = rng.uniform(0.07, 0.12)
+    for i, sx in enumerate((-1.0, 1.0)):
+        x0 = sx * (l / 2 - rng.uniform(0.04, 0.2))
+        parts.append(_Part(f"panel{i}", _box([x0 - pt / 2, -d / 2 * 0.9, 0.0], [x0 + pt / 2, d / 2 * 0.9, h - t + 0.005]), 1))
     if rng.random() < 0.5:
-        pt = rng.uniform(0.04, 0.08)
-        for i, sx in enumerate((-1.0, 1.0)):
-            x0 = sx * (l / 2 - rng.uniform(0.05, 0.15))
-            parts.append(_Part(f"panel{i}", _box([x0 - pt / 2, -d / 2 * 0.9, 0.0], [x0 + pt / 2, d / 2 * 0.9, under]), 1))
-    else:
-        thick = rng.uniform(0.04, 0.07)
-        parts += _low_poly_legs(rng, l / 2 - rng.uniform(0.04, 0.12), d / 2 - thick / 2 - 0.01, under, thick)
-    if rng.random() < 0.5:
-        bh, y0 = rng.uniform(0.3, 0.45), -d / 2
-        back = []
-        for i, sx in enumerate((-1.0, 1.0)):
-            x0 = sx * (l / 2 - 0.08)
-            back.append(_Part(f"back_post{i}", _box([x0 - 0.03, y0, h - t], [x0 + 0.03, y0 + 0.045, h + bh]), 1))
-        bz = rng.uniform(0.5, 0.8) * bh
-        back.append(_Part("back_board", _box([-l / 2, y0 + 0.005, h + bz], [l / 2, y0 + 0.04, h + bh]), 0))
+        bh, bt, y0 = rng.uniform(0.2, 0.4), rng.uniform(0.07, 0.1), -d / 2
+        back = [_Part("back", _box([-l / 2 * rng.uniform(0.8, 1.0), y0, h - 0.005], [l / 2 * rng.uniform(0.8, 1.0), y0 + bt, h + bh]), 0)]
         _tilt(back, rng.uniform(0.0, np.radians(10.0)), [0.0, y0, h])
         parts += back
     return parts
@@ -516,11 +501,11 @@ def _low_poly_bench(rng: np.random.Generator, index: int) -> list[_Part]:
 
 def _low_poly_lamp(rng: np.random.Generator, index: int) -> list[_Part]:
     """A box base, a square pole and a closed pyramid or frustum shade of 4 to 6 sides."""
-    rb, hb = rng.uniform(0.08, 0.16), rng.uniform(0.03, 0.06)
-    hp, pw = rng.uniform(0.4, 0.75), rng.uniform(0.025, 0.045)
+    rb, hb = rng.uniform(0.12, 0.2), rng.uniform(0.04, 0.08)
+    hp, pw = rng.uniform(0.4, 0.7), rng.uniform(0.05, 0.08)
     parts = [_Part("base", _box([-rb, -rb * rng.uniform(0.7, 1.0), 0.0], [rb, rb, hb]), 1),
              _Part("pole", _box([-pw / 2, -pw / 2, hb - 0.005], [pw / 2, pw / 2, hp]), 1)]
-    rs, hs = rng.uniform(0.12, 0.22), rng.uniform(0.12, 0.25)
+    rs, hs = rng.uniform(0.14, 0.24), rng.uniform(0.12, 0.25)
     sections = int(rng.integers(4, 7))
     z0 = hp - hs * 0.6
     if rng.random() < 0.5:
@@ -825,8 +810,8 @@ def write_sample_tree(root: str | os.PathLike, count: int = 3, seed: int = 0, lo
     seed
       Any integer; the same ``(count, seed, low_poly)`` writes byte-identical files.
     low_poly
-      Build each model from a few boxes and a low-sided lamp shade, without over-tessellation
-      (24 to 96 triangles, every part closed; see the low-poly builders above) instead of the
+      Build each model from two to four closed parts (boxes and a low-sided lamp shade), without
+      over-tessellation (32 to 48 triangles; see the low-poly builders above) instead of the
       over-tessellated furniture.
 
     Returns

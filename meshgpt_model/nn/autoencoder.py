@@ -132,7 +132,8 @@ class AutoencoderConfig:
         """``"paper"``: the sizes above. ``"tiny"``: under a million parameters that train on a
         CPU in minutes (the mini benchmark, tests, smoke runs): same structure, 4,096 codes of 32,
         3 RQ levels per vertex (D = 9), nearest-code selection in training (``sample_temperature``
-        0) and the rotation trick (see :data:`PRESETS`)."""
+        0) and the rotation trick (see :data:`PRESETS`). ``"micro"``: ``tiny`` with 1,024 codes
+        (the micro benchmark)."""
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
         return PRESETS[name]
@@ -176,6 +177,11 @@ PRESETS = {
         decoder_blocks=(1, 1, 1, 1),
     ),
 }
+# The micro benchmark's (pipelines/micro_meshgpt.sh): the tiny model with 1,024 codes. On its
+# low-poly data at 32 levels, one thread, batch 32, 6 minutes: 1,024 codes took 0.36 s a step and
+# reached 87.8 % held-out triangle accuracy (docs/micro_benchmark.md), 4,096 codes 0.64 s a step
+# (the nearest-code search and the EMA update scale with the codebook).
+PRESETS["micro"] = dataclasses.replace(PRESETS["tiny"], codebook_size=1024, kmeans_init_vectors=8192)
 
 
 def smoothing_matrix(levels: int, kernel: tuple[float, ...]) -> torch.Tensor:

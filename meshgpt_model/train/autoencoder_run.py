@@ -26,6 +26,14 @@ from .loop import Evaluator, TrainConfig, Trainer, autocast, init_distributed, r
 TRAIN_SPLITS = ("train", "pretrain")
 
 
+def check_levels(model_levels: int, dataset: TokenizedDataset, what: str) -> None:
+    """Refuse a dataset discretized to other levels than the model's (its bins would be read at
+    the wrong scale)."""
+    if dataset.levels != model_levels:
+        raise ValueError(f"{what} works on {model_levels} levels per axis, but {dataset.path} is discretized "
+                         f"to {dataset.levels}")
+
+
 def checkpoint_of(run: str | Path) -> Path:
     """A run directory's checkpoint (or the checkpoint directory itself)."""
     run = Path(run)
@@ -55,7 +63,12 @@ def train_autoencoder(
     ``config.eval_every`` steps and at the end (:class:`AutoencoderEvaluator`).
     ``model_options``: :class:`AutoencoderConfig` fields that replace the preset's (e.g.
     ``face_graph``, ``commitment_weight``, ``commitment_reduction``)."""
-    model_config = dataclasses.replace(AutoencoderConfig.preset(preset), **(model_options or {}))
+    options = dict(model_options or {})
+    levels = TokenizedDataset(data).levels
+    if options.get("levels", levels) != levels:
+        raise ValueError(f"{data} is discretized to {levels} levels, not {options['levels']}")
+    # The bins are the data's: the preset's 128 (7 bits) give way to what the dataset was tokenized with.
+    model_config = dataclasses.replace(AutoencoderConfig.preset(preset), **{**options, "levels": levels})
     # Join the process group (under torchrun) before building the model: the quantizer decides at
     # construction whether to all-reduce its k-means and EMA codebook statistics across ranks.
     init_distributed(resolve_device(config.device))
@@ -126,6 +139,7 @@ def evaluate_autoencoder(
     dev = resolve_device(device)
     model = MeshAutoencoder.load(checkpoint_of(run), dev)
     dataset = TokenizedDataset(data, split=split)
+    check_levels(model.config.levels, dataset, f"the autoencoder {run}")
     if len(dataset) == 0:
         raise ValueError(f"{data} has no meshes in split {split!r}")
     with autocast(dev, precision):
@@ -227,6 +241,7 @@ def reconstruct(
     dev = resolve_device(device)
     model = MeshAutoencoder.load(checkpoint_of(run), dev)
     dataset = TokenizedDataset(data, split=split)
+    check_levels(model.config.levels, dataset, f"the autoencoder {run}")
     levels = dataset.levels
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -269,6 +284,7 @@ def encode_dataset(
     ckpt = checkpoint_of(run)
     model = MeshAutoencoder.load(ckpt, dev)
     source = TokenizedDataset(data)
+    check_levels(model.config.levels, source, f"the autoencoder {run}")
     fresh = {
         "format": CODES_FORMAT,
         "version": fmt.CODES_FORMAT_VERSION,

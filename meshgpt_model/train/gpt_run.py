@@ -14,13 +14,14 @@ import numpy as np
 import torch
 from torch import nn
 
+from meshgpt_data.formats.tokenized import TokenizedDataset
 from meshgpt_data.mesh.quantize import dequantize
 from meshgpt_data.mesh.structure import soup_structure
 from meshgpt_data.toolkit.export import obj_text
 
 from ..nn.autoencoder import MeshAutoencoder
 from ..nn.gpt import GPT, GPTConfig, collate_examples, length_groups, training_example, training_windows
-from .autoencoder_run import MERGE_DISTANCE, checkpoint_of, soup_to_mesh
+from .autoencoder_run import MERGE_DISTANCE, check_levels, checkpoint_of, soup_to_mesh
 from .data import MeshTokenDataset, batch_item, collate_meshes, mesh_item
 from .loop import (Evaluator, TrainConfig, Trainer, autocast, compile_model, init_distributed,
                    resolve_device, resolve_precision)
@@ -271,11 +272,11 @@ def train_gpt(
         raise ValueError("training on learned tokens needs --autoencoder (a trained autoencoder run)")
     ae = MeshAutoencoder.load(checkpoint_of(autoencoder), "cpu") if autoencoder is not None else None
     base = GPTConfig.preset(preset)
+    if ae is not None:
+        check_levels(ae.config.levels, TokenizedDataset(data), f"the autoencoder {autoencoder}")
     if tokens == "codes":
         gpt_config = base.with_autoencoder(ae.config)
     else:
-        from meshgpt_data.formats.tokenized import TokenizedDataset
-
         gpt_config = base.with_coordinates(ae.config.levels if ae is not None else TokenizedDataset(data).levels)
     gpt_config = gpt_config.with_fine_layers(fine_layers)
     torch.manual_seed(config.seed)

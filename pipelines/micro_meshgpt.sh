@@ -1,0 +1,141 @@
+#!/usr/bin/env bash
+# The micro MeshGPT benchmark: a shape distribution small enough for an hour on two CPU cores to
+# learn, held out, scored with the paper's metrics and two controls. Resumable, the CLI only:
+#   sample (--low-poly: furniture of two to four boxes) -> decimate -> tokenize (--levels LEVELS,
+#   the paper's 9:1 split), then two lanes, one core each:
+#     A: train autoencoder (micro) -> evaluate it (test split) -> train the GPT on its codes ->
+#        sample -> evaluate generation (test split) and novelty (train split)
+#     B: train the coordinates GPT ("w/o Learned Tokens", no autoencoder) -> sample -> evaluate;
+#        the controls: held-out shapes (a fresh draw of the family, as many as the test split; they
+#        must meet the sample targets) and random triangle soups with lane A's face counts (they
+#        must miss them), scored by the same commands
+#   -> OUT/table.md, OUT/grid.png, OUT/summary.json (one JSON line, printed at the end;
+#   bench/micro_meshgpt.py).
+#
+#   bash pipelines/micro_meshgpt.sh OUT
+#
+# Knobs (environment): SEED (0: the sample tree's seed; the held-out control uses SEED + 1000000),
+# COUNT (300 models per category), LEVELS (32 bins per axis), TEST_FRACTION (0.1), AE_MINUTES (10),
+# GPT_MINUTES (28, the learned-token GPT), COORD_MINUTES (30, the coordinates GPT), NUM_SAMPLES
+# (empty: as many as the test split), SAMPLE_ARGS (extra `sample` options; empty: the CLI's
+# defaults), DEVICE (cpu), BATCH_SIZE (empty: the micro presets'), GRID_ROWS (8), PYTHON (python).
+# Each finished stage leaves OUT/.done/<stage> holding its seconds; a rerun skips finished stages,
+# and an interrupted training stage continues from its checkpoint (--resume) with a fresh budget.
+# OUT/.done/.wall holds each invocation's wall-clock seconds.
+set -euo pipefail
+out="${1:?usage: bash pipelines/micro_meshgpt.sh OUT}"
+seed="${SEED:-0}"
+count="${COUNT:-300}"
+levels="${LEVELS:-32}"
+test_fraction="${TEST_FRACTION:-0.1}"
+ae_minutes="${AE_MINUTES:-10}"
+gpt_minutes="${GPT_MINUTES:-28}"
+coord_minutes="${COORD_MINUTES:-30}"
+device="${DEVICE:-cpu}"
+read -r -a sample_args <<< "${SAMPLE_ARGS:-}"
+batch_args=()
+[ -n "${BATCH_SIZE:-}" ] && batch_args=(--batch-size "$BATCH_SIZE")
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+python="${PYTHON:-python}"
+mkdir -p "$out/.done"
+export MICRO_STARTED="${MICRO_STARTED:-$(date +%s)}"  # this invocation's start, for the summary's wall clock
+stage() {  # stage NAME COMMAND...: run once, record its seconds
+    local name="$1"; shift
+    if [ -f "$out/.done/$name" ]; then
+        echo "[micro] $name: done before ($(cat "$out/.done/$name") s)" >&2
+        return
+    fi
+    echo "[micro] $name" >&2
+    local start=$SECONDS
+    "$@"
+    echo $((SECONDS - start)) > "$out/.done/$name"
+}
+
+resume_flag() {  # --resume when a training run left a checkpoint
+    if [ -f "$1/checkpoint/trainer.json" ]; then echo --resume; fi
+}
+
+data_stages() {  # data_stages DIR SEED COUNT TEST_FRACTION: a low-poly tree, decimated and tokenized
+    local dir="$1" s="$2" n="$3" tf="$4" name="${5:-}"
+    stage "sample$name" meshgpt-data sample "$dir/shapenet" --low-poly --count "$n" --seed "$s"
+    # Low-poly boxes barely change under the planar dissolve: three angles show it does nothing.
+    stage "decimate$name" meshgpt-data decimate "$dir/shapenet" --out "$dir/decimated" --angles 1,10,30 --no-progress
+    stage "tokenize$name" meshgpt-data tokenize "$dir/decimated" --out "$dir/tokenized" --levels "$levels" \
+        --test-fraction "$tf" --no-progress
+}
+
+train_autoencoder() {
+    meshgpt-model train autoencoder --data "$out/tokenized" --out "$out/ae" --preset micro \
+        --time-limit "$ae_minutes" --eval-every 1000 --device "$device" "${batch_args[@]}" $(resume_flag "$out/ae")
+}
+
+train_gpt() {  # train_gpt NAME TOKENS MINUTES
+    local ae=()
+    [ "$2" = codes ] && ae=(--autoencoder "$out/ae")
+    meshgpt-model train gpt --data "$out/tokenized" "${ae[@]}" --out "$out/$1" --preset micro --tokens "$2" \
+        --time-limit "$3" --eval-every 1000 --device "$device" "${batch_args[@]}" $(resume_flag "$out/$1")
+}
+
+sample_gpt() {  # sample_gpt NAME: NUM_SAMPLES meshes from OUT/gpt_NAME into OUT/samples_NAME
+    meshgpt-model sample "$out/gpt_$1" --out "$out/samples_$1" --num "$num" --seed "$seed" --device "$device" \
+        "${sample_args[@]}"
+}
+
+evaluate_samples() {  # evaluate_samples NAME: OUT/samples_NAME against the test split, and novelty
+    meshgpt-model evaluate generation --samples "$out/samples_$1" --reference "$out/tokenized" --split test \
+        --device "$device" --json > "$out/generation_$1.json" 2> "$out/generation_$1.err" \
+        || echo "{\"error\": \"$(tail -1 "$out/generation_$1.err" | tr -d '"\\')\"}" > "$out/generation_$1.json"
+    meshgpt-model evaluate novelty --samples "$out/samples_$1" --train "$out/tokenized" --split train \
+        --out "$out/novelty_$1" --no-strips --candidates 16 --device "$device" --json > /dev/null \
+        2> "$out/novelty_$1.err" || echo "[micro] novelty of $1 failed: $(tail -1 "$out/novelty_$1.err")" >&2
+}
+
+held_out_shapes() {  # the positive control's shapes: a fresh draw, every model exported as OBJ
+    meshgpt-data export "$out/control/tokenized" --out "$out/samples_held_out" --format obj
+}
+
+soups() {  # the negative control: random triangle soups with the learned-token samples' face counts
+    "$python" "$here/../bench/micro_meshgpt.py" "$out" --write-soups "$out/samples_soup" --seed "$seed"
+}
+
+data_stages "$out" "$seed" "$count" "$test_fraction"
+test_count="$(meshgpt-data info "$out/tokenized" --json | "$python" -c 'import json, sys; print(json.load(sys.stdin)["splits"]["test"])')"
+num="${NUM_SAMPLES:-$test_count}"
+# the held-out control: about as many models as the test split holds, all of them "test"
+control_count=$(( (test_count + 3) / 4 ))
+data_stages "$out/control" "$((seed + 1000000))" "$control_count" 1.0 _control
+
+lane_a() {
+    stage train_autoencoder train_autoencoder
+    stage evaluate_autoencoder bash -c "meshgpt-model evaluate autoencoder '$out/ae' --data '$out/tokenized' --split test --device '$device' --json > '$out/ae_test.json' && meshgpt-model evaluate autoencoder '$out/ae' --data '$out/tokenized' --split train --device '$device' --json > '$out/ae_train.json'"
+    stage train_gpt_codes train_gpt gpt_codes codes "$gpt_minutes"
+    stage sample_codes sample_gpt codes
+    stage evaluate_codes evaluate_samples codes
+}
+
+lane_b() {
+    stage train_gpt_coordinates train_gpt gpt_coordinates coordinates "$coord_minutes"
+    stage sample_coordinates sample_gpt coordinates
+    stage evaluate_coordinates evaluate_samples coordinates
+    stage held_out_shapes held_out_shapes
+    stage evaluate_held_out evaluate_samples held_out
+    # the soups copy lane A's face counts: wait for its samples
+    while [ ! -f "$out/.done/sample_codes" ]; do
+        if ! kill -0 "$lane_a_pid" 2> /dev/null; then return 1; fi
+        sleep 5
+    done
+    stage soups soups
+    stage evaluate_soup evaluate_samples soup
+}
+
+export OMP_NUM_THREADS=1  # one core per lane
+lane_a & lane_a_pid=$!
+lane_b & lane_b_pid=$!
+failed=0
+wait "$lane_a_pid" || failed=1
+wait "$lane_b_pid" || failed=1
+unset OMP_NUM_THREADS
+if [ "$failed" = 1 ]; then echo "[micro] a lane failed; rerun the same command to resume" >&2; exit 1; fi
+stage summary "$python" "$here/../bench/micro_meshgpt.py" "$out" --grid-rows "${GRID_ROWS:-8}" --quiet
+echo $(( $(date +%s) - MICRO_STARTED )) >> "$out/.done/.wall"
+cat "$out/summary.json"

@@ -1,0 +1,57 @@
+"""pipelines/micro_meshgpt.sh end to end on a tiny budget: every stage, the two controls, the
+summary's keys and the resume; the plumbing, not the targets (those are the benchmark's:
+bench/micro_meshgpt.py, docs/micro_benchmark.md)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_micro_pipeline_runs_resumes_and_summarises(tmp_path):
+    out = tmp_path / "micro"
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+           "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}", "PYTHON": sys.executable,
+           "COUNT": "5", "CONTROL_COUNT": "1", "TEST_FRACTION": "0.4", "AE_MINUTES": "0.05", "GPT_MINUTES": "0.05",
+           "NUM_SAMPLES": "2", "SAMPLE_ARGS": "--beam 0 --max-faces 8", "GRID_ROWS": "1", "BATCH_SIZE": "2"}
+    r = subprocess.run(["bash", str(ROOT / "pipelines" / "micro_meshgpt.sh"), str(out)], env=env,
+                       capture_output=True, text=True, timeout=1500)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary == json.loads((out / "summary.json").read_text())
+    # the keys the benchmark promises
+    for key in ("ae_test_triangle_accuracy", "valid_share", "manifold_edge_share_median", "soup_control", "cov", "mmd",
+                "one_nna", "copy_share", "test_near_train_share", "seconds", "samples", "sample_faces_median",
+                "test_faces_median", "coordinates", "targets", "controls", "machine"):
+        assert key in summary, key
+    assert summary["levels"] == 32 and summary["counts"]["test"] >= 1
+    assert 0.0 <= summary["ae_test_triangle_accuracy"] <= 1.0
+    assert summary["seconds"] > 0 and summary["samples"] == 2
+    # the autoencoder and the coordinates GPT trained side by side, the latter with no autoencoder
+    coords = json.loads((out / "gpt_coordinates" / "checkpoint" / "config.json").read_text())
+    assert coords["autoencoder"] is None and coords["gpt"]["levels"] == 32
+    # The negative control: soups with the learned-token samples' face counts, all invalid, so no
+    # metric over valid samples, and every sample target missed.
+    soup = summary["methods"]["soup"]
+    assert soup["samples"] == 2 and soup["valid_share"] == 0.0 and soup["cov"] is None
+    assert summary["controls"]["soup_misses_every_sample_target"]
+    # The positive control: real held-out shapes, all valid.
+    held = summary["methods"]["held_out"]
+    assert held["valid_share"] == 1.0 and held["manifold_edge_share_median"] >= 0.95
+    assert held["cov"] is not None
+    table = (out / "table.md").read_text()
+    assert "control: random triangle soups" in table and "control: held-out shapes" in table
+    # a rerun skips every finished stage
+    r2 = subprocess.run(["bash", str(ROOT / "pipelines" / "micro_meshgpt.sh"), str(out)], env=env,
+                        capture_output=True, text=True, timeout=600)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert r2.stderr.count("done before") == len(summary["stages_seconds"]) + 1  # + the summary itself
