@@ -96,6 +96,8 @@ def split_statistics(data: Path, queries: int = QUERIES, candidates: int = CANDI
 
     train, test = point_sets(data)
     rng = np.random.default_rng(0)
+    if len(train) < 2:  # no nearest *other* training shape: no threshold, nothing to compare with
+        return {"train": len(train), "threshold_queries": 0, "train_median_nearest_chamfer": None}
     q = np.sort(rng.choice(len(train), size=min(queries, len(train)), replace=False))
     d, idx = nearest_references(train.points[q], train.points, k=2, candidates=candidates, coarse_points=128,
                                 progress=False)

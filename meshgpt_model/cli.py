@@ -214,7 +214,7 @@ def train_gpt_cmd(
     seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation before encoding.")] = True,
     augment_draws: Annotated[int, typer.Option(min=0, help="Cycle this many augmentations per mesh (epoch e reuses epoch e - N's) and encode each once: later epochs read cached codes and skip the frozen encoder and the augmentation. For small sets trained many epochs (the mini benchmark); memory about 30 bytes per face and draw. 0: a fresh augmentation every epoch, encoded every time.")] = 0,
-    fine_layers: Annotated[int, typer.Option(min=0, help="0: the paper's flat GPT (every layer over every token). N > 0: hierarchical (not in the paper; meshgpt-pytorch's layout): the preset's layers run over one token per face, N more over each face's tokens; about D times less trunk work per token, whole sequences (no windows). Sampling reads it from the checkpoint.")] = 0,
+    fine_layers: Annotated[Optional[int], typer.Option(min=0, help="0: the paper's flat GPT (every layer over every token). N > 0: hierarchical (not in the paper; meshgpt-pytorch's layout): the preset's layers run over one token per face, N more over each face's tokens; about D times less trunk work per token, whole sequences (no windows). Default: the preset's (flat for tiny and paper). Sampling reads it from the checkpoint.")] = None,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
     log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics rows.")] = 10,
     eval_every: EvalEveryOpt = 0,

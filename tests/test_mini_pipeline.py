@@ -23,9 +23,9 @@ def test_mini_pipeline_runs_resumes_and_summarises(decimated, tmp_path):
     out = tmp_path / "mini"
     # The first three stages are the data pipeline's own (tested elsewhere): reuse the session's
     # decimated sample tree, tokenized with a test split, and mark them done as a rerun would.
-    tokenize_dataset(decimated, out / "tokenized", TokenizeConfig(test_fraction=0.4))
+    tokenize_dataset(decimated, out / "tokenized", TokenizeConfig(test_fraction=0.4, split_seed=1))  # 4 train, 3 test
     splits = [m.split for m in TokenizedDataset(out / "tokenized")]
-    assert "test" in splits and "train" in splits
+    assert splits.count("test") >= 2 and splits.count("train") >= 2  # the split statistics need both
     (out / ".done").mkdir(parents=True)
     for stage in ("sample", "decimate", "tokenize"):
         (out / ".done" / stage).write_text("0")

@@ -256,13 +256,14 @@ def train_gpt(
     progress: bool = True,
     evaluate: bool = True,
     augment_draws: int = 0,
-    fine_layers: int = 0,
+    fine_layers: int | None = None,
 ) -> Trainer:
     """Pretrain (all categories) or fine-tune (``categories`` + ``init_from``) the GPT; with
     ``evaluate``, held-out figures every ``config.eval_every`` steps and at the end
     (:class:`GPTEvaluator`, in ``trainer.result.final``). ``augment_draws`` > 0 cycles that many
     augmentations per mesh and caches their codes (see :class:`MeshGPTRun`). ``fine_layers`` > 0
-    trains the hierarchical GPT (:attr:`GPTConfig.fine_layers`: the preset's layers over face
+    trains the hierarchical GPT, 0 the flat one, None the preset's choice
+    (:attr:`GPTConfig.fine_layers`: the preset's layers over face
     tokens, that many over each face's tokens). ``autoencoder`` may be None for
     ``tokens="coordinates"``: the baseline then takes its bins from the dataset and holds no
     autoencoder (with one given, its levels, and it is kept in the run as before)."""
@@ -278,7 +279,7 @@ def train_gpt(
         gpt_config = base.with_autoencoder(ae.config)
     else:
         gpt_config = base.with_coordinates(ae.config.levels if ae is not None else TokenizedDataset(data).levels)
-    gpt_config = gpt_config.with_fine_layers(fine_layers)
+    gpt_config = gpt_config.with_fine_layers(base.fine_layers if fine_layers is None else fine_layers)
     torch.manual_seed(config.seed)
     model = MeshGPTRun(ae, gpt_config)
     if init_from is not None:
