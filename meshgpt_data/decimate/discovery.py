@@ -248,12 +248,22 @@ def resolve_categories(
     return chosen
 
 
-def _listdir(path: Path) -> tuple[list[str], str]:
-    """Sorted names in ``path``, or ``([], why)`` when it cannot be listed."""
+def _read_folder(path: Path, shown: str) -> tuple[list[str], str]:
+    """Sorted names in ``path``, or ``([], problem)`` when it cannot be listed, or listed but not
+    entered (read permission without search permission: every name in it fails to ``stat``).
+    ``shown``: the folder's name in the problem text."""
     try:
-        return sorted(os.listdir(path)), ""
+        names = sorted(os.listdir(path))
     except OSError as e:
-        return [], e.strerror or str(e)
+        return [], f"cannot list the folder {shown}/: {e.strerror or e}"
+    if names:
+        try:  # lstat needs search permission on the folder only, not on a link's target
+            os.lstat(path / names[0])
+        except PermissionError as e:
+            return [], f"cannot enter the folder {shown}/: {e.strerror}"
+        except OSError:
+            pass  # the entry vanished: the folder itself is fine
+    return names, ""
 
 
 def _discover_shapenet(
@@ -270,14 +280,19 @@ def _discover_shapenet(
         if category_problem(category):  # e.g. a "/" in a taxonomy name: the synset id names it
             category = synset
         progress(len(entries), synset)
-        names, why = _listdir(root / synset)
-        if why:
-            entries.append(ModelEntry(synset, category, synset, f"cannot list the folder {synset}/: {why}", "unreadable"))
+        names, problem = _read_folder(root / synset, synset)
+        if problem:
+            entries.append(ModelEntry(synset, category, synset, problem, "unreadable"))
             continue
         for name in names:
             model_dir = root / synset / name
-            if not model_dir.is_dir():
-                continue
+            try:
+                if not stat.S_ISDIR(os.stat(model_dir).st_mode):
+                    continue
+            except PermissionError:
+                pass  # a symlink into a folder that cannot be entered: recorded below
+            except OSError:
+                continue  # a broken link, or an entry that vanished
             if len(entries) % 1000 == 0:
                 progress(len(entries), synset)
             model_id = f"{synset}/{name}"
@@ -317,8 +332,7 @@ def _walk_meshes(root: Path, progress: DiscoveryProgress) -> tuple[list[Path], l
     links: list[tuple[Path, str]] = []
 
     def folder_entry(rel: str, problem: str, reason: str) -> ModelEntry:
-        parts = rel.split("/")
-        category = parts[0] if len(parts) > 1 else ""
+        category = rel.split("/")[0]  # a top-level folder is the category of what it holds
         return ModelEntry(printable(rel), printable(category), printable(rel), problem, reason)
 
     def walk(folder: Path, rel: str) -> None:
@@ -336,9 +350,9 @@ def _walk_meshes(root: Path, progress: DiscoveryProgress) -> tuple[list[Path], l
             ))
             return
         seen[key] = rel
-        names, why = _listdir(folder)
-        if why:
-            problems.append(folder_entry(rel, f"cannot list the folder {printable(rel)}/: {why}", "unreadable"))
+        names, problem = _read_folder(folder, printable(rel))
+        if problem:
+            problems.append(folder_entry(rel, problem, "unreadable"))
             return
         for name in names:
             path = folder / name
