@@ -444,3 +444,32 @@ def test_a_version_1_dataset_is_read_but_not_resumed(decimated, sample_tree, tmp
     text = " ".join(r.output.split())
     assert r.exit_code == 2 and "format version 1" in text and "--overwrite" in text
     assert "discover:" not in text  # refused before the tree is walked
+
+
+def test_folders_listed_but_not_entered_are_recorded(tmp_path):
+    """A folder with read but no search permission (``chmod 644``) can be listed, but nothing in
+    it can be examined: one ``unreadable`` record, in both layouts, and discovery goes on."""
+    needs_unprivileged()
+    root = shapenet_tree(tmp_path / "shapenet")
+    folder = tmp_path / "plain"
+    for sub in ("ok", "locked", "locked/deeper"):
+        (folder / sub).mkdir(parents=True)
+        (folder / sub / "m.obj").write_text(CUBE_QUADS)
+    locked = [root / "04401088", folder / "locked"]
+    for path in locked:
+        path.chmod(0o644)
+    try:
+        shapenet = plan(root, tmp_path / "o1", "--plan-sample", "0", unprivileged=True)
+        plain = plan(folder, tmp_path / "o2", "--plan-sample", "0", unprivileged=True)
+        chosen = plan(folder, tmp_path / "o2", "--plan-sample", "0", "--category", "locked", unprivileged=True)
+    finally:
+        for path in locked:
+            path.chmod(0o755)
+    assert shapenet["known_rejections"] == {"unreadable": 1}
+    assert shapenet["categories"]["telephone"] == {"models": 1, "reuse": 0, "problem": 1, "to_process": 0}
+    assert shapenet["categories"]["chair"]["to_process"] == 2
+    # one record for the folder, none for the file and the subfolder it hides
+    assert plain["plan"]["models"] == 2 and plain["known_rejections"] == {"unreadable": 1}
+    assert plain["categories"]["locked"] == {"models": 1, "reuse": 0, "problem": 1, "to_process": 0}
+    assert chosen["known_rejections"] == {"unreadable": 1}  # the folder's record is of its category
+
