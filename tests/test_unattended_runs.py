@@ -473,3 +473,21 @@ def test_folders_listed_but_not_entered_are_recorded(tmp_path):
     assert plain["categories"]["locked"] == {"models": 1, "reuse": 0, "problem": 1, "to_process": 0}
     assert chosen["known_rejections"] == {"unreadable": 1}  # the folder's record is of its category
 
+
+def test_a_source_unreadable_when_processed_is_processed_once_readable(tmp_path):
+    """A file discovery can stat but the worker cannot open (no read permission) leaves a result
+    made from no bytes; once readable (chmod keeps size and mtime) it is processed again."""
+    from meshgpt_data.decimate.config import DecimateConfig
+    from meshgpt_data.decimate.discovery import discover
+    from meshgpt_data.decimate.stage import decide
+    from meshgpt_data.formats.results import ModelResult
+
+    (tmp_path / "m.obj").write_text(CUBE_QUADS)
+    entry = discover(tmp_path)[0]
+    failed = ModelResult(entry.id, entry.category, entry.path, "unreadable", "cannot open m.obj: Permission denied",
+                         source_size=entry.size, source_mtime_ns=entry.mtime_ns)
+    assert decide(entry, failed, DecimateConfig(), (), tmp_path) == ("changed", False)
+    (tmp_path / "m.obj").chmod(0)
+    if os.geteuid() != 0:  # still unreadable: reused, not processed on every run
+        assert decide(entry, failed, DecimateConfig(), (), tmp_path) == ("reuse", False)
+

@@ -171,7 +171,8 @@ def decide(
     ``problem``: discovery found it unreadable (recorded again, no worker needed); ``new``: no
     earlier result; ``changed``: the earlier result was made from other bytes (another path,
     size, or SHA-256; a changed mtime alone costs a hash, not a reprocessing), or under another
-    category name; ``retry``: see :func:`retry_reason`; else ``reuse``.
+    category name, or from no bytes at all (the file could not be opened then, and now can);
+    ``retry``: see :func:`retry_reason`; else ``reuse``.
     """
     if entry.problem:
         return "problem", False
@@ -179,13 +180,14 @@ def decide(
         return "new", False
     if previous.source != entry.path or previous.category != entry.category or previous.source_size < 0:
         return "changed", False
-    hashed = False
     if previous.source_size != entry.size:
         return "changed", False
-    if previous.source_mtime_ns != entry.mtime_ns:
-        hashed = True
-        if not previous.source_sha256 or file_sha256(source_root / entry.path) != previous.source_sha256:
-            return "changed", True
+    hashed = previous.source_mtime_ns != entry.mtime_ns
+    # No recorded SHA-256: no bytes were read (e.g. a file without read permission, which stat
+    # alone cannot tell); hash the file now to learn whether it has become readable.
+    if hashed or not previous.source_sha256:
+        if file_sha256(source_root / entry.path) != previous.source_sha256:
+            return "changed", hashed
     if retry_reason(previous, config, retry):
         return "retry", hashed
     return "reuse", hashed
