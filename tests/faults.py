@@ -12,6 +12,8 @@ from meshgpt_data.decimate.worker import process_entry
 CRASH_MARK = "crash"
 HANG_MARK = "hang"
 HOG_MARK = "hog"
+#: A model whose worker kills the run's main process (SIGKILL), as a lost machine would.
+KILL_RUN_MARK = "killrun"
 #: What a "hog" model asks for: more than a 3 GiB worker cap, far less than the machine has (and
 #: never touched, so without a cap it costs address space, not memory).
 HOG_BYTES = 6 << 30
@@ -27,6 +29,13 @@ def faulty(entry, source_root, config):
 
         hog = np.empty(HOG_BYTES, np.uint8)  # a runaway allocation
         del hog
+    return process_entry(entry, source_root, config)
+
+
+def kill_run(entry, source_root, config):
+    if KILL_RUN_MARK in entry.id:
+        os.kill(os.getppid(), signal.SIGKILL)  # the worker's parent is the run's main process
+        time.sleep(3600)
     return process_entry(entry, source_root, config)
 
 

@@ -491,3 +491,48 @@ def test_a_source_unreadable_when_processed_is_processed_once_readable(tmp_path)
     if os.geteuid() != 0:  # still unreadable: reused, not processed on every run
         assert decide(entry, failed, DecimateConfig(), (), tmp_path) == ("reuse", False)
 
+
+
+def test_kill_9_during_an_incremental_run_then_rerun_equals_fresh(tmp_path):
+    """An added model shifts every shard: the run carries the reused models over into staging,
+    writes the shards made only of them, and is killed (SIGKILL, main process) while the new
+    model is processed. With the added model gone again, the rerun needs no worker and gives
+    the first run's dataset, array for array (the model killed in flight left no record)."""
+    src = tiny_tree(tmp_path / "src")
+    (src / "c" / "slow.obj").write_text(CUBE_QUADS)  # nothing slow needed here
+    ref = tmp_path / "ref"
+    decimate(src, ref)
+    out = tmp_path / "ds"
+    shutil.copytree(ref, out)
+    (src / "a" / "a_killrun.obj").write_text(CUBE_QUADS)  # first in id order
+    script = (
+        "import sys; sys.path.insert(0, sys.argv[1]);"
+        "from faults import kill_run;"
+        "from meshgpt_data.decimate.config import DecimateConfig;"
+        "from meshgpt_data.decimate.stage import decimate_tree;"
+        "config = DecimateConfig(angles=(1.0, 30.0), hausdorff_samples=200, shard_size=2, up_axis='z');"
+        "decimate_tree(sys.argv[2], sys.argv[3], config, workers=1, worker_fn=kill_run)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script, str(Path(__file__).parent), str(src), str(out)],
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        proc.wait(timeout=120)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the orphaned worker
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read()
+    index = json.loads((out / "index.json").read_text())
+    # shards 1 and 2 (reused models only) are written; a/cube waits in staging for shard 0
+    assert [s["name"] for s in index["shards"]] == ["shard-00001", "shard-00002"] and not index["complete"]
+    assert (out / "staging" / fmt.staged_name("a/cube")).is_file()
+    (src / "a" / "a_killrun.obj").unlink()
+    report, _ = decimate(src, out)
+    assert report["processed"] == 0 and report["resumed"] == 5 and report["removed_ids"] == []
+    assert_same_dataset(out, ref)
+    # a staged file torn by kill -9 mid-write (its temporary name) goes when the dataset is opened
+    from meshgpt_data.formats.writer import DatasetDir
+
+    (out / "staging").mkdir(exist_ok=True)
+    torn = out / "staging" / f".{fmt.staged_name('a/cube')}.x1y2.tmp"
+    torn.write_bytes(b"half")
+    DatasetDir(out, json.loads((out / "index.json").read_text())).close()
+    assert not torn.exists()

@@ -245,6 +245,7 @@ class DatasetDir:
                 f"the inputs differ from those of the run that wrote {out}; "
                 "use another --out, or pass --overwrite"
             )
+
     def __init__(
         self,
         out: Path,
@@ -272,7 +273,7 @@ class DatasetDir:
             (out / name).mkdir(exist_ok=True)
         for stale in (out / SHARDS_DIR).glob(".shard-*.tmp"):
             shutil.rmtree(stale, ignore_errors=True)
-        for stale in (out / STAGING_DIR).glob("*/.*.tmp"):
+        for stale in (out / STAGING_DIR).glob(".*.tmp"):  # a staged file torn by kill -9
             stale.unlink(missing_ok=True)
         self.save()
 
@@ -291,7 +292,6 @@ class DatasetDir:
         index = read_index(out, fresh["format"])
         self.check_resumable(out, index, fresh, self.same_plan, self.free_keys)
         return index
-
 
     def save(self) -> None:
         self.index["shards"].sort(key=lambda s: s["name"])
