@@ -293,7 +293,9 @@ def test_plan_writes_nothing_counts_and_estimates(tmp_path):
     (src / "a" / "cube.obj").write_text(CUBE_QUADS + "f 1 2 3\n")
     report = plan(src, out, "--plan-sample", "0")
     assert report["plan"]["reused"] == 2 and report["plan"]["new"] == 2 and report["plan"]["changed"] == 1
-    assert report["estimate"] is None
+    assert report["estimate"] is None and report["refusal"] == ""
+    refused = plan(src, out, "--plan-sample", "0", "--delta", "0.02")  # what the run would say
+    assert "different config (delta differ)" in refused["refusal"] and refused["plan"]["reused"] == 0
     r = runner.invoke(app, ["decimate", str(src), "--out", str(out), *QUICK, "--plan", "--plan-sample", "0"])
     assert r.exit_code == 0 and "2 done earlier" in r.output and "to process" in r.output
 

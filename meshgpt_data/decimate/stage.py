@@ -345,6 +345,47 @@ def _discover(source: Path, config: DecimateConfig, progress) -> list[ModelEntry
     return entries
 
 
+def dataset_index(source: Path, config: DecimateConfig, entries: list[ModelEntry]) -> dict:
+    """The index a run of ``config`` over ``entries`` (discovered under ``source``) starts from."""
+    return {
+        "format": fmt.FORMAT_NAME,
+        "version": fmt.FORMAT_VERSION,
+        "stage": "decimate",
+        "source_root": str(source.resolve()),
+        "config": config.dataset_dict(),
+        "provenance": {
+            "versions": _versions(),
+            "blender_dissolve": {
+                "operator": "bmesh.ops.dissolve_limit",
+                "delimit": list(config.delimit),
+                "use_dissolve_boundaries": config.use_dissolve_boundaries,
+                "triangulate": "bmesh.ops.triangulate",
+                "quad_method": config.quad_method,
+                "ngon_method": config.ngon_method,
+            },
+            "orientation": "source winding made consistent per patch (the winding of more "
+            "area wins) when reorient_source; each face of a stored decimated variant is "
+            "reversed where the nearest source faces (Blender BVH, 4 points per face) face "
+            "the other way; faces over double-sided source keep their winding",
+            "hausdorff": {
+                "library": "pymeshlab get_hausdorff_distance, both directions",
+                "sampling": "every vertex + hausdorff_samples points (half on edges, "
+                "half on faces) per direction, seeded",
+                "maxdist": "uncapped (100% of the bbox diagonal)",
+            },
+            "selection": (
+                "largest distance < delta (ties: fewer faces); original (angle 0) as "
+                "fallback; kept if selected has <= max_faces faces"
+                if config.selection == "paper" else
+                "largest distance < delta among the variants with <= max_faces faces (ties: "
+                "fewer faces); original (angle 0) as fallback; rejected if none fits"
+            ),
+        },
+        "plan_digest": plan_digest(entries, config),
+        "discovered": len(entries),
+    }
+
+
 class _Run:
     """State of one decimate run over an output directory (holds its lock)."""
 
@@ -386,44 +427,7 @@ class _Run:
         self.dir.save()
 
     def _fresh_index(self) -> dict:
-        config = self.config
-        return {
-            "format": fmt.FORMAT_NAME,
-            "version": fmt.FORMAT_VERSION,
-            "stage": "decimate",
-            "source_root": str(self.source.resolve()),
-            "config": config.dataset_dict(),
-            "provenance": {
-                "versions": _versions(),
-                "blender_dissolve": {
-                    "operator": "bmesh.ops.dissolve_limit",
-                    "delimit": list(config.delimit),
-                    "use_dissolve_boundaries": config.use_dissolve_boundaries,
-                    "triangulate": "bmesh.ops.triangulate",
-                    "quad_method": config.quad_method,
-                    "ngon_method": config.ngon_method,
-                },
-                "orientation": "source winding made consistent per patch (the winding of more "
-                "area wins) when reorient_source; each face of a stored decimated variant is "
-                "reversed where the nearest source faces (Blender BVH, 4 points per face) face "
-                "the other way; faces over double-sided source keep their winding",
-                "hausdorff": {
-                    "library": "pymeshlab get_hausdorff_distance, both directions",
-                    "sampling": "every vertex + hausdorff_samples points (half on edges, "
-                    "half on faces) per direction, seeded",
-                    "maxdist": "uncapped (100% of the bbox diagonal)",
-                },
-                "selection": (
-                    "largest distance < delta (ties: fewer faces); original (angle 0) as "
-                    "fallback; kept if selected has <= max_faces faces"
-                    if config.selection == "paper" else
-                    "largest distance < delta among the variants with <= max_faces faces (ties: "
-                    "fewer faces); original (angle 0) as fallback; rejected if none fits"
-                ),
-            },
-            "plan_digest": plan_digest(self.entries, config),
-            "discovered": len(self.entries),
-        }
+        return dataset_index(self.source, self.config, self.entries)
 
     def record_worker_versions(self, versions: dict) -> None:
         """What the workers actually loaded (bpy reports Blender's own version string)."""
@@ -723,25 +727,14 @@ def plan_tree(
     previous: dict[str, _Previous] = {}
     members: dict[str, list[str]] = {}
     refusal = ""
-    if (out / fmt.INDEX_FILE).is_file():
-        try:
+    fresh = dataset_index(source, config, entries)
+    try:  # the checks of a run, without its lock
+        if DatasetDir.check(out, fresh):
             index = fmt.read_index(out)
-        except fmt.FormatError as e:
-            index, refusal = {}, f"--out {out}: {e}"
-        if index and index.get("format") != fmt.FORMAT_NAME:
-            refusal = f"--out {out} holds a {index.get('format')} dataset"
-        elif index and index.get("version") != fmt.FORMAT_VERSION:
-            refusal = f"--out {out} is of format version {index.get('version')} and cannot be resumed"
-        elif index:
-            old = {k: v for k, v in index.get("config", {}).items() if k not in MODEL_SELECTION}
-            new = {k: v for k, v in config.dataset_dict().items() if k not in MODEL_SELECTION}
-            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-            if diff:
-                refusal = f"{out} was written with a different config ({', '.join(diff)} differ)"
-            else:
-                previous, members = load_previous(out, index)
-    elif out.exists() and any(p.name != ".lock" for p in out.iterdir()):
-        refusal = f"--out {out} exists, is not empty and is not a meshgpt dataset"
+            DatasetDir.check_resumable(out, index, fresh, False, MODEL_SELECTION)
+            previous, members = load_previous(out, index)
+    except OutputError as e:
+        refusal = str(e)
     plan = make_plan(entries, config, previous, members, tuple(retry), source)
 
     categories: dict[str, dict] = {}
