@@ -377,13 +377,14 @@ def quantization_defects(vertices, faces, levels: int = DEFAULT_LEVELS) -> dict[
 
 
 def quantize_mesh(
-    vertices, faces, levels: int = DEFAULT_LEVELS, drop: tuple[str, ...] = ()
+    vertices, faces, levels: int = DEFAULT_LEVELS, drop: tuple[str, ...] = (), defects: dict | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Discretize a canonical-frame mesh and put it in canonical order.
 
     ``order_mesh(discretize(vertices, levels), faces)``; see those two functions. ``drop`` names
-    :data:`FACE_DEFECTS` to remove first (see :func:`quantization_defects`); by default every
-    face with three distinct discretized vertices is kept.
+    :data:`FACE_DEFECTS` to remove first (see :func:`quantization_defects`; ``defects``: its
+    result for these arguments, if the caller has it already); by default every face with three
+    distinct discretized vertices is kept.
 
     Parameters
     ----------
@@ -407,7 +408,8 @@ def quantize_mesh(
         unknown = set(drop) - set(FACE_DEFECTS)
         if unknown:
             raise ValueError(f"drop: unknown defects {sorted(unknown)}; known: {', '.join(FACE_DEFECTS)}")
-        defects = quantization_defects(vertices, faces, levels)
+        if defects is None:
+            defects = quantization_defects(vertices, faces, levels)
         bad = np.zeros(len(faces), dtype=bool)
         for name in drop:
             bad |= defects[name]

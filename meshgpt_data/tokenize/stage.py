@@ -158,7 +158,7 @@ def tokenize_shard(shard: Shard, config: TokenizeConfig) -> tuple[dict[str, np.n
         meshes = []
         for v in model.variants:
             defects = quantization_defects(v.vertices, v.faces, config.levels)
-            q, f = quantize_mesh(v.vertices, v.faces, config.levels, config.drop_faces)
+            q, f = quantize_mesh(v.vertices, v.faces, config.levels, config.drop_faces, defects)
             reason = ""
             if len(f) == 0:
                 reason = "empty"
