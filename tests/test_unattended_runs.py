@@ -422,6 +422,14 @@ def test_tokenize_counts_and_drops_spoiled_faces(decimated, tmp_path):
         assert np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]).any(axis=1).all()  # no zero-area face left
     index = json.loads((tmp_path / "drop" / "index.json").read_text())
     assert index["config"]["drop_faces"] == ["flipped", "zero_area"]
+    # the training loader's augmented draws (discretized again from the float meshes) follow it
+    from meshgpt_model.train.data import MeshTokenDataset
+
+    loader = MeshTokenDataset(tmp_path / "drop", variant="all", augment=True)
+    for i in range(len(loader)):
+        item = loader[i]
+        t = item["vertices"][item["faces"]]
+        assert np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]).any(axis=1).all(), i
     r = runner.invoke(app, ["stats", str(tmp_path / "keep")])
     assert r.exit_code == 0 and "zero-area" in r.output
     r = runner.invoke(app, ["tokenize", str(decimated), "--out", str(tmp_path / "x"), "--drop-faces", "holes"])

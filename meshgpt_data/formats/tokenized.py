@@ -169,6 +169,8 @@ class TokenizedDataset:
         self.cache = ShardCache(cache_bytes)
         self.index = read_index(self.path, TOKENIZED_FORMAT_NAME)
         self.levels = int(self.index["config"]["levels"])
+        #: The spoiled faces tokenize left out (``drop_faces``); augmented draws leave them out too.
+        self.drop_faces: tuple[str, ...] = tuple(self.index["config"].get("drop_faces", ()))
         self._shards: list[Shard] = []
         ids, categories, splits, first, count, kinds, mesh_shard, mesh_local = [], [], [], [], [], [], [], []
         n_meshes = 0

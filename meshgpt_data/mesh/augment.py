@@ -44,7 +44,10 @@ def augmented_tokens(
     faces: np.ndarray,
     rng: np.random.Generator,
     levels: int = DEFAULT_LEVELS,
+    drop: tuple[str, ...] = (),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Augment a float mesh and bring it to canonical tokens: ``(vertices, faces, adjacency)``."""
-    q, f = quantize_mesh(augment_vertices(vertices, rng), faces, levels)
+    """Augment a float mesh and bring it to canonical tokens: ``(vertices, faces, adjacency)``.
+    ``drop``: the spoiled faces to leave out, as the tokenized dataset's ``drop_faces``
+    (:func:`~meshgpt_data.mesh.quantize.quantize_mesh`)."""
+    q, f = quantize_mesh(augment_vertices(vertices, rng), faces, levels, drop)
     return q, f, face_adjacency(f)

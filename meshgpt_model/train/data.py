@@ -98,7 +98,7 @@ class MeshTokenDataset(Dataset):
         rng = np.random.default_rng((self.seed, epoch, i))
         start, stop = self.data.model_mesh_range(i)
         mesh = self.data.mesh(int(rng.integers(start, stop)))
-        return augmented_tokens(mesh.float_vertices, mesh.float_faces, rng, self.data.levels)
+        return augmented_tokens(mesh.float_vertices, mesh.float_faces, rng, self.data.levels, self.data.drop_faces)
 
 
 def batch_item(batch: dict, b: int) -> dict:
