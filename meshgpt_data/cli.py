@@ -201,7 +201,7 @@ def decimate(
     shard_size: Annotated[int, typer.Option(min=1, help="Models per shard.")] = 256,
     timeout: Annotated[float, typer.Option(min=1, help="Seconds per model before it is recorded as 'timeout'.")] = 300.0,
     max_source_faces: Annotated[int, typer.Option(min=0, help="Reject source files with more faces than this as 'too_large', before Blender (0: no limit).")] = 100_000,
-    worker_memory: Annotated[str, typer.Option(help="Address-space cap per worker process (RLIMIT_AS), e.g. 8G, 4096M; a model that exceeds it is 'crashed'. 0: no cap.")] = "8G",
+    worker_memory: Annotated[str, typer.Option(help="Address-space cap per worker process (RLIMIT_AS), e.g. 8G, 4096M; a model that exceeds it is 'worker_memory' (or 'crashed' when Blender aborts), retried by a rerun with a larger cap. 0: no cap.")] = "8G",
     workers: Annotated[Optional[int], typer.Option(min=1, help="Worker processes (default: all cores).")] = None,
     ray: Annotated[Optional[str], typer.Option("--ray", help="Run on an existing Ray cluster at this address (e.g. 'auto', 'host:6379').")] = None,
     select: Annotated[str, typer.Option("--select", help="Selection rule: 'paper' (the largest Hausdorff distance below --delta, then drop models over --max-faces) or 'within-limit' (the largest distance below --delta among the variants with at most --max-faces faces).")] = "paper",
@@ -290,7 +290,7 @@ def _decimate_plan(src, out, config, workers, retry, sample, as_json, progress, 
     from .decimate.stage import DecimateError, plan_tree
     from .toolkit.progress import LineProgress, duration, plan_text
 
-    hook = LineProgress(err, log_every if progress else 0.0, "plan") if progress else None
+    hook = LineProgress(err, log_every, "plan") if progress else None
     try:
         with user_errors(out), sigterm_stops():
             report = plan_tree(src, out, config, workers=workers, retry=retry, sample=sample, progress=hook)

@@ -129,8 +129,11 @@ def outcome(entry: ModelEntry, future: Future, timeout: float, memory: int = 0) 
         where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
         detail = f"{type(e).__name__}: {e}{where}"
         if isinstance(e, MemoryError):
-            cap = f"the worker memory cap of {memory_text(memory)}" if memory else "memory"
-            detail = f"out of memory: the model needs more than {cap} ({detail}); raise --worker-memory"
+            if memory:
+                detail = (f"out of memory: the model needs more than the worker memory cap of "
+                          f"{memory_text(memory)} ({detail}); raise --worker-memory")
+            else:
+                detail = f"out of memory: the machine had no more for the worker (no cap; {detail})"
             return ModelResult(entry.id, entry.category, entry.path, "worker_memory", detail)
         return ModelResult(entry.id, entry.category, entry.path, "crashed", detail)
 
