@@ -293,7 +293,9 @@ def test_plan_writes_nothing_counts_and_estimates(tmp_path):
     (src / "a" / "cube.obj").write_text(CUBE_QUADS + "f 1 2 3\n")
     report = plan(src, out, "--plan-sample", "0")
     assert report["plan"]["reused"] == 2 and report["plan"]["new"] == 2 and report["plan"]["changed"] == 1
-    assert report["estimate"] is None
+    assert report["estimate"] is None and report["refusal"] == ""
+    refused = plan(src, out, "--plan-sample", "0", "--delta", "0.02")  # what the run would say
+    assert "different config (delta differ)" in refused["refusal"] and refused["plan"]["reused"] == 0
     r = runner.invoke(app, ["decimate", str(src), "--out", str(out), *QUICK, "--plan", "--plan-sample", "0"])
     assert r.exit_code == 0 and "2 done earlier" in r.output and "to process" in r.output
 
@@ -420,6 +422,14 @@ def test_tokenize_counts_and_drops_spoiled_faces(decimated, tmp_path):
         assert np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]).any(axis=1).all()  # no zero-area face left
     index = json.loads((tmp_path / "drop" / "index.json").read_text())
     assert index["config"]["drop_faces"] == ["flipped", "zero_area"]
+    # the training loader's augmented draws (discretized again from the float meshes) follow it
+    from meshgpt_model.train.data import MeshTokenDataset
+
+    loader = MeshTokenDataset(tmp_path / "drop", variant="all", augment=True)
+    for i in range(len(loader)):
+        item = loader[i]
+        t = item["vertices"][item["faces"]]
+        assert np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]).any(axis=1).all(), i
     r = runner.invoke(app, ["stats", str(tmp_path / "keep")])
     assert r.exit_code == 0 and "zero-area" in r.output
     r = runner.invoke(app, ["tokenize", str(decimated), "--out", str(tmp_path / "x"), "--drop-faces", "holes"])
@@ -444,3 +454,95 @@ def test_a_version_1_dataset_is_read_but_not_resumed(decimated, sample_tree, tmp
     text = " ".join(r.output.split())
     assert r.exit_code == 2 and "format version 1" in text and "--overwrite" in text
     assert "discover:" not in text  # refused before the tree is walked
+
+
+def test_folders_listed_but_not_entered_are_recorded(tmp_path):
+    """A folder with read but no search permission (``chmod 644``) can be listed, but nothing in
+    it can be examined: one ``unreadable`` record, in both layouts, and discovery goes on."""
+    needs_unprivileged()
+    root = shapenet_tree(tmp_path / "shapenet")
+    folder = tmp_path / "plain"
+    for sub in ("ok", "locked", "locked/deeper"):
+        (folder / sub).mkdir(parents=True)
+        (folder / sub / "m.obj").write_text(CUBE_QUADS)
+    locked = [root / "04401088", folder / "locked"]
+    for path in locked:
+        path.chmod(0o644)
+    try:
+        shapenet = plan(root, tmp_path / "o1", "--plan-sample", "0", unprivileged=True)
+        plain = plan(folder, tmp_path / "o2", "--plan-sample", "0", unprivileged=True)
+        chosen = plan(folder, tmp_path / "o2", "--plan-sample", "0", "--category", "locked", unprivileged=True)
+    finally:
+        for path in locked:
+            path.chmod(0o755)
+    assert shapenet["known_rejections"] == {"unreadable": 1}
+    assert shapenet["categories"]["telephone"] == {"models": 1, "reuse": 0, "problem": 1, "to_process": 0}
+    assert shapenet["categories"]["chair"]["to_process"] == 2
+    # one record for the folder, none for the file and the subfolder it hides
+    assert plain["plan"]["models"] == 2 and plain["known_rejections"] == {"unreadable": 1}
+    assert plain["categories"]["locked"] == {"models": 1, "reuse": 0, "problem": 1, "to_process": 0}
+    assert chosen["known_rejections"] == {"unreadable": 1}  # the folder's record is of its category
+
+
+def test_a_source_unreadable_when_processed_is_processed_once_readable(tmp_path):
+    """A file discovery can stat but the worker cannot open (no read permission) leaves a result
+    made from no bytes; once readable (chmod keeps size and mtime) it is processed again."""
+    from meshgpt_data.decimate.config import DecimateConfig
+    from meshgpt_data.decimate.discovery import discover
+    from meshgpt_data.decimate.stage import decide
+    from meshgpt_data.formats.results import ModelResult
+
+    (tmp_path / "m.obj").write_text(CUBE_QUADS)
+    entry = discover(tmp_path)[0]
+    failed = ModelResult(entry.id, entry.category, entry.path, "unreadable", "cannot open m.obj: Permission denied",
+                         source_size=entry.size, source_mtime_ns=entry.mtime_ns)
+    assert decide(entry, failed, DecimateConfig(), (), tmp_path) == ("changed", False)
+    (tmp_path / "m.obj").chmod(0)
+    if os.geteuid() != 0:  # still unreadable: reused, not processed on every run
+        assert decide(entry, failed, DecimateConfig(), (), tmp_path) == ("reuse", False)
+
+
+
+def test_kill_9_during_an_incremental_run_then_rerun_equals_fresh(tmp_path):
+    """An added model shifts every shard: the run carries the reused models over into staging,
+    writes the shards made only of them, and is killed (SIGKILL, main process) while the new
+    model is processed. With the added model gone again, the rerun needs no worker and gives
+    the first run's dataset, array for array (the model killed in flight left no record)."""
+    src = tiny_tree(tmp_path / "src")
+    (src / "c" / "slow.obj").write_text(CUBE_QUADS)  # nothing slow needed here
+    ref = tmp_path / "ref"
+    decimate(src, ref)
+    out = tmp_path / "ds"
+    shutil.copytree(ref, out)
+    (src / "a" / "a_killrun.obj").write_text(CUBE_QUADS)  # first in id order
+    script = (
+        "import sys; sys.path.insert(0, sys.argv[1]);"
+        "from faults import kill_run;"
+        "from meshgpt_data.decimate.config import DecimateConfig;"
+        "from meshgpt_data.decimate.stage import decimate_tree;"
+        "config = DecimateConfig(angles=(1.0, 30.0), hausdorff_samples=200, shard_size=2, up_axis='z');"
+        "decimate_tree(sys.argv[2], sys.argv[3], config, workers=1, worker_fn=kill_run)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script, str(Path(__file__).parent), str(src), str(out)],
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        proc.wait(timeout=120)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the orphaned worker
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read()
+    index = json.loads((out / "index.json").read_text())
+    # shards 1 and 2 (reused models only) are written; a/cube waits in staging for shard 0
+    assert [s["name"] for s in index["shards"]] == ["shard-00001", "shard-00002"] and not index["complete"]
+    assert (out / "staging" / fmt.staged_name("a/cube")).is_file()
+    (src / "a" / "a_killrun.obj").unlink()
+    report, _ = decimate(src, out)
+    assert report["processed"] == 0 and report["resumed"] == 5 and report["removed_ids"] == []
+    assert_same_dataset(out, ref)
+    # a staged file torn by kill -9 mid-write (its temporary name) goes when the dataset is opened
+    from meshgpt_data.formats.writer import DatasetDir
+
+    (out / "staging").mkdir(exist_ok=True)
+    torn = out / "staging" / f".{fmt.staged_name('a/cube')}.x1y2.tmp"
+    torn.write_bytes(b"half")
+    DatasetDir(out, json.loads((out / "index.json").read_text())).close()
+    assert not torn.exists()
