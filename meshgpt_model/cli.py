@@ -1,21 +1,26 @@
 """The ``meshgpt-model`` command line: train, sample, complete, evaluate, render, plot.
 
 Each command parses its options, calls one library function and reports; heavy imports (torch,
-bpy) happen inside the commands so that ``--help`` is instant."""
+bpy) happen inside the commands so that ``--help`` is instant, and every check that needs no
+model (a choice, a device name, the kind of a run directory, a run about to be overwritten) is
+answered before them (``bench/cli_latency.py`` times it)."""
 
 from __future__ import annotations
 
 import json
+import re
+import signal
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
-app = typer.Typer(
+from meshgpt_data.toolkit.cli_help import App, counted
+
+app = App(
     name="meshgpt-model",
     help="Train and use MeshGPT models on datasets written by meshgpt-data.",
-    no_args_is_help=True,
-    add_completion=False,
 )
 
 
@@ -40,96 +45,144 @@ def main() -> None:
     """Train and use MeshGPT models."""
 
 
-train_app = typer.Typer(help="Train a model.", no_args_is_help=True)
-evaluate_app = typer.Typer(help="Evaluate a trained model.", no_args_is_help=True)
+train_app = App(help="Train the autoencoder, then the GPT on its codes.")
+evaluate_app = App(help="Evaluate a trained model or generated meshes.")
 app.add_typer(train_app, name="train")
 app.add_typer(evaluate_app, name="evaluate")
 from .evaluate.study.cli import study_app  # noqa: E402  (light: torch and Flask load inside the commands)
 
 app.add_typer(study_app, name="study")
 
-DataOpt = Annotated[Path, typer.Option("--data", exists=True, file_okay=False, help="A tokenized dataset (meshgpt-data tokenize).")]
-RunArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A training run directory (or its checkpoint/).")]
-DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when available), cpu, cuda or cuda:N.")]
-PrecisionOpt = Annotated[str, typer.Option(help="bf16 (autocast; batch norms, quantizer and losses stay fp32), fp32, or auto: bf16 on CUDA, fp32 on CPU.")]
-WorkersOpt = Annotated[int, typer.Option(min=0, help="DataLoader worker processes building (augmenting) batches, persistent, pinned memory on CUDA; 0: in the main process. Same batches either way; may change on --resume.")]
-CompileOpt = Annotated[bool, typer.Option(help="torch.compile the model's dense parts (first steps are slow while it compiles); falls back to eager with a warning where compile is unavailable.")]
+def _device(value: str) -> str:
+    """``--device``: checked here, before torch loads (a typo is answered at once)."""
+    if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", value):
+        raise typer.BadParameter(f"{value!r} is not one of auto, cpu, cuda, cuda:N (N a GPU number)")
+    return value
 
+
+def _fail(message: str, code: int = 2) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def _require(run: Path, kind: str, command: str) -> None:
+    """A one-line error (exit 2) unless ``run`` holds a checkpoint of ``kind``; reads JSON only."""
+    from .train.runs import RunError, require_run
+
+    try:
+        require_run(run, kind, command)
+    except RunError as e:
+        _fail(str(e))
+
+
+def _prepare_out(out: Path, kind: str, resume: bool, overwrite: bool) -> None:
+    """``train``'s run protection, before the heavy imports (the library checks it again)."""
+    from .train.runs import RunError, prepare_out
+
+    try:
+        if resume or not overwrite:  # --overwrite clears the run in the library, after every other check
+            prepare_out(out, kind, resume=resume, overwrite=False)
+    except RunError as e:
+        _fail(str(e))
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that sampling stops as on Ctrl-C."""
+
+    signum = 15
+
+
+@contextmanager
+def _sigterm_stops():
+    def handler(signum, frame):
+        raise Terminated()
+
+    before = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+DataOpt = Annotated[Path, typer.Option("--data", exists=True, file_okay=False, help="A tokenized dataset (meshgpt-data tokenize).")]
+RunArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="RUN", help="A training run directory (or its checkpoint/).")]
+DeviceOpt = Annotated[str, typer.Option(callback=_device, metavar="<auto|cpu|cuda|cuda:N>", help="Where to run; auto: CUDA when available.")]
+PrecisionOpt = Annotated[Literal["auto", "bf16", "fp32"], typer.Option(help="auto: bf16 on CUDA, fp32 on CPU. bf16 is autocast; batch norms, quantizer and losses stay fp32.")]
+WorkersOpt = Annotated[int, typer.Option(min=0, help="DataLoader worker processes that build the batches (0: in this process). The batches are the same either way.")]
+CompileOpt = Annotated[bool, typer.Option("--compile", help="torch.compile the model's dense parts; the first steps are slow while it compiles. Falls back to eager with a warning where compile is unavailable.")]
+ProgressOpt = Annotated[bool, typer.Option(help="Progress on stderr: a live line on a terminal, else a line every --progress-every seconds.")]
+ProgressEveryOpt = Annotated[float, typer.Option(min=0.0, metavar="SECONDS", help="Without a terminal: seconds between progress lines (0: only the first and the last).")]
 
 LrOpt = Annotated[Optional[float], typer.Option(help="Peak AdamW learning rate (default: the preset's; paper 1e-4).")]
-WarmupOpt = Annotated[Optional[int], typer.Option(min=0, help="Linear warm-up steps (default: the preset's; paper preset 2000, the authors' code).")]
-ScheduleOpt = Annotated[Optional[str], typer.Option(help="After warm-up: constant or cosine (to --min-lr at --max-steps). Default: the preset's (paper: cosine).")]
-MinLrOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Floor of the cosine decay (default: the preset's; paper preset 6e-5, the authors' code).")]
-WeightDecayOpt = Annotated[Optional[float], typer.Option(min=0.0, help="AdamW weight decay of weight matrices; biases, norms and embeddings get none (default: the preset's; paper preset 0.1).")]
-MergeOpt = Annotated[float, typer.Option(min=0.0, help="Merge decoded vertices closer than this fraction of the bounding-box diagonal (the authors' 0.01, about two bins; 0: weld equal bins only).")]
+WarmupOpt = Annotated[Optional[int], typer.Option(min=0, help="Linear warm-up steps (default: the preset's; paper 2000, the authors' value).")]
+ScheduleOpt = Annotated[Optional[Literal["constant", "cosine"]], typer.Option(help="The rate after warm-up; cosine decays to --min-lr at the run's end. Default: the preset's (paper: cosine).")]
+MinLrOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Floor of the cosine decay (default: the preset's; paper 6e-5).")]
+WeightDecayOpt = Annotated[Optional[float], typer.Option(min=0.0, help="AdamW weight decay of the weight matrices (default: the preset's; paper 0.1).")]
+MergeOpt = Annotated[float, typer.Option(min=0.0, metavar="FRACTION", help="Merge decoded vertices closer than this fraction of the bounding-box diagonal (the authors' 0.01, about two bins; 0: equal bins only).")]
 
 
 def _train_config(model: str, preset: str, **options):
     from .train.loop import train_config
 
-    if options.get("schedule") not in (None, "constant", "cosine"):
-        _fail("--schedule must be constant or cosine")
     try:
         return train_config(model, preset, **options)
     except ValueError as e:
         _fail(str(e))
 
 
-def _precision(precision: str) -> str:
-    if precision not in ("auto", "bf16", "fp32"):
-        _fail("--precision must be auto, bf16 or fp32")
-    return precision
-
-
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
-
-
-MaxStepsOpt = Annotated[Optional[int], typer.Option(min=1, help="Optimizer steps (default 1000; or give --epochs).")]
+MaxStepsOpt = Annotated[Optional[int], typer.Option(min=1, help="Optimizer steps (default 1000, or none with --time-limit alone).")]
 EpochsOpt = Annotated[Optional[int], typer.Option(min=1, help="Train this many passes over the training meshes instead of --max-steps.")]
-TimeLimitOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Minutes of wall clock for this invocation: stop cleanly after the last step that fits, write a checkpoint; continue later with --resume.")]
-EvalEveryOpt = Annotated[int, typer.Option(min=0, help="Steps between held-out evaluations (test split + first training meshes, un-augmented) written to metrics.csv; 0: only at the end.")]
-EvaluateOpt = Annotated[bool, typer.Option(help="Evaluate on the test split (and the first training meshes) at the end and every --eval-every steps.")]
-BatchSizeOpt = Annotated[Optional[int], typer.Option(min=1, help="Meshes per micro-batch per process (default: the preset's; meshgpt_model.train.loop.TRAIN_PRESETS).")]
-GradAccumOpt = Annotated[Optional[int], typer.Option(min=1, help="Micro-batches per step (effective batch = batch-size x grad-accum x GPUs; paper: 64; default: the preset's).")]
+TimeLimitOpt = Annotated[Optional[float], typer.Option(min=0.0, metavar="MINUTES", help="Alone: train for this long in all (a cosine decays over it; --resume gets what is left). With --max-steps or --epochs: stop this invocation after the last step that fits.")]
+EvalEveryOpt = Annotated[int, typer.Option(min=0, help="Steps between held-out evaluations written to metrics.csv (0: only at the end).")]
+EvaluateOpt = Annotated[bool, typer.Option(help="Evaluate on the test split and the first training meshes, un-augmented, at the end and every --eval-every steps.")]
+BatchSizeOpt = Annotated[Optional[int], typer.Option(min=1, help="Meshes per micro-batch per process (default: the preset's).")]
+GradAccumOpt = Annotated[Optional[int], typer.Option(min=1, help="Micro-batches per optimizer step (default: the preset's). The effective batch is batch-size x grad-accum x GPUs; the paper's is 64.")]
+ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --out where it stopped.")]
+OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Replace the run in --out (its checkpoint, metrics and logs) with a new one.")]
 
 
 def _run_length(max_steps, epochs, time_limit, eval_every) -> dict:
-    """The run-length options of a train command, as TrainConfig fields."""
+    """The run-length options of a train command, as TrainConfig fields: ``--time-limit``
+    alone is the run's length (no step cap)."""
     if max_steps is not None and epochs is not None:
         _fail("give --max-steps or --epochs, not both")
+    if time_limit and max_steps is None and epochs is None:
+        max_steps = 0
     return {"max_steps": max_steps, "epochs": epochs, "time_limit": time_limit, "eval_every": eval_every}
 
 
 def _report(trainer) -> None:
     """Final figures on stderr; exit 128 + signal number after a SIGINT / SIGTERM."""
+    from .train.progress import duration
+
     if not trainer.dist.main:
         return
-    result = trainer.result
-    typer.echo(f"trained to step {trainer.step} ({result.stopped}, {result.seconds:.0f} s); "
+    result, cfg = trainer.result, trainer.config
+    budget = cfg.time_budget and result.stopped == "time_limit"
+    why = f"its --time-limit of {cfg.time_limit:g} minutes" if budget else result.stopped.replace("_", " ")
+    typer.echo(f"trained to step {trainer.step:,} ({why}; {duration(result.seconds)} in this run); "
                f"checkpoint {trainer.checkpoint_dir}", err=True)
     if result.final:
         typer.echo("final: " + ", ".join(f"{k} {v:.4f}" for k, v in result.final.items()), err=True)
-    if result.stopped != "max_steps":
-        typer.echo("continue with the same command and --resume", err=True)
+    if result.stopped not in ("max_steps",) and not budget:
+        typer.echo("continue it with the same command and --resume", err=True)
     if result.signal:
         raise typer.Exit(128 + result.signal)
 
 
-TemperatureOpt = Annotated[float, typer.Option(min=0.0, help="Sampling temperature (0 = greedy); with --beam, the scale of the beam sampling's Gumbel noise (0 = deterministic beam search).")]
-TopKOpt = Annotated[Optional[int], typer.Option(min=1, help="Sampling only (--beam 0): keep the k likeliest tokens (the authors: 200).")]
-TopPOpt = Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="Sampling only (--beam 0): nucleus mass (the authors: 0.95).")]
-MaxFacesOpt = Annotated[int, typer.Option(min=0, help="Stop each mesh at this many faces, prefix included (0: the model's limit, 767 for the paper preset, 800 for paper-800).")]
-BeamOpt = Annotated[int, typer.Option(min=0, help="Beam width of beam sampling (default 6: the paper samples with beam search, width 6 is the authors'); 0: plain sampling.")]
-LengthPenaltyOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Beam search only: rank finished beams by log-probability / length^a (0: the likeliest sequence, which favours short meshes; 1: mean per token). Default: the authors' rule, a beam ends when END is the step's best candidate.")]
+TemperatureOpt = Annotated[float, typer.Option(min=0.0, help="Sampling temperature (0: greedy); with --beam, the scale of the beams' Gumbel noise (0: deterministic beam search).")]
+TopKOpt = Annotated[Optional[int], typer.Option(min=1, help="With --beam 0: keep the k likeliest tokens (the authors: 200).")]
+TopPOpt = Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="With --beam 0: nucleus mass (the authors: 0.95).")]
+MaxFacesOpt = Annotated[int, typer.Option(min=0, help="Stop each mesh at this many faces, prefix included (0: the model's limit, 256 for tiny, 767 for paper). Bounds the time a mesh can take.")]
+BeamOpt = Annotated[int, typer.Option(min=0, help="Beam width (the paper samples with beam search, 6 is the authors' width); 0: plain sampling, about width times cheaper.")]
+LengthPenaltyOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Beam search: rank finished beams by log-probability / length^a (0: likeliest, favours short meshes; 1: mean per token). Default: the authors' rule (a beam ends when END is the step's best candidate).")]
 
 
 @train_app.command("autoencoder")
 def train_autoencoder_cmd(
     data: DataOpt,
-    out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, curves.")],
-    preset: Annotated[str, typer.Option(help="'tiny' (CPU in minutes) or 'paper' (the paper's sizes).")] = "tiny",
+    out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, train_config.json.")],
+    preset: Annotated[Literal["tiny", "paper"], typer.Option(help="tiny: learns on a CPU in minutes; paper: the paper's sizes.")] = "tiny",
     max_steps: MaxStepsOpt = None,
     epochs: EpochsOpt = None,
     time_limit: TimeLimitOpt = None,
@@ -140,49 +193,50 @@ def train_autoencoder_cmd(
     schedule: ScheduleOpt = None,
     min_lr: MinLrOpt = None,
     weight_decay: WeightDecayOpt = None,
-    face_graph: Annotated[Optional[str], typer.Option(help="Encoder graph: edge (faces sharing an edge; the paper, default) or vertex (faces sharing a vertex; the authors' code).")] = None,
+    face_graph: Annotated[Optional[Literal["edge", "vertex"]], typer.Option(help="Encoder graph: faces sharing an edge (the paper's, default) or a vertex (the authors' code).")] = None,
     commitment_weight: Annotated[Optional[float], typer.Option(min=0.0, help="Weight of L_commit in the loss (default 1.0, the paper's).")] = None,
-    commitment_reduction: Annotated[Optional[str], typer.Option(help="L_commit over the RQ levels: sum (the paper's appendix, default) or mean (the authors' code).")] = None,
-    gradient_estimator: Annotated[Optional[str], typer.Option(help="Gradient through the quantizer: straight-through (the paper's) or rotation (the rotation trick). Default: the preset's.")] = None,
+    commitment_reduction: Annotated[Optional[Literal["sum", "mean"]], typer.Option(help="L_commit over the RQ levels: sum (the paper's appendix, default) or mean (the authors' code).")] = None,
+    gradient_estimator: Annotated[Optional[Literal["straight-through", "rotation"]], typer.Option(help="Gradient through the quantizer: straight-through (the paper's) or the rotation trick. Default: the preset's.")] = None,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "auto",
     compile: CompileOpt = False,
     workers: WorkersOpt = 0,
     seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
-    augment: Annotated[bool, typer.Option(help="Online augmentation (scale, shift, decimation variants).")] = True,
+    augment: Annotated[bool, typer.Option(help="Online augmentation: scale, shift, decimation variants.")] = True,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
-    log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics rows.")] = 10,
+    log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics.csv rows.")] = 10,
     eval_every: EvalEveryOpt = 0,
     evaluate: EvaluateOpt = True,
-    resume: Annotated[bool, typer.Option(help="Continue the run in --out exactly where it stopped.")] = False,
+    resume: ResumeOpt = False,
+    overwrite: OverwriteOpt = False,
+    progress: ProgressOpt = True,
+    progress_every: ProgressEveryOpt = 30.0,
 ) -> None:
-    """Train the graph-conv encoder, per-vertex residual VQ and ResNet decoder (paper Sec. 3.1).
+    """Train the autoencoder: mesh faces to codes and back (paper Sec. 3.1).
 
-    Trains on the train and pretrain splits with online augmentation; bf16 autocast on CUDA
-    (--precision); run under torchrun for DDP. Checkpoints (safetensors + JSON) land in OUT/checkpoint; SIGINT /
-    SIGTERM write one before exiting. Ends with the held-out figures on stderr and in metrics.csv.
+    A graph-conv encoder, a per-vertex residual vector quantizer and a ResNet decoder, trained
+    on the train and pretrain splits with online augmentation. Stops at --max-steps (default
+    1000), after --epochs, or at --time-limit; Ctrl-C or SIGTERM finish the current step and
+    write a checkpoint first. An --out that holds a run needs --resume or --overwrite. Ends
+    with the held-out figures on stderr and in metrics.csv.
     """
+    _prepare_out(out, "autoencoder", resume, overwrite)
+    length = _run_length(max_steps, epochs, time_limit, eval_every)
     from .train.autoencoder_run import train_autoencoder
 
-    if preset not in ("tiny", "paper"):
-        _fail("--preset must be tiny or paper")
-    if face_graph not in (None, "edge", "vertex"):
-        _fail("--face-graph must be edge or vertex")
-    if commitment_reduction not in (None, "sum", "mean"):
-        _fail("--commitment-reduction must be sum or mean")
-    if gradient_estimator not in (None, "straight-through", "rotation"):
-        _fail("--gradient-estimator must be straight-through or rotation")
-    config = _train_config("autoencoder", preset, **_run_length(max_steps, epochs, time_limit, eval_every),
+    config = _train_config("autoencoder", preset, **length,
                            batch_size=batch_size, grad_accum=grad_accum,
                            lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,
                            weight_decay=weight_decay, device=device, seed=seed,
                            checkpoint_every=checkpoint_every, log_every=log_every,
-                           precision=_precision(precision), compile=compile, num_workers=workers)
+                           precision=precision, compile=compile, num_workers=workers)
     model_options = {"face_graph": face_graph, "commitment_weight": commitment_weight,
                      "commitment_reduction": commitment_reduction, "gradient_estimator": gradient_estimator}
+    _quiet_library_logs()
     try:
         trainer = train_autoencoder(data, out, preset, config, augment=augment, resume=resume, evaluate=evaluate,
-                                    model_options={k: v for k, v in model_options.items() if v is not None})
+                                    model_options={k: v for k, v in model_options.items() if v is not None},
+                                    overwrite=overwrite, progress=progress, progress_every=progress_every)
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         _fail(str(e))
     _report(trainer)
@@ -192,11 +246,11 @@ def train_autoencoder_cmd(
 def train_gpt_cmd(
     data: DataOpt,
     autoencoder: Annotated[Path, typer.Option(exists=True, file_okay=False, help="A trained autoencoder run (frozen; its codes are the tokens).")],
-    out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, curves.")],
-    preset: Annotated[str, typer.Option(help="'tiny' (CPU), 'paper' (24 layers, 16 heads, 768 wide, context 4608: at most 767 faces) or 'paper-800' (context 4802: the dataset's 800 faces).")] = "tiny",
-    tokens: Annotated[str, typer.Option(help="'codes' (the paper) or 'coordinates' (the naive 9 tokens per face baseline).")] = "codes",
-    category: Annotated[Optional[list[str]], typer.Option("--categories", help="Only these categories (fine-tuning; repeatable).")] = None,
-    init_from: Annotated[Optional[Path], typer.Option(help="Start from this GPT run's weights (pretrain -> fine-tune).")] = None,
+    out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, train_config.json.")],
+    preset: Annotated[Literal["tiny", "paper", "paper-800"], typer.Option(help="tiny: a CPU; paper: 24 layers, 16 heads, 768 wide, context 4608 (at most 767 faces); paper-800: context 4802 (800 faces).")] = "tiny",
+    tokens: Annotated[Literal["codes", "coordinates"], typer.Option(help="codes (the paper) or coordinates (the naive baseline of 9 tokens per face).")] = "codes",
+    category: Annotated[Optional[list[str]], typer.Option("--categories", help="Only these categories, for fine-tuning (repeatable).")] = None,
+    init_from: Annotated[Optional[Path], typer.Option(exists=True, file_okay=False, help="Start from this GPT run's weights (pretrain, then fine-tune).")] = None,
     max_steps: MaxStepsOpt = None,
     epochs: EpochsOpt = None,
     time_limit: TimeLimitOpt = None,
@@ -213,37 +267,59 @@ def train_gpt_cmd(
     workers: WorkersOpt = 0,
     seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation before encoding.")] = True,
-    augment_draws: Annotated[int, typer.Option(min=0, help="Cycle this many augmentations per mesh (epoch e reuses epoch e - N's) and encode each once: later epochs read cached codes and skip the frozen encoder and the augmentation. For small sets trained many epochs (the mini benchmark); memory about 30 bytes per face and draw. 0: a fresh augmentation every epoch, encoded every time.")] = 0,
-    fine_layers: Annotated[int, typer.Option(min=0, help="0: the paper's flat GPT (every layer over every token). N > 0: hierarchical (not in the paper; meshgpt-pytorch's layout): the preset's layers run over one token per face, N more over each face's tokens; about D times less trunk work per token, whole sequences (no windows). Sampling reads it from the checkpoint.")] = 0,
+    augment_draws: Annotated[int, typer.Option(min=0, help="Cycle this many augmentations per mesh and encode each once (later epochs read cached codes); 0: a fresh augmentation every epoch.")] = 0,
+    fine_layers: Annotated[int, typer.Option(min=0, help="0: the paper's flat GPT. N > 0: hierarchical (not the paper's): the preset's layers run over one token per face, N more over each face's tokens.")] = 0,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
-    log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics rows.")] = 10,
+    log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics.csv rows.")] = 10,
     eval_every: EvalEveryOpt = 0,
     evaluate: EvaluateOpt = True,
-    resume: Annotated[bool, typer.Option(help="Continue the run in --out exactly.")] = False,
+    resume: ResumeOpt = False,
+    overwrite: OverwriteOpt = False,
+    progress: ProgressOpt = True,
+    progress_every: ProgressEveryOpt = 30.0,
 ) -> None:
-    """Train the decoder-only transformer on the frozen encoder's codes (paper Sec. 3.2).
+    """Train the GPT on the frozen autoencoder's codes (paper Sec. 3.2).
 
-    Sequences longer than the context train as windows of the context length starting every half
-    context (whole faces), one drawn per mesh and step. SIGINT / SIGTERM write a checkpoint before
-    exiting; the run ends with held-out next-token loss and accuracy on stderr and in metrics.csv.
+    A decoder-only transformer over each mesh's code sequence. Sequences longer than the context
+    train as windows of the context length, starting every half context (whole faces). Stops
+    and resumes like train autoencoder; ends with the held-out next-token loss and accuracy on
+    stderr and in metrics.csv.
     """
+    _require(autoencoder, "autoencoder", "train gpt --autoencoder")
+    if init_from is not None:
+        _require(init_from, "gpt", "--init-from")
+    _prepare_out(out, "gpt", resume, overwrite)
+    length = _run_length(max_steps, epochs, time_limit, eval_every)
     from .train.gpt_run import train_gpt
 
-    if preset not in ("tiny", "paper", "paper-800") or tokens not in ("codes", "coordinates"):
-        _fail("--preset must be tiny, paper or paper-800, --tokens codes or coordinates")
-    config = _train_config("gpt", preset, **_run_length(max_steps, epochs, time_limit, eval_every),
+    config = _train_config("gpt", preset, **length,
                            batch_size=batch_size, grad_accum=grad_accum,
                            lr=lr, warmup_steps=warmup_steps, schedule=schedule, min_lr=min_lr,
                            weight_decay=weight_decay, device=device, seed=seed,
                            checkpoint_every=checkpoint_every, log_every=log_every,
-                           precision=_precision(precision), compile=compile, num_workers=workers)
+                           precision=precision, compile=compile, num_workers=workers)
     try:
         trainer = train_gpt(data, autoencoder, out, preset, config, tokens=tokens, categories=category,
                             init_from=init_from, augment=augment, resume=resume, evaluate=evaluate,
-                            augment_draws=augment_draws, fine_layers=fine_layers)
+                            augment_draws=augment_draws, fine_layers=fine_layers, overwrite=overwrite,
+                            progress=progress, progress_every=progress_every)
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         _fail(str(e))
     _report(trainer)
+
+
+def _sampled(records: list[dict], out: Path, noun: str, extra: str = "") -> None:
+    typer.echo(f"wrote {counted(len(records), noun)}{extra} to {out} (manifest {out / 'manifest.jsonl'})", err=True)
+
+
+def _stopped_sampling(e, noun: str) -> None:
+    """Ctrl-C / SIGTERM during sampling: what was kept, exit 130 / 143."""
+    kept = e.records
+    files = f" ({kept[0]['file']} .. {kept[-1]['file']})" if len(kept) > 1 else (f" ({kept[0]['file']})" if kept else "")
+    word = "terminated (SIGTERM)" if e.signum == signal.SIGTERM else "interrupted"
+    typer.echo(f"{word}: kept {counted(len(kept), 'finished ' + noun)}{files} and their manifest lines in {e.out}; "
+               "the one under way was dropped", err=True)
+    raise typer.Exit(128 + e.signum)
 
 
 @app.command()
@@ -256,30 +332,41 @@ def sample(
     top_p: TopPOpt = None,
     beam: BeamOpt = 6,
     seed: Annotated[int, typer.Option(help="Same seed, same meshes.")] = 0,
-    batch_size: Annotated[int, typer.Option(min=1, help="Sequences generated together (sampling; beams run one mesh at a time).")] = 8,
+    batch_size: Annotated[int, typer.Option(min=1, help="Sequences generated together with --beam 0 (beams run one mesh at a time).")] = 8,
     merge_distance: MergeOpt = 0.01,
     max_faces: MaxFacesOpt = 0,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "auto",
     compile: CompileOpt = False,
     length_penalty: LengthPenaltyOpt = None,
-    prompt_from: Annotated[Optional[Path], typer.Option(exists=True, file_okay=False, help="A tokenized dataset: prompt each mesh with the first --prompt-faces faces of one of its training shapes, drawn at random (the authors' inference; the prompt stays in the mesh).")] = None,
-    prompt_faces: Annotated[int, typer.Option(min=1, help="Faces of each prompt (with --prompt-from; the authors: 4).")] = 4,
+    prompt_from: Annotated[Optional[Path], typer.Option(exists=True, file_okay=False, help="A tokenized dataset: prompt each mesh with the first --prompt-faces faces of a random training shape (the authors' inference; the prompt stays in the mesh).")] = None,
+    prompt_faces: Annotated[int, typer.Option(min=1, help="Faces of each prompt, with --prompt-from (the authors: 4).")] = 4,
+    progress: ProgressOpt = True,
+    progress_every: ProgressEveryOpt = 30.0,
 ) -> None:
-    """Generate meshes: beam sampling of width 6 by default (the paper samples with beam search;
-    width 6 is the authors'), or --beam 0 for plain sampling (the authors' alternative: --top-k
-    200 --top-p 0.95); codes with a KV cache until END (only at a face boundary) or the context
-    limit, decoded by the VQ decoder, close vertices merged; writes OBJ + manifest.jsonl."""
-    from .train.gpt_run import sample_meshes
+    """Generate meshes with a trained GPT run.
+
+    Beam search of width 6 by default (the paper samples with beam search; 6 is the authors'
+    width), or plain sampling with --beam 0 (the authors' alternative: --top-k 200 --top-p
+    0.95). Each mesh runs until the model emits END or reaches the face limit (--max-faces);
+    its codes are decoded by the autoencoder and close vertices merged. Each OBJ and its
+    manifest.jsonl line are written as soon as the mesh is done, so Ctrl-C keeps them.
+    """
+    _require(run, "gpt", "sample")
+    from .train.gpt_run import SamplingStopped, sample_meshes
 
     try:
-        records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size,
-                                merge_distance=merge_distance, max_faces=max_faces,
-                                precision=_precision(precision), compile=compile, length_penalty=length_penalty,
-                                prompt_from=prompt_from, prompt_faces=prompt_faces)
+        with _sigterm_stops():
+            records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size,
+                                    merge_distance=merge_distance, max_faces=max_faces,
+                                    precision=precision, compile=compile, length_penalty=length_penalty,
+                                    prompt_from=prompt_from, prompt_faces=prompt_faces, progress=progress,
+                                    progress_every=progress_every)
+    except SamplingStopped as e:
+        _stopped_sampling(e, "mesh")
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
-    typer.echo(f"wrote {len(records)} meshes to {out}", err=True)
+    _sampled(records, out, "mesh")
 
 
 @app.command()
@@ -287,76 +374,97 @@ def complete(
     run: RunArg,
     partial: Annotated[Path, typer.Option(exists=True, dir_okay=False, help="A partial mesh (OBJ/PLY/OFF/STL/GLB).")],
     out: Annotated[Path, typer.Option(help="Directory for completion-NNNN.obj and manifest.jsonl.")],
-    num: Annotated[int, typer.Option(min=1)] = 4,
+    num: Annotated[int, typer.Option(min=1, help="Completions to generate.")] = 4,
     temperature: TemperatureOpt = 1.0,
     top_k: TopKOpt = None,
     top_p: TopPOpt = None,
     beam: BeamOpt = 6,
-    up_axis: Annotated[str, typer.Option(help="Vertical axis of the partial mesh's file.")] = "y",
-    seed: Annotated[int, typer.Option()] = 0,
+    up_axis: Annotated[Literal["x", "y", "z"], typer.Option(help="Vertical axis of the partial mesh's file (ShapeNet: y).")] = "y",
+    seed: Annotated[int, typer.Option(help="Same seed, same completions.")] = 0,
     merge_distance: MergeOpt = 0.01,
     max_faces: MaxFacesOpt = 0,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "auto",
     length_penalty: LengthPenaltyOpt = None,
+    progress: ProgressOpt = True,
+    progress_every: ProgressEveryOpt = 30.0,
 ) -> None:
-    """Complete a partial mesh: normalise, order and encode it, use its codes as the prefix, then
-    beam-sample (default width 6) or sample (--beam 0) the rest; close vertices merged."""
-    from .train.gpt_run import partial_prefix, sample_meshes
+    """Complete a partial mesh with a trained GPT run.
+
+    The partial mesh is normalised, ordered and encoded; its codes are the prefix, and the rest
+    is beam-searched (default width 6) or sampled (--beam 0) as in sample, close vertices
+    merged. Each completion is written as soon as it is done.
+    """
+    _require(run, "gpt", "complete")
+    from .train.gpt_run import SamplingStopped, partial_prefix, sample_meshes
 
     try:
-        prefix = partial_prefix(run, partial, up_axis=up_axis, device=device)
-        records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, prefix=prefix,
-                                stem="completion", merge_distance=merge_distance, max_faces=max_faces,
-                                precision=_precision(precision), length_penalty=length_penalty)
+        with _sigterm_stops():
+            prefix = partial_prefix(run, partial, up_axis=up_axis, device=device)
+            records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, prefix=prefix,
+                                    stem="completion", merge_distance=merge_distance, max_faces=max_faces,
+                                    precision=precision, length_penalty=length_penalty, progress=progress,
+                                    progress_every=progress_every)
+    except SamplingStopped as e:
+        _stopped_sampling(e, "completion")
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
-    typer.echo(f"wrote {len(records)} completions of {partial} ({len(prefix)} prefix tokens) to {out}", err=True)
+    _sampled(records, out, "completion", f" of {partial} ({len(prefix)} prefix tokens)")
+
+
+SplitChoice = Literal["train", "test", "pretrain", "all"]
 
 
 @evaluate_app.command("autoencoder")
 def evaluate_autoencoder_cmd(
     run: RunArg,
     data: DataOpt,
-    split: Annotated[str, typer.Option(help="train, test, pretrain or all.")] = "test",
-    batch_size: Annotated[int, typer.Option(min=1)] = 16,
+    split: Annotated[SplitChoice, typer.Option(help="The split to score.")] = "test",
+    batch_size: Annotated[int, typer.Option(min=1, help="Meshes per forward pass.")] = 16,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "auto",
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
-    """Triangle accuracy and cross-entropy over a split, un-augmented."""
+    """Score an autoencoder run on a split, un-augmented.
+
+    Triangle accuracy (all 9 coordinates of a face right), coordinate accuracy and cross-entropy.
+    """
+    _require(run, "autoencoder", "evaluate autoencoder")
     from .train.autoencoder_run import evaluate_autoencoder
 
     try:
         result = evaluate_autoencoder(run, data, None if split == "all" else split, batch_size, device,
-                                      precision=_precision(precision)).to_dict()
+                                      precision=precision).to_dict()
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     typer.echo(json.dumps(result) if as_json else "\n".join(f"{k}: {v}" for k, v in result.items()))
 
 
-SamplesOpt = Annotated[Path, typer.Option("--samples", help="Folder of generated meshes (OBJ/PLY/OFF/STL/GLB, searched recursively; a first-level subfolder names the category).")]
+SamplesOpt = Annotated[Path, typer.Option("--samples", exists=True, file_okay=False, help="Folder of generated meshes (OBJ/PLY/OFF/STL/GLB, searched recursively; a first-level subfolder names the category).")]
 CategoryOpt = Annotated[Optional[list[str]], typer.Option("--category", help="Only these reference categories (names or synset ids; repeatable).")]
 PointsOpt = Annotated[int, typer.Option(min=16, help="Points sampled uniformly on each surface (paper: 2048).")]
-UpAxisOpt = Annotated[str, typer.Option(help="Vertical axis of the sample files: z (this project's samples, canonical frame) or y (ShapeNet-style).")]
+UpAxisOpt = Annotated[Literal["x", "y", "z"], typer.Option(help="Vertical axis of the sample files: z for this project's samples, y for ShapeNet-style files.")]
 MetricSeedOpt = Annotated[int, typer.Option(help="Seed of the surface sampling (each shape's points follow from it and the shape's content).")]
-MetricDeviceOpt = Annotated[str, typer.Option(help="Where the Chamfer distances run: auto (CUDA when available), cpu, cuda or cuda:N.")]
+MetricDeviceOpt = Annotated[str, typer.Option(callback=_device, metavar="<auto|cpu|cuda|cuda:N>", help="Where the Chamfer distances run; auto: CUDA when available.")]
 
 
 def _split_arg(split: str) -> str | None:
-    if split not in ("train", "test", "pretrain", "all"):
-        _fail("--split must be train, test, pretrain or all")
     return None if split == "all" else split
+
+
+def _warn(warnings: list[str]) -> None:
+    for w in warnings:
+        typer.echo(f"warning: {w}", err=True)
 
 
 @evaluate_app.command("generation")
 def evaluate_generation_cmd(
     samples: SamplesOpt,
     reference: Annotated[Path, typer.Option(exists=True, file_okay=False, help="A tokenized dataset (meshgpt-data tokenize).")],
-    split: Annotated[str, typer.Option(help="Reference split: train, test (the paper), pretrain or all.")] = "test",
+    split: Annotated[SplitChoice, typer.Option(help="Reference split (the paper: test).")] = "test",
     category: CategoryOpt = None,
     points: PointsOpt = 2048,
-    normalization: Annotated[str, typer.Option(help="longest-side (bounding box centred, longest side 1: the data's frame), per-axis ([0,1]^3 per axis) or none; applied to both sets alike.")] = "longest-side",
+    normalization: Annotated[Literal["longest-side", "per-axis", "none"], typer.Option(help="Applied to both sets alike. longest-side: bounding box centred, longest side 1 (the data's frame); per-axis: [0,1]^3 per axis.")] = "longest-side",
     up_axis: UpAxisOpt = "z",
     seed: MetricSeedOpt = 0,
     device: MetricDeviceOpt = "auto",
@@ -364,17 +472,16 @@ def evaluate_generation_cmd(
     table: Annotated[Optional[Path], typer.Option(help="Also write the rows as a markdown table in the layout of the paper's Table 1.")] = None,
     method: Annotated[str, typer.Option(help="Method name for the table's Method column.")] = "MeshGPT",
 ) -> None:
-    """MMD (x10^3), COV (%), 1-NNA (%) and mean |V|, |F| of generated meshes (paper Table 1).
+    """Score generated meshes against a reference split (paper Table 1).
 
-    Chamfer distance (mean squared nearest-point distance, both directions summed) on 2048 points
-    per surface; every generated x reference, generated x generated and reference x reference pair
-    is computed once in torch (tiled to bound memory) and sliced per category. Meshes that cannot
-    be sampled (no faces, zero area, unreadable) are listed under invalid_samples and left out.
+    MMD (x10^3), COV (%), 1-NNA (%) and mean |V|, |F|, from the Chamfer distance (mean squared
+    nearest-point distance, both directions summed) on 2048 points per surface. Meshes that
+    cannot be sampled (no faces, zero area, unreadable) are listed under invalid_samples and left
+    out. Warns when either set is too small for the figures to mean much.
     """
-    from .evaluate.shape_metrics import NORMALIZATIONS, evaluate_generation, markdown_table
+    from .evaluate.sample_size import generation_warnings
+    from .evaluate.shape_metrics import evaluate_generation, markdown_table
 
-    if normalization not in NORMALIZATIONS:
-        _fail(f"--normalization must be one of {', '.join(NORMALIZATIONS)}")
     split_name = _split_arg(split)
     try:
         report = evaluate_generation(samples, reference, split_name, category, points, normalization,
@@ -385,10 +492,13 @@ def evaluate_generation_cmd(
     except (OSError, ValueError, RuntimeError) as e:  # RuntimeError: FormatError (not a dataset)
         _fail(str(e))
     result = report.to_dict()
+    warnings = generation_warnings(report)
+    result["warnings"] = warnings
     if as_json:
         typer.echo(json.dumps(result))
     else:
         typer.echo(markdown_table(report, method), nl=False)
+    _warn(warnings)
     if report.invalid_samples:
         typer.echo(f"{len(report.invalid_samples)} generated meshes could not be sampled (see invalid_samples in --json)", err=True)
 
@@ -399,7 +509,7 @@ def evaluate_novelty_cmd(
     train: Annotated[Path, typer.Option(exists=True, file_okay=False, help="The tokenized dataset the model was trained on.")],
     out: Annotated[Path, typer.Option(help="Folder for novelty.json, novelty_hist.png and strips/.")],
     k: Annotated[int, typer.Option(min=1, help="Nearest training shapes per sample (paper: 3).")] = 3,
-    split: Annotated[str, typer.Option(help="Training split to search: train (default), pretrain, test or all.")] = "train",
+    split: Annotated[SplitChoice, typer.Option(help="The training split to search.")] = "train",
     category: CategoryOpt = None,
     points: PointsOpt = 2048,
     up_axis: UpAxisOpt = "z",
@@ -409,11 +519,13 @@ def evaluate_novelty_cmd(
     strip_size: Annotated[int, typer.Option(min=32, help="Pixels per cell of a strip.")] = 256,
     as_json: Annotated[bool, typer.Option("--json", help="Print novelty.json's summary as JSON.")] = False,
 ) -> None:
-    """Shape novelty (paper Sec. 4.3): each sample's nearest training shapes by Chamfer distance.
+    """Find each sample's nearest training shapes (shape novelty, paper Sec. 4.3).
 
-    Both sets are normalised into [0,1]^3 per axis, as the paper does to discount the scale
-    augmentation of generated shapes. Low distances mean retrieved-looking shapes, high ones novel.
+    Nearest by Chamfer distance, both sets normalised into [0,1]^3 per axis, as the paper does to
+    discount the scale augmentation of generated shapes. Low distances mean retrieved-looking
+    shapes, high ones novel. Warns when either set is too small for the figures to mean much.
     """
+    from .evaluate.sample_size import novelty_warnings
     from .evaluate.shape_metrics import novelty
 
     split_name = _split_arg(split)
@@ -422,15 +534,17 @@ def evaluate_novelty_cmd(
                          strips=strips, strip_size=strip_size)
     except (OSError, ValueError, RuntimeError) as e:
         _fail(str(e))
+    warnings = novelty_warnings(len(result["samples"]), result.get("train_shapes"), k)
     summary = {"samples": len(result["samples"]), "nearest_chamfer": result["nearest_chamfer"],
-               "invalid_samples": len(result["invalid_samples"]), "out": str(out)}
+               "invalid_samples": len(result["invalid_samples"]), "out": str(out), "warnings": warnings}
     if as_json:
         typer.echo(json.dumps(summary))
     else:
         s = result["nearest_chamfer"]
-        typer.echo(f"{summary['samples']} samples; nearest-shape Chamfer median {s['p50']:.5f} "
+        typer.echo(f"{counted(summary['samples'], 'sample')}; nearest-shape Chamfer median {s['p50']:.5f} "
                    f"(5%: {s['p5']:.5f}, 95%: {s['p95']:.5f}); wrote {out}/novelty.json, novelty_hist.png"
                    + (", strips/" if strips else ""))
+    _warn(warnings)
 
 
 @evaluate_app.command("fid")
@@ -445,9 +559,9 @@ def evaluate_fid_cmd(
     seed: Annotated[int, typer.Option(help="KID subset draws.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
-    """FID and KID between two folders of renders (paper Table 1), over Inception-v3 pool3 features.
+    """FID and KID between two folders of renders (paper Table 1).
 
-    Images are resized to 299x299 (bilinear) and scaled to [-1, 1] as pytorch-fid does; RGBA
+    Over Inception-v3 pool3 features. Images are resized to 299x299 (bilinear) and scaled to [-1, 1] as pytorch-fid does; RGBA
     images are composited over white (pytorch-fid drops alpha; this project's renders are RGB). FID in float64 from the features' means and covariances; KID: unbiased MMD^2
     with the cubic polynomial kernel, mean and std over subsets.
     """
@@ -469,12 +583,17 @@ def reconstruct(
     run: RunArg,
     data: DataOpt,
     out: Annotated[Path, typer.Option(help="Directory for <id>.orig.obj and <id>.recon.obj.")],
-    split: Annotated[str, typer.Option(help="train, test, pretrain or all.")] = "test",
+    split: Annotated[SplitChoice, typer.Option(help="The split to reconstruct.")] = "test",
     limit: Annotated[int, typer.Option(min=0, help="At most this many meshes (0: all).")] = 0,
     merge_distance: MergeOpt = 0.01,
     device: DeviceOpt = "auto",
 ) -> None:
-    """Encode and decode meshes; write the reconstruction (close vertices merged) beside the original."""
+    """Encode and decode meshes with an autoencoder run.
+
+    Writes each reconstruction (close vertices merged) beside the stored original, as
+    <id>.recon.obj and <id>.orig.obj.
+    """
+    _require(run, "autoencoder", "reconstruct")
     from .train.autoencoder_run import reconstruct as run_reconstruct
 
     try:
@@ -482,7 +601,7 @@ def reconstruct(
                             merge_distance=merge_distance)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
-    typer.echo(f"wrote {n} reconstructions to {out}", err=True)
+    typer.echo(f"wrote {counted(n, 'reconstruction')} to {out}", err=True)
 
 
 @app.command()
@@ -491,9 +610,13 @@ def encode(
     data: DataOpt,
     out: Annotated[Path, typer.Option(help="Sharded dataset of code sequences to write.")],
     device: DeviceOpt = "auto",
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing codes dataset.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing codes dataset.")] = False,
 ) -> None:
-    """Write each mesh's code sequence (faces x 6) to a sharded zarr dataset (meshgpt-codes)."""
+    """Write each mesh's code sequence to a sharded zarr dataset.
+
+    Faces x D codes per mesh (D = 9 for the tiny preset, 6 for paper), in the meshgpt-codes format.
+    """
+    _require(run, "autoencoder", "encode")
     from meshgpt_data.formats.writer import OutputError
 
     from .train.autoencoder_run import encode_dataset
@@ -502,23 +625,24 @@ def encode(
         totals = encode_dataset(run, data, out, device=device, overwrite=overwrite)
     except (FileNotFoundError, ValueError, OutputError) as e:
         _fail(str(e))
-    typer.echo(f"encoded {totals['models']} meshes ({totals['faces']} faces) into {out}", err=True)
+    typer.echo(f"encoded {counted(totals['models'], 'mesh')} ({counted(totals['faces'], 'face')}) into {out}", err=True)
 
 
 @app.command()
 def render(
-    source: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A folder of meshes (OBJ/PLY/OFF/STL/GLB, recursive) or a tokenized dataset.")],
+    source: Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="SOURCE", help="A folder of meshes (OBJ/PLY/OFF/STL/GLB, recursive) or a tokenized dataset.")],
     out: Annotated[Path, typer.Option(help="Folder for <name>/view_0.png .. view_7.png, render_manifest.json, render_failures.jsonl.")],
     size: Annotated[int, typer.Option(min=16, help="Pixels per square view.")] = 256,
-    engine: Annotated[str, typer.Option(help="cycles (metallic Principled BSDF, path traced on the CPU; the paper's look) or workbench (fast matcap approximation, needs EGL).")] = "cycles",
+    engine: Annotated[Literal["cycles", "workbench"], typer.Option(help="cycles: metallic, path traced on the CPU (the paper's look); workbench: a fast matcap approximation (needs EGL).")] = "cycles",
     samples: Annotated[int, typer.Option(min=1, help="Cycles samples per pixel (fixed seed, no denoiser).")] = 64,
-    split: Annotated[str, typer.Option(help="For a dataset: train, test, pretrain or all.")] = "test",
+    split: Annotated[SplitChoice, typer.Option(help="For a dataset: the split to render.")] = "test",
     category: CategoryOpt = None,
     up_axis: UpAxisOpt = "z",
-    overwrite: Annotated[bool, typer.Option(help="Render every mesh again (default: meshes whose 8 views exist are skipped, so a run resumes).")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Render every mesh again (default: meshes whose 8 views exist are skipped, so a run resumes).")] = False,
 ) -> None:
-    """Render 8 fixed views of every mesh with Blender headless and a metallic material (paper
-    Sec. 4.1), for `evaluate fid`.
+    """Render 8 fixed views of every mesh, for evaluate fid.
+
+    Blender headless with a metallic material (paper Sec. 4.1).
 
     Views at azimuths 0, 45, ..., 315 degrees, 30 degrees above the horizon, each mesh normalised
     (bounding box centred, longest side 1); deterministic PNGs on white. Meshes that cannot be
@@ -527,8 +651,6 @@ def render(
     """
     import meshgpt_data.blender.fid_views as views  # bpy first in this process
 
-    if engine not in ("cycles", "workbench"):
-        _fail("--engine must be cycles or workbench")
     split_name = _split_arg(split)
     try:
         if (source / "index.json").exists():
@@ -549,10 +671,10 @@ def render(
 
 @app.command()
 def plot(
-    run: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A training run directory.")],
+    run: Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="RUN", help="A training run directory.")],
     out: Annotated[Optional[Path], typer.Option(help="PNG to write (default RUN/curves.png).")] = None,
 ) -> None:
-    """Draw the loss and triangle-accuracy curves of a run to PNG."""
+    """Draw the loss and accuracy curves of a run to PNG."""
     from .train.plots import plot_run
 
     try:
@@ -561,6 +683,37 @@ def plot(
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
     typer.echo(f"wrote {path}", err=True)
+
+
+def _quiet_library_logs() -> None:
+    """vector-quantize-pytorch logs (loguru) a warning at every autoencoder run whose first
+    batch has fewer vertex vectors than codes ("k-means init received 630 vectors for a codebook
+    of 4096 - duplicates will be sampled"). It is expected at this scale and says nothing a user
+    can act on, so it becomes one line of ours, once; other messages of the library pass
+    unchanged. The one place that filters the library's log."""
+    import sys
+
+    try:
+        from loguru import logger
+    except ImportError:  # pragma: no cover - the model extra installs it
+        return
+    said = []
+
+    def sink(message) -> None:
+        record = message.record
+        text = record["message"]
+        if record["name"].startswith("vector_quantize_pytorch") and text.startswith("k-means init received"):
+            if not said:
+                said.append(True)
+                found = re.search(r"received (\d+) vectors for a codebook of (\d+)", text)
+                counts = f" ({int(found[1]):,} vertex vectors for {int(found[2]):,} codes)" if found else ""
+                sys.stderr.write(f"note: the codebook starts from k-means on the first batch{counts}; codes beyond "
+                                 "the batch start as copies and are re-seeded from the data as training goes on\n")
+            return
+        sys.stderr.write(f"{record['level'].name.lower()}: {text}\n")
+
+    logger.remove()
+    logger.add(sink, level="WARNING", format="{message}")
 
 
 @app.command()

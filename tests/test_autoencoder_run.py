@@ -89,7 +89,7 @@ def test_soup_to_mesh_merges_equal_bins():
 
 def test_errors_are_clear(tokenized, tmp_path):
     r = runner.invoke(app, ["evaluate", "autoencoder", str(tmp_path), "--data", str(tokenized)])
-    assert r.exit_code == 2 and "no autoencoder checkpoint" in r.output
+    assert r.exit_code == 2 and "holds no trained model" in r.output and "needs an autoencoder run" in r.output
 
 
 RESUME_SCRIPT = """
@@ -192,7 +192,7 @@ def test_train_by_epochs_with_eval_every(tokenized, tmp_path):
     rows = list(csv.DictReader(open(out / "metrics.csv")))
     assert [int(x["step"]) for x in rows] == list(range(1, n // 2 + 1))  # one epoch = n // 2 steps
     assert all(x["train_triangle_accuracy"] != "" for x in rows)  # evaluated every step
-    assert "(max_steps" in r.stderr and "final: " in r.stderr and "train_triangle_accuracy" in r.stderr
+    assert "(max steps;" in r.stderr and "final: " in r.stderr and "train_triangle_accuracy" in r.stderr
 
 
 def test_ablation_bench_prints_the_held_out_curve(tokenized, tmp_path):

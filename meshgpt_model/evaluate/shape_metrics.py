@@ -634,6 +634,7 @@ def novelty(samples: str | Path, train: str | Path, out: str | Path, k: int = 3,
         "samples": records,
         "invalid_samples": gen.invalid,
         "invalid_train": ref.invalid,
+        "train_shapes": len(ref),
     }
     out.mkdir(parents=True, exist_ok=True)
     # the distances first: a rendering failure must not throw them away

@@ -20,6 +20,7 @@ from meshgpt_data.toolkit.export import obj_text
 from ..nn.autoencoder import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, AutoencoderConfig, MeshAutoencoder
 from .data import MeshTokenDataset, collate_meshes, mesh_item
 from .loop import Evaluator, TrainConfig, Trainer, autocast, init_distributed, resolve_device
+from .runs import prepare_out
 
 #: The autoencoder learns the vocabulary of every shape but the test split (paper: all 55
 #: ShapeNet categories; the fine-tuning categories' test models are held out).
@@ -46,6 +47,8 @@ def train_autoencoder(
     progress: bool = True,
     evaluate: bool = True,
     model_options: dict | None = None,
+    overwrite: bool = False,
+    progress_every: float = 30.0,
 ):
     """Train (or, with ``resume``, continue) an autoencoder; returns the finished Trainer
     (``trainer.result`` says why it stopped and holds the final held-out figures).
@@ -54,7 +57,10 @@ def train_autoencoder(
     :data:`EVAL_TRAIN_MESHES` training meshes are evaluated un-augmented every
     ``config.eval_every`` steps and at the end (:class:`AutoencoderEvaluator`).
     ``model_options``: :class:`AutoencoderConfig` fields that replace the preset's (e.g.
-    ``face_graph``, ``commitment_weight``, ``commitment_reduction``)."""
+    ``face_graph``, ``commitment_weight``, ``commitment_reduction``). A directory that holds a
+    run is continued with ``resume`` or replaced with ``overwrite`` (:func:`.runs.prepare_out`);
+    anything else is refused."""
+    prepare_out(out, "autoencoder", resume=resume, overwrite=overwrite)
     model_config = dataclasses.replace(AutoencoderConfig.preset(preset), **(model_options or {}))
     # Join the process group (under torchrun) before building the model: the quantizer decides at
     # construction whether to all-reduce its k-means and EMA codebook statistics across ranks.
@@ -71,7 +77,8 @@ def train_autoencoder(
     evaluator = AutoencoderEvaluator(data, splits) if evaluate else None
     if evaluator is not None and not evaluator.sets:
         evaluator = None
-    trainer = Trainer(model, meta, dataset, collate_meshes, out, config, progress=progress, evaluator=evaluator)
+    trainer = Trainer(model, meta, dataset, collate_meshes, out, config, progress=progress, evaluator=evaluator,
+                      progress_every=progress_every)
     if resume and not trainer.resume():
         raise FileNotFoundError(f"--resume: {out} has no checkpoint to resume from")
     if trainer.dist.main:

@@ -24,6 +24,8 @@ from .autoencoder_run import MERGE_DISTANCE, checkpoint_of, soup_to_mesh
 from .data import MeshTokenDataset, batch_item, collate_meshes, mesh_item
 from .loop import (Evaluator, TrainConfig, Trainer, autocast, compile_model, init_distributed,
                    resolve_device, resolve_precision)
+from .progress import Ticker, duration
+from .runs import prepare_out, require_run
 
 RUN_FORMAT = "meshgpt-gpt-run"
 RUN_VERSION = 1
@@ -245,13 +247,20 @@ def train_gpt(
     evaluate: bool = True,
     augment_draws: int = 0,
     fine_layers: int = 0,
+    overwrite: bool = False,
+    progress_every: float = 30.0,
 ) -> Trainer:
     """Pretrain (all categories) or fine-tune (``categories`` + ``init_from``) the GPT; with
     ``evaluate``, held-out figures every ``config.eval_every`` steps and at the end
     (:class:`GPTEvaluator`, in ``trainer.result.final``). ``augment_draws`` > 0 cycles that many
     augmentations per mesh and caches their codes (see :class:`MeshGPTRun`). ``fine_layers`` > 0
     trains the hierarchical GPT (:attr:`GPTConfig.fine_layers`: the preset's layers over face
-    tokens, that many over each face's tokens)."""
+    tokens, that many over each face's tokens). ``out`` holding a run needs ``resume`` or
+    ``overwrite`` (:func:`.runs.prepare_out`)."""
+    require_run(autoencoder, "autoencoder", "train gpt --autoencoder")
+    if init_from is not None:
+        require_run(init_from, "gpt", "--init-from")
+    prepare_out(out, "gpt", resume=resume, overwrite=overwrite)
     device = resolve_device(config.device)
     init_distributed(device)
     ae = MeshAutoencoder.load(checkpoint_of(autoencoder), "cpu")
@@ -274,7 +283,7 @@ def train_gpt(
     if evaluator is not None and not evaluator.sets:
         evaluator = None
     trainer = Trainer(model, model.config_json(), dataset, collate_meshes, out, config, progress=progress,
-                      evaluator=evaluator)
+                      evaluator=evaluator, progress_every=progress_every)
     if resume and not trainer.resume():
         raise FileNotFoundError(f"--resume: {out} has no checkpoint to resume from")
     trainer.train()
@@ -330,6 +339,37 @@ def tokens_to_mesh(model: MeshGPTRun, tokens: list[int], merge_distance: float =
 DEFAULT_BEAM = 6
 
 
+class SamplingStopped(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM, ``signum``) during :func:`sample_meshes`: ``records`` are the meshes
+    written and listed in the manifest before it; the mesh under way was dropped."""
+
+    def __init__(self, records: list[dict], out: Path, signum: int = 2):
+        super().__init__()
+        self.records, self.out, self.signum = records, out, signum
+
+
+class _StepCounter:
+    """Counts the GPT's decoding steps from outside it: a forward hook on ``ln_f``, which every
+    forward pass of the flat and the hierarchical GPT runs exactly once (the prompt's pass, then
+    one per generated position; beam search runs all beams in one pass)."""
+
+    def __init__(self, gpt: GPT):
+        self.calls = 0
+        self.handle = gpt.ln_f.register_forward_hook(self._hook)
+
+    def _hook(self, module, inputs, output) -> None:
+        self.calls += 1
+
+    def close(self) -> None:
+        self.handle.remove()
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 @torch.no_grad()
 def sample_meshes(
     run: str | Path, out: str | Path, num: int = 4, temperature: float = 1.0, top_k: int | None = None,
@@ -337,6 +377,7 @@ def sample_meshes(
     prefix: list[int] | None = None, stem: str = "sample", progress: bool = True,
     merge_distance: float = MERGE_DISTANCE, max_faces: int = 0, precision: str = "auto", compile: bool = False,
     length_penalty: float | None = None, prompt_from: str | Path | None = None, prompt_faces: int = 4,
+    progress_every: float = 30.0,
 ) -> list[dict]:
     """Generate ``num`` meshes, write ``out/<stem>-<i>.obj`` and ``out/manifest.jsonl``.
 
@@ -362,6 +403,13 @@ def sample_meshes(
     runs the decoder under :func:`~meshgpt_model.train.loop.autocast`. ``compile``: torch.compile the GPT
     (:func:`~meshgpt_model.train.loop.compile_model`; each new sequence length compiles once
     more until dynamic shapes kick in, so it pays off for long runs only).
+
+    Each mesh's OBJ and manifest line are written (and flushed) as soon as it is decoded, so an
+    interruption keeps every finished mesh: Ctrl-C raises :class:`SamplingStopped` with the
+    records written. ``progress``: a line first that says how long a mesh can run (the face
+    limit in tokens), then progress inside each mesh on stderr (faces so far, tokens/s, an
+    upper bound of the time left: a mesh may end at END sooner), a live line on a terminal,
+    else one every ``progress_every`` seconds (:class:`~meshgpt_model.train.progress.Ticker`).
     """
     if beam and (top_k is not None or top_p is not None):
         raise ValueError("top-k/top-p apply to sampling; beam search (--beam > 0) does not use them (pass --beam 0)")
@@ -369,6 +417,8 @@ def sample_meshes(
         raise ValueError("--length-penalty ranks beams; it needs --beam > 0")
     if prompt_from is not None and prefix is not None:
         raise ValueError("give a prefix (a partial mesh) or training prompts, not both")
+    if max_faces < 0:
+        raise ValueError("max_faces must be >= 0 (0: the model's limit)")
     dev = resolve_device(device)
     # bf16: the GPT's weights themselves (and with them its KV cache) are bf16, half the memory
     # of fp32 weights under autocast (which would also cast them at every step); the decoder
@@ -381,58 +431,98 @@ def sample_meshes(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     generator = torch.Generator(device=dev).manual_seed(seed)
-    records = []
-    if max_faces < 0:
-        raise ValueError("max_faces must be >= 0 (0: the model's limit)")
+    records: list[dict] = []
     prompts = training_prompts(model, prompt_from, num, prompt_faces, seed) if prompt_from is not None else None
     prefixes = [p["tokens"] for p in prompts] if prompts else [list(prefix or [])] * num
     longest_prefix = max(len(p) for p in prefixes)
+    per_face = model.per_face
     max_new = model.gpt.config.context_length - 1 - longest_prefix
     if max_faces:
-        max_new = min(max_new, max_faces * model.per_face + 1 - longest_prefix)
+        max_new = min(max_new, max_faces * per_face + 1 - longest_prefix)
         if max_new < 1:
-            raise ValueError(f"the prefix already holds {longest_prefix // model.per_face} faces, max_faces is {max_faces}")
+            raise ValueError(f"the prefix already holds {longest_prefix // per_face} faces, max_faces is {max_faces}")
+    # what a mesh can cost: the generate/beam_search step cap (the model's face limit bounds it too)
+    longest = model.gpt.config.max_generated_faces * per_face + 1
+    steps_cap = max(1, min(max_new, longest - min(len(p) for p in prefixes)))
     done = 0
     levels = model.autoencoder.config.levels
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    how = f"beam search, width {beam}" if beam else f"sampling, {min(batch_size, num)} at a time"
+    state = {"current": 0, "calls0": 0, "t_mesh": time.monotonic(), "rate": None, "n": 1}
+    counter = _StepCounter(model.gpt)
 
-    bar = Progress(TextColumn(f"[bold]{stem}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                   console=Console(stderr=True), disable=not progress)
-    task = bar.add_task(stem, total=num)
-    with bar, open(out / "manifest.jsonl", "w") as manifest:
-        while done < num:
-            n = 1 if beam else min(batch_size, num - done)
-            t = time.perf_counter()
-            with amp:
-                if beam:
-                    seqs = [model.gpt.beam_search(beam, max_new, prefix=prefixes[done], temperature=temperature,
-                                                  generator=generator, length_penalty=length_penalty)[0][0]]
-                else:
-                    seqs = model.gpt.generate(n, max_new, temperature=temperature, top_k=top_k, top_p=top_p,
-                                              prefix=prefixes[done : done + n], generator=generator)
-            seconds = (time.perf_counter() - t) / len(seqs)
-            for seq in seqs:
-                seq = list(seq)
+    def describe() -> str:
+        """Faces so far in the mesh (or batch) under way, tokens/s, and upper bounds of the time
+        left: every mesh may run to ``steps_cap`` (it ends sooner when the model emits END)."""
+        steps = max(0, counter.calls - state["calls0"] - 1)  # the first pass reads the prompt
+        elapsed = time.monotonic() - state["t_mesh"]
+        per_second = steps / elapsed if elapsed > 0 and steps else state["rate"]  # positions per second
+        n = state["n"]
+        first = len(prefixes[min(done, num - 1)]) // per_face
+        label = f"{stem} {done + 1}/{num}" if n == 1 else f"{stem}s {done + 1}-{done + n}/{num}"
+        text = f"{label}: {first + steps // per_face} faces so far ({steps:,} tokens"
+        if per_second:
+            left = max(0, steps_cap - steps) / per_second
+            later = -(-max(0, num - done - n) // (1 if beam else batch_size)) * steps_cap / per_second
+            text += (f", {per_second * n:,.0f} tokens/s), this {'mesh' if n == 1 else 'batch'} at most "
+                     f"{duration(left)} more, all at most {duration(left + later)}")
+        else:
+            text += ")"
+        return text + f"; {len(records)} written [{duration(ticker.elapsed())}]"
+
+    ticker = Ticker(describe, every=progress_every, enabled=progress)
+    if progress:
+        ticker.note(f"{stem}: {num} mesh{'es' if num != 1 else ''} from {run} on {dev.type}, {how}; each ends at END "
+                    f"or after {steps_cap:,} tokens ({(steps_cap - 1) // per_face} faces"
+                    + (", --max-faces" if max_faces else ", the model's limit; --max-faces N stops sooner")
+                    + f"); writing to {out}")
+    manifest = open(out / "manifest.jsonl", "w")
+    try:
+        with ticker:
+            while done < num:
+                n = 1 if beam else min(batch_size, num - done)
+                state.update(calls0=counter.calls, t_mesh=time.monotonic(), n=n)
+                t = time.perf_counter()
                 with amp:
-                    coords = decode_tokens(model, seq)
-                ended = model.gpt.config.end_token in seq
-                if len(coords):
-                    v, f = soup_to_mesh(coords, levels, merge_distance)
-                else:
-                    v, f = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-                path = out / f"{stem}-{done:04d}.obj"
-                path.write_text(obj_text(v, f, f"meshgpt sample {done} from {run}"))
-                rec = {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)), "tokens": len(seq),
-                       "ended": ended, "beam": beam, "temperature": temperature,
-                       "seconds": round(seconds, 4),
-                       **({"prompt": {k: prompts[done][k] for k in ("id", "faces")}} if prompts else {}),
-                       # the decoded soup's structure (meshgpt_data.mesh.structure), read by `evaluate generation`
-                       "structure": soup_structure(dequantize(coords.reshape(-1, 3), levels).reshape(-1, 3, 3), ended)}
-                manifest.write(json.dumps(rec) + "\n")
-                records.append(rec)
-                done += 1
-                bar.update(task, completed=done)
+                    if beam:
+                        seqs = [model.gpt.beam_search(beam, max_new, prefix=prefixes[done], temperature=temperature,
+                                                      generator=generator, length_penalty=length_penalty)[0][0]]
+                    else:
+                        seqs = model.gpt.generate(n, max_new, temperature=temperature, top_k=top_k, top_p=top_p,
+                                                  prefix=prefixes[done : done + n], generator=generator)
+                spent = time.perf_counter() - t
+                steps = max(1, counter.calls - state["calls0"] - 1)
+                state["rate"] = steps / spent if spent > 0 else None
+                seconds = spent / len(seqs)
+                for seq in seqs:
+                    seq = list(seq)
+                    with amp:
+                        coords = decode_tokens(model, seq)
+                    ended = model.gpt.config.end_token in seq
+                    if len(coords):
+                        v, f = soup_to_mesh(coords, levels, merge_distance)
+                    else:
+                        v, f = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+                    path = out / f"{stem}-{done:04d}.obj"
+                    _write_atomically(path, obj_text(v, f, f"meshgpt sample {done} from {run}"))
+                    rec = {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)), "tokens": len(seq),
+                           "ended": ended, "beam": beam, "temperature": temperature,
+                           "seconds": round(seconds, 4),
+                           **({"prompt": {k: prompts[done][k] for k in ("id", "faces")}} if prompts else {}),
+                           # the decoded soup's structure (meshgpt_data.mesh.structure), read by `evaluate generation`
+                           "structure": soup_structure(dequantize(coords.reshape(-1, 3), levels).reshape(-1, 3, 3), ended)}
+                    manifest.write(json.dumps(rec) + "\n")
+                    manifest.flush()
+                    records.append(rec)
+                    done += 1
+                    if progress:
+                        ticker.note(f"wrote {path.name}: {rec['faces']} faces, {rec['vertices']} vertices, "
+                                    + ("ended with END" if ended else "stopped at the face limit (no END)")
+                                    + f", {seconds:.1f} s")
+    except KeyboardInterrupt as e:
+        raise SamplingStopped(records, out, getattr(e, "signum", 2)) from None
+    finally:
+        manifest.close()
+        counter.close()
     return records
 
 

@@ -13,6 +13,10 @@ How long a run lasts: ``max_steps``, or ``epochs`` (whole passes over this rank'
 into steps), cut short by ``time_limit`` (minutes of wall clock in this process: the run stops
 after the last step that is expected to fit, writes a checkpoint and can be resumed) or by SIGINT /
 SIGTERM (the current step finishes, a checkpoint is written, then the command exits 130 / 143).
+With ``max_steps`` 0 and no ``epochs``, ``time_limit`` alone is the run's length: it trains until
+that much wall clock has passed *in all* (the seconds trained are saved in the checkpoint, so a
+resumed run gets what is left), and a cosine schedule decays over that budget instead of over
+steps (:func:`lr_factor`).
 Under ``torchrun`` the ranks agree on the stop (one all-reduce per step). With an ``evaluator``
 the held-out figures are computed every ``eval_every`` steps and when the run ends, written into
 ``metrics.csv`` beside the training columns; evaluation runs on a forked torch RNG, so a run with
@@ -47,6 +51,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .progress import Ticker, duration
+
 
 @dataclass
 class TrainConfig:
@@ -63,6 +69,8 @@ class TrainConfig:
     "cosine" decay from ``lr`` to ``min_lr`` at ``decay_steps`` (0: ``max_steps``).
     """
 
+    #: Optimizer steps; 0 with ``time_limit`` > 0 (and no ``epochs``): no step cap, the time
+    #: limit is the run's length (:attr:`time_budget`).
     max_steps: int = 1000
     #: When > 0, train this many epochs instead of ``max_steps`` (see :meth:`Trainer.total_steps`).
     epochs: int = 0
@@ -97,6 +105,10 @@ class TrainConfig:
     compile: bool = False
 
     def __post_init__(self):
+        if self.max_steps < 0 or self.epochs < 0 or self.time_limit < 0:
+            raise ValueError("max_steps, epochs and time_limit must be >= 0")
+        if self.max_steps == 0 and self.epochs <= 0 and self.time_limit <= 0:
+            raise ValueError("a run needs a length: max_steps, epochs or a time limit")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, not {self.schedule!r}")
         if self.lr <= 0 or self.min_lr < 0 or self.min_lr > self.lr:
@@ -107,6 +119,11 @@ class TrainConfig:
             raise ValueError(f"betas must be two numbers in [0, 1), not {self.betas}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, not {self.precision!r}")
+
+    @property
+    def time_budget(self) -> bool:
+        """Whether ``time_limit`` alone sets the run's length (no step cap, no epochs)."""
+        return self.max_steps == 0 and self.epochs <= 0 and self.time_limit > 0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -147,7 +164,7 @@ SCHEDULES = ("constant", "cosine")
 #: minutes (the mini benchmark, pipelines/mini_meshgpt.sh): the paper's lr 1e-4 at batch 64 leaves
 #: the tiny autoencoder at 0 % triangle accuracy after 15 CPU minutes, so lr 2e-3 (autoencoder) /
 #: 1e-3 (GPT), batch 8 without accumulation (8x the optimizer steps per CPU minute), a 100-step
-#: warm-up, then constant (a --time-limit run does not know its last step).
+#: warm-up, then constant.
 TRAIN_PRESETS: dict[tuple[str, str], dict] = {
     ("autoencoder", "paper"): dict(lr=1e-4, weight_decay=0.1, betas=(0.9, 0.999), amsgrad=True,
                                    warmup_steps=2000, schedule="cosine", min_lr=6e-5, batch_size=8, grad_accum=8),
@@ -176,17 +193,27 @@ def train_config(model: str, preset: str, **overrides) -> TrainConfig:
     return TrainConfig(**values)
 
 
-def lr_factor(step: int, config: TrainConfig) -> float:
+def lr_factor(step: int, config: TrainConfig, seconds: float | None = None, warm_end: float | None = None) -> float:
     """The learning rate after ``step`` optimizer steps, as a fraction of ``config.lr``: linear
     warm-up ``(step + 1) / warmup_steps``, then constant or a half cosine from 1 down to
-    ``min_lr / lr`` at ``decay_steps`` (0: ``max_steps``), flat after that."""
+    ``min_lr / lr`` at ``decay_steps`` (0: ``max_steps``), flat after that.
+
+    A run whose length is its time limit (:attr:`TrainConfig.time_budget`) decays over the clock
+    instead: ``seconds`` trained so far, ``warm_end`` the seconds at which the warm-up ended;
+    progress = (seconds - warm_end) / (time_limit - warm_end), the step formula with seconds for
+    steps."""
     warm = max(config.warmup_steps, 0)
     if warm and step < warm:
         return (step + 1) / warm
     if config.schedule == "constant":
         return 1.0
-    end = config.decay_steps or config.max_steps
-    progress = min(max(step - warm, 0) / max(end - warm, 1), 1.0)
+    if config.time_budget:
+        start = warm_end or 0.0
+        budget = config.time_limit * 60.0
+        progress = min(max((seconds or 0.0) - start, 0.0) / max(budget - start, 1e-9), 1.0)
+    else:
+        end = config.decay_steps or config.max_steps
+        progress = min(max(step - warm, 0) / max(end - warm, 1), 1.0)
     floor = config.min_lr / config.lr
     return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
@@ -326,8 +353,13 @@ def compile_model(model: nn.Module, device: torch.device, targets: list[nn.Modul
     return True
 
 
-def build_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
+def build_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig,
+                    clock: Callable[[], tuple[float, float | None]] | None = None) -> torch.optim.lr_scheduler.LambdaLR:
+    """LambdaLR over :func:`lr_factor`; ``clock()`` gives ``(seconds trained, warm-up end)`` for a
+    run whose length is its time limit."""
+    if clock is None:
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config, *clock()))
 
 
 def resolve_device(name: str | torch.device) -> torch.device:
@@ -547,8 +579,13 @@ class Trainer:
         config: TrainConfig,
         progress: bool = True,
         evaluator: Evaluator | None = None,
+        progress_every: float = 30.0,
     ):
         self.config = config
+        #: Wall-clock seconds trained by this run in all its invocations, and the seconds at which
+        #: the warm-up ended (None before): the clock of a time-budget run's schedule.
+        self.trained_seconds, self.warmup_end_seconds = 0.0, None
+        self._resumed = False
         self.evaluator = evaluator
         self.device = resolve_device(config.device)
         self.dist = init_distributed(self.device)
@@ -566,9 +603,11 @@ class Trainer:
         self.compiled = compile_model(self.model, self.device) if config.compile else False
         # With --epochs the cosine spans the epochs' steps, not max_steps.
         schedule = replace(config, decay_steps=self.total_steps) if config.epochs and not config.decay_steps else config
-        self.scheduler = build_scheduler(self.optimizer, schedule)
+        clock = (lambda: (self.trained_seconds, self.warmup_end_seconds)) if config.time_budget else None
+        self.scheduler = build_scheduler(self.optimizer, schedule, clock)
         self.step, self.epoch, self.offset = 0, 0, 0
         self.progress = progress
+        self.progress_every = progress_every
         self._signal = 0
         if self.dist.world > 1:
             from torch.nn.parallel import DistributedDataParallel
@@ -601,6 +640,11 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         _set_rng_state({k[4:]: v for k, v in saved.items() if k.startswith("rng.")}, state["rng"])
         self.step, self.epoch, self.offset = state["step"], state["epoch"], state["offset"]
+        self.trained_seconds = float(state.get("trained_seconds", 0.0))
+        self.warmup_end_seconds = state.get("warmup_end_seconds")
+        self._resumed = True
+        if self.dist.main:
+            trim_metrics(self.out / "metrics.csv", self.step)
         return True
 
     def _save(self) -> None:
@@ -612,6 +656,8 @@ class Trainer:
             "offset": self.offset,
             "train_config": self.config.to_dict(),
             "world_size": self.dist.world,
+            "trained_seconds": self.trained_seconds,
+            "warmup_end_seconds": self.warmup_end_seconds,
         }
         save_checkpoint(self.checkpoint_dir, self.model, self.model_config, self.optimizer, self.scheduler, state)
 
@@ -686,7 +732,8 @@ class Trainer:
     @property
     def total_steps(self) -> int:
         """``max_steps``, or with ``epochs`` the steps of that many passes over this rank's
-        data: ceil(epochs * micro-batches per epoch / grad_accum)."""
+        data: ceil(epochs * micro-batches per epoch / grad_accum); 0 for a time-budget run (no
+        step cap)."""
         cfg = self.config
         if cfg.epochs <= 0:
             return cfg.max_steps
@@ -756,15 +803,16 @@ class Trainer:
         """Refuse a cosine schedule whose warm-up does not end before its decay does (the
         learning rate would stop short of ``lr`` and never decay: the ``paper`` preset's 2,000
         warm-up steps against the default 1,000-step run); warn on stderr when a constant
-        schedule's warm-up outlasts the run."""
+        schedule's warm-up outlasts the run. A time-budget run (no step count known) is checked
+        after its first steps instead (:meth:`_check_time_schedule`)."""
         cfg = self.config
         warm = cfg.warmup_steps
-        if not warm:
+        if not warm or cfg.time_budget:
             return
         end = cfg.decay_steps or total
         length = f"--decay-steps {end}" if cfg.decay_steps else f"{total} steps"
         if cfg.schedule == "cosine" and warm >= end:
-            raise ValueError(
+            raise ScheduleError(
                 f"the learning-rate warm-up lasts {warm} steps but the run has {length}: the rate would "
                 f"peak at {min(end, warm) / warm:.0%} of --lr {cfg.lr:g} and its cosine decay never start; "
                 f"train longer (--max-steps above {warm}) or pass a shorter --warmup-steps"
@@ -775,14 +823,74 @@ class Trainer:
             print(f"warning: the learning-rate warm-up lasts {warm} steps, the run {total}: the rate stays "
                   f"below --lr {cfg.lr:g} (at most {total / warm:.0%} of it)", file=sys.stderr)
 
+    #: Steps a time-budget run measures before it checks that its warm-up fits the budget.
+    PROBE_STEPS = 3
+
+    def _check_time_schedule(self, seconds_per_step: float) -> None:
+        """The time-budget form of :meth:`check_schedule`, once ``seconds_per_step`` is measured:
+        a cosine whose warm-up would end past the time limit is refused (ScheduleError), a
+        constant schedule's gets a warning."""
+        cfg = self.config
+        warm = cfg.warmup_steps
+        if not cfg.time_budget or not warm or self.step >= warm:
+            return
+        budget = cfg.time_limit * 60.0
+        warm_end = self.trained_seconds + (warm - self.step) * seconds_per_step
+        if warm_end < budget:
+            return
+        fit = max(0, int(budget / max(seconds_per_step, 1e-9)))
+        what = (f"the learning-rate warm-up lasts {warm} steps; at the measured {seconds_per_step:.2g} s a step "
+                f"it would end after {duration(warm_end)}, past --time-limit {cfg.time_limit:g} (minutes), "
+                f"which holds about {fit} steps")
+        if cfg.schedule == "cosine":
+            raise ScheduleError(f"{what}: the rate would never reach --lr {cfg.lr:g} and its cosine decay never "
+                                f"start; pass a shorter --warmup-steps (under {fit}), a longer --time-limit, or --max-steps")
+        if self.dist.main:
+            import sys
+
+            print(f"warning: {what}: the rate stays below --lr {cfg.lr:g}", file=sys.stderr)
+
+    def describe(self, state: dict) -> str:
+        """The progress line: step, loss, rate, and an ETA from the rule that will stop the run."""
+        cfg = self.config
+        total = state["total"]
+        done = self.step - state["first_step"]
+        elapsed = time.perf_counter() - state["t0"]
+        per_step = (state["last_end"] - state["t0"]) / done if done else None
+        parts = [f"train: step {self.step:,}" + (f"/{total:,}" if total else "")]
+        parts += [f"{k} {v:.4g}" for k, v in state["figures"].items()]
+        if state["rate"]:
+            parts.append(state["rate"])
+        limit = cfg.time_limit * 60.0
+        left_time = None
+        if limit:
+            used = (self.trained_seconds if cfg.time_budget else 0.0) + elapsed
+            left_time = max(0.0, limit - used)
+        left_steps = per_step * (total - self.step) if (per_step is not None and total) else None
+        if left_steps is not None and (left_time is None or left_steps <= left_time):
+            rule = "--epochs" if cfg.epochs > 0 else "--max-steps"
+            parts.append(f"eta {duration(left_steps)} ({rule} {cfg.epochs if cfg.epochs > 0 else total:,})")
+        elif left_time is not None:
+            parts.append(f"eta {duration(left_time)} (--time-limit {cfg.time_limit:g})")
+        elif total:
+            parts.append("eta unknown until the first step ends")
+        if state["step_started"] is not None:
+            running = time.perf_counter() - state["step_started"]
+            if per_step is None or running > 2 * per_step + 5:
+                parts.append(f"step {self.step + 1:,} running for {duration(running)}")
+        return ", ".join(parts) + f" [{duration(elapsed)}]"
+
     def train(self) -> TrainResult:
         cfg = self.config
         total = self.total_steps
         self.check_schedule(total)
+        metrics_path = self.out / "metrics.csv"
+        if not self._resumed and self.dist.main and (metrics_path.exists() or (self.checkpoint_dir / "trainer.json").exists()):
+            raise RuntimeError(f"{self.out} already holds a run (metrics.csv or checkpoint/); resume it or use a new directory")
+        fresh = not self._resumed
         self.out.mkdir(parents=True, exist_ok=True)
         if self.dist.main:
             (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
-        metrics_path = self.out / "metrics.csv"
         writer, fh = None, None
         tb = None
         if self.dist.main:
@@ -794,14 +902,6 @@ class Trainer:
             except Exception:  # TensorBoard is optional
                 tb = None
         amp = autocast(self.device, self.precision)
-        bar = None
-        if self.progress and self.dist.main:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
-                           TextColumn("{task.fields[info]}"), TimeRemainingColumn())
-            task = bar.add_task("train", total=total, completed=self.step, info="")
-            bar.start()
         eval_fields = list(self.evaluator.fields) if self.evaluator is not None and self.dist.main else []
 
         def write_row(row: dict) -> None:
@@ -814,7 +914,7 @@ class Trainer:
                 writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
                 if metrics_path.stat().st_size == 0:
                     writer.writeheader()
-            writer.writerow({k: row.get(k, "") for k in writer.fieldnames})
+            writer.writerow({k: metric_text(row.get(k, "")) for k in writer.fieldnames})
             fh.flush()
             if tb:
                 for k, v in row.items():
@@ -823,83 +923,105 @@ class Trainer:
 
         result = TrainResult(self.step)
         t0 = time.perf_counter()
+        seconds_before = self.trained_seconds
         limit = cfg.time_limit * 60.0
+        state = {"total": total, "first_step": self.step, "t0": t0, "last_end": t0, "figures": {}, "rate": "",
+                 "step_started": None}
+        ticker = Ticker(lambda: self.describe(state), every=self.progress_every,
+                        enabled=self.progress and self.dist.main)
         batches = self._batches()
         self.model.train()
         self._signal = 0
         previous = self._install_signal_handlers()
         saved_at = -1
+        step_times: list[float] = []
+
+        def used() -> float:
+            """Seconds counted against the time limit: this invocation's, plus the earlier ones' in a
+            time-budget run (whose limit is the whole run's length)."""
+            return (seconds_before if cfg.time_budget else 0.0) + (time.perf_counter() - t0)
+
         try:
-            while self.step < total:
-                step_start = time.perf_counter()
-                sums: dict[str, float] = {}
-                faces = tokens = 0
-                for micro in range(cfg.grad_accum):
-                    batch = next(batches)
-                    if torch.is_tensor(batch.get("face_mask")):
-                        faces += int(batch["face_mask"].sum())  # on the CPU copy: no device sync
-                    batch = self._to_device(batch)
-                    sync = micro == cfg.grad_accum - 1 or self.dist.world == 1
-                    ctx = nullcontext() if sync else self.ddp.no_sync()
-                    with ctx, amp:
-                        out = self.ddp(batch)
-                        loss = out["loss"] / cfg.grad_accum
-                    loss.backward()
-                    tokens += int(out.get("tokens", 0)) if not torch.is_tensor(out.get("tokens")) else 0
-                    for k, v in out.items():
-                        if torch.is_tensor(v) and v.dim() == 0:
-                            sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
-                if cfg.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
-                self.optimizer.step()
-                self.scheduler.step()
-                self.optimizer.zero_grad(set_to_none=True)
-                self.step += 1
-                now = time.perf_counter()
-                row = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], **sums,
-                       **self._throughput(now - step_start, faces, tokens)}
-                # Stop when the next step (as long as this one) would end past the limit.
-                out_of_time = bool(limit) and (now - t0) + (now - step_start) > limit and self.step < total
-                stop = self._agree(out_of_time or bool(self._signal))
-                if stop:
-                    if self._signal:
-                        result.stopped = f"signal {signal.Signals(self._signal).name}"
-                        result.signal = self._signal
-                    else:
-                        result.stopped = STOP_TIME_LIMIT
-                ending = stop or self.step == total
-                evaluated = {}
-                periodic = bool(cfg.eval_every) and self.step % cfg.eval_every == 0
-                if eval_fields and (periodic or (ending and not result.signal)):
-                    evaluated = self._evaluate()
-                    row.update(evaluated)
-                    if ending:
-                        result.final = evaluated
-                result.metrics.append(row)
-                if self.dist.main:
-                    if self.step % cfg.log_every == 0 or ending or evaluated:
+            with ticker:
+                if cfg.time_budget and self.trained_seconds >= limit:
+                    result.stopped = STOP_TIME_LIMIT  # resumed after its budget was spent: nothing to train
+                while (not total or self.step < total) and not (cfg.time_budget and self.trained_seconds >= limit):
+                    step_start = time.perf_counter()
+                    state["step_started"] = step_start
+                    sums: dict[str, float] = {}
+                    faces = tokens = 0
+                    for micro in range(cfg.grad_accum):
+                        batch = next(batches)
+                        if torch.is_tensor(batch.get("face_mask")):
+                            faces += int(batch["face_mask"].sum())  # on the CPU copy: no device sync
+                        batch = self._to_device(batch)
+                        sync = micro == cfg.grad_accum - 1 or self.dist.world == 1
+                        ctx = nullcontext() if sync else self.ddp.no_sync()
+                        with ctx, amp:
+                            out = self.ddp(batch)
+                            loss = out["loss"] / cfg.grad_accum
+                        loss.backward()
+                        tokens += int(out.get("tokens", 0)) if not torch.is_tensor(out.get("tokens")) else 0
+                        for k, v in out.items():
+                            if torch.is_tensor(v) and v.dim() == 0:
+                                sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
+                    if cfg.grad_clip:
+                        torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+                    self.optimizer.step()
+                    self.step += 1
+                    now = time.perf_counter()
+                    self.trained_seconds = seconds_before + (now - t0)
+                    if self.warmup_end_seconds is None and cfg.warmup_steps and self.step >= cfg.warmup_steps:
+                        self.warmup_end_seconds = self.trained_seconds
+                    self.scheduler.step()
+                    self.optimizer.zero_grad(set_to_none=True)
+                    step_times.append(now - step_start)
+                    if len(step_times) == self.PROBE_STEPS:
+                        try:
+                            self._check_time_schedule(float(np.median(step_times)))
+                        except ScheduleError:
+                            if fresh:
+                                self._discard()
+                            raise
+                    row = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], **sums,
+                           **self._throughput(now - step_start, faces, tokens)}
+                    # Stop when the next step (as long as this one) would end past the limit.
+                    out_of_time = bool(limit) and used() + (now - step_start) > limit and (not total or self.step < total)
+                    stop = self._agree(out_of_time or bool(self._signal))
+                    if stop:
+                        if self._signal:
+                            result.stopped = f"signal {signal.Signals(self._signal).name}"
+                            result.signal = self._signal
+                        else:
+                            result.stopped = STOP_TIME_LIMIT
+                    ending = stop or self.step == total
+                    evaluated = {}
+                    periodic = bool(cfg.eval_every) and self.step % cfg.eval_every == 0
+                    if eval_fields and (periodic or (ending and not result.signal)):
+                        evaluated = self._evaluate()
+                        row.update(evaluated)
+                        if ending:
+                            result.final = evaluated
+                    result.metrics.append(row)
+                    state.update(last_end=time.perf_counter(), step_started=None,
+                                 figures={k: v for k, v in sums.items() if k in ("loss", "triangle_accuracy")},
+                                 rate=(f"{row['tokens_per_s']:,.0f} tokens/s" if tokens else f"{row['faces_per_s']:,.0f} faces/s")
+                                 + (f", MFU {100 * row['mfu']:.1f}%" if row["mfu"] != "" else ""))
+                    if self.dist.main and (self.step % cfg.log_every == 0 or ending or evaluated):
                         write_row(row)
-                    if bar:
-                        info = " ".join(f"{k} {v:.4g}" for k, v in sums.items() if k in ("loss", "triangle_accuracy"))
-                        rate = f"{row['tokens_per_s']:.0f} tok/s" if tokens else f"{row['faces_per_s']:.0f} faces/s"
-                        mfu = f" MFU {100 * row['mfu']:.1f}%" if row["mfu"] != "" else ""
-                        info = f"{info} {rate}{mfu}"
-                        bar.update(task, completed=self.step, info=info)
-                if self.step % cfg.checkpoint_every == 0 or ending:
+                    if self.step % cfg.checkpoint_every == 0 or ending:
+                        self._save()
+                        saved_at = self.step
+                    if stop:
+                        break
+                if saved_at != self.step:  # resumed at the end already: nothing trained
                     self._save()
-                    saved_at = self.step
-                if stop:
-                    break
-            if saved_at != self.step:  # resumed at the end already: nothing trained
-                self._save()
-            if eval_fields and not result.final and not result.signal:
-                result.final = self._evaluate()
-                write_row({"step": self.step, **result.final})
+                if eval_fields and not result.final and not result.signal:
+                    result.final = self._evaluate()
+                    write_row({"step": self.step, **result.final})
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
-            if bar:
-                bar.stop()
             if fh:
                 fh.close()
             if tb:
@@ -908,3 +1030,56 @@ class Trainer:
         result.seconds = time.perf_counter() - t0
         self.result = result
         return result
+
+    def _discard(self) -> None:
+        """Remove what a fresh run refused after its first steps wrote (the directory is then as
+        it was before, so the same command with other settings is not refused as a rerun)."""
+        import shutil
+
+        for name in ("metrics.csv", "train_config.json", "tensorboard", "checkpoint", "checkpoint.tmp", "checkpoint.old"):
+            path = self.out / name
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            elif path.exists():
+                path.unlink()
+
+
+class ScheduleError(ValueError):
+    """A learning-rate schedule that cannot run as asked (its warm-up outlasts the run)."""
+
+
+def metric_text(value) -> str | int:
+    """A metrics.csv cell: integers as they are, floats with 7 significant digits (``0.0009``,
+    not ``0.0009000000000000001``), empty cells empty."""
+    if isinstance(value, bool) or value == "" or value is None:
+        return "" if value is None else value
+    if isinstance(value, int):
+        return value
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return str(value)
+        return f"{value:.7g}"
+    return value
+
+
+def trim_metrics(path: Path, step: int) -> None:
+    """Drop the rows of ``metrics.csv`` logged after ``step`` (the checkpoint a run resumes from):
+    those steps are trained again, and the file keeps one row per step in order."""
+    if not path.is_file() or not path.stat().st_size:
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], rows[1:]
+    keep = [r for r in body if not r or not r[0] or _as_number(r[0]) <= step]
+    if len(keep) != len(body):
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            csv.writer(f).writerows([header, *keep])
+        tmp.replace(path)
+
+
+def _as_number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return -math.inf

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
-study_app = typer.Typer(help="Run the paper's user study (Table 2): pairs of meshes from two methods, votes, report.", no_args_is_help=True)
+from meshgpt_data.toolkit.cli_help import App
+
+study_app = App(help="Run the paper's user study (Table 2). Pairs of meshes from two methods, votes, report.")
 
 
 def _fail(message: str) -> None:
@@ -26,15 +28,17 @@ def create_cmd(
     seed: Annotated[int, typer.Option(help="Seed of every random choice: meshes, pairing, left/right, order.")] = 0,
     a_name: Annotated[Optional[str], typer.Option(help="Name of method A in the report (default: the folder's name).")] = None,
     b_name: Annotated[Optional[str], typer.Option(help="Name of method B in the report (default: the folder's name).")] = None,
-    questions: Annotated[str, typer.Option(help="both (every pair asks about shape and triangulation) or split (half the pairs each, as the paper did).")] = "both",
-    render: Annotated[str, typer.Option(help="viewer (interactive 3D only), or cycles / workbench: also 8 fixed views by the project's renderer (meshgpt-model render), slower.")] = "viewer",
+    questions: Annotated[Literal["both", "split"], typer.Option(help="both: every pair asks about shape and triangulation; split: half the pairs each, as the paper did.")] = "both",
+    render: Annotated[Literal["viewer", "cycles", "workbench"], typer.Option(help="viewer: interactive 3D only; cycles or workbench: also 8 fixed views by the project's renderer (meshgpt-model render), slower.")] = "viewer",
     render_size: Annotated[int, typer.Option(min=16, help="Pixels per rendered view.")] = 128,
     render_samples: Annotated[int, typer.Option(min=1, help="Cycles samples per pixel.")] = 32,
-    up_axis: Annotated[str, typer.Option(help="The files' vertical axis (x, y or z; samples are z-up).")] = "z",
+    up_axis: Annotated[Literal["x", "y", "z"], typer.Option(help="The files' vertical axis (samples are z-up).")] = "z",
     reference: Annotated[Optional[Path], typer.Option(exists=True, file_okay=False, help="Folder of real shapes (e.g. exported ground truth) shown on the first page, as the paper did.")] = None,
     reference_count: Annotated[int, typer.Option(min=1, help="How many reference shapes to show.")] = 4,
 ) -> None:
-    """Pair meshes of two methods at random (left/right and order random per pair) for a study."""
+    """Create a study: pairs of meshes from two methods.
+
+    Meshes are paired at random; left/right and the order are random per pair, all from --seed."""
     from .store import StudyError, create_study
 
     try:
@@ -51,12 +55,14 @@ def create_cmd(
 
 @study_app.command("serve")
 def serve_cmd(
-    study: Annotated[Path, typer.Argument(exists=True, dir_okay=False, help="A study file (meshgpt-model study create).")],
+    study: Annotated[Path, typer.Argument(exists=True, dir_okay=False, metavar="STUDY", help="A study file (meshgpt-model study create).")],
     host: Annotated[str, typer.Option(help="Address to bind; the default serves this machine only.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0: any free port).")] = 8766,
     per_participant: Annotated[Optional[int], typer.Option(min=1, help="Pairs shown to each participant (default: all).")] = None,
 ) -> None:
-    """Serve the study: one pair per page, votes stored as they arrive (SQLite, WAL)."""
+    """Serve a study to participants in their browsers.
+
+    One pair per page; every vote is stored as it arrives (SQLite, WAL)."""
     from meshgpt_data.toolkit.browse.app import serve
 
     from .server import create_study_app
@@ -76,11 +82,13 @@ def serve_cmd(
 
 @study_app.command("report")
 def report_cmd(
-    studies: Annotated[list[Path], typer.Argument(exists=True, dir_okay=False, help="One or more study files (one per baseline: the columns of Table 2).")],
+    studies: Annotated[list[Path], typer.Argument(exists=True, dir_okay=False, metavar="STUDY", help="One or more study files (one per baseline: the columns of Table 2).")],
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON: one object per study (a list when several are given).")] = False,
 ) -> None:
-    """Share of votes preferring A per question, with a 95 % Wilson interval, votes and
-    participants, in the layout of the paper's Table 2."""
+    """Report the votes in the layout of the paper's Table 2.
+
+    Per question: the share of votes preferring A with a 95 % Wilson interval, the votes and the
+    participants."""
     from .store import StudyError, report_table, study_report
 
     try:
