@@ -15,5 +15,5 @@ meshgpt-data tokenize "$work/decimated" --out "$work/tokenized"
 meshgpt-data verify "$work/tokenized"
 meshgpt-data export "$work/decimated" --out "$work/export" --variants all
 meshgpt-data stats "$work/tokenized" --plot "$work/stats.png"
-meshgpt-data preview "$work/tokenized" --out "$work/preview.png" --count 6 2>/dev/null
+meshgpt-data preview "$work/tokenized" --out "$work/preview.png" --count 6
 echo "done: datasets in $work/decimated and $work/tokenized, meshes in $work/export, $work/stats.png, $work/preview.png"

@@ -27,7 +27,10 @@ from one projected corner to the other, so a sliver triangle shows as a sliver. 
 left out by a depth test: points along each edge, one per pixel, are visible when a ray from
 the camera (Blender's BVH tree of the mesh) reaches them before any other surface. (A Wireframe
 modifier, used before, puts a tube around each edge whose mitred corners shoot far out of sliver
-triangles: long spikes that read as broken geometry.)
+triangles: long spikes that read as broken geometry.) Where edges are so dense that they would
+cover more than :data:`MAX_EDGE_COVERAGE` of the mesh's pixels (an over-tessellated original of
+thousands of faces drawn at 256 pixels turns black), the lines are drawn fainter, in proportion,
+so the shading still shows; sparse meshes (decimated, quantized) keep full-strength edges.
 
 Process hygiene
 ---------------
@@ -46,6 +49,7 @@ import contextlib
 import ctypes
 import math
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -218,13 +222,45 @@ def _stdout_to_stderr():
     return _redirect_stdout(2)
 
 
+#: What Blender prints on fd 2 while it sets up a GPU context for workbench on a machine whose EGL
+#: offers no matching configuration for its first tries; the render then works (it found one), so
+#: the lines are noise. Anything else a render prints on stderr is passed on.
+EGL_NOISE = re.compile(r"^EGL Error \(0x3009\): EGL_BAD_MATCH\b")
+
+
+@contextlib.contextmanager
+def _stderr_without_egl_noise() -> Iterator[None]:
+    """Collect what is written on file descriptor 2 (Blender's C code) while the block runs, then
+    pass it on without the :data:`EGL_NOISE` lines."""
+    libc = ctypes.CDLL(None)
+    sys.stderr.flush()
+    libc.fflush(None)
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            yield
+        finally:
+            libc.fflush(None)
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            kept = [line for line in captured.read().decode("utf-8", "replace").splitlines(keepends=True)
+                    if not EGL_NOISE.match(line)]
+            if kept:
+                sys.stderr.write("".join(kept))
+                sys.stderr.flush()
+
+
 @contextlib.contextmanager
 def _render_quietly() -> Iterator[None]:
     """Drop what a render prints on fd 1: Cycles writes ~20 progress lines per image ("Fra:1
-    Mem:... Sample 12/64", "Saved: ..."), which would bury the progress bar. Failures still raise."""
+    Mem:... Sample 12/64", "Saved: ..."), which would bury the progress bar; and on fd 2 the
+    :data:`EGL_NOISE` of a workbench render's first GPU context. Failures still raise."""
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
-        with _redirect_stdout(devnull):
+        with _redirect_stdout(devnull), _stderr_without_egl_noise():
             yield
     finally:
         os.close(devnull)
@@ -272,6 +308,10 @@ def configure_output(scene, engine: str, size: int) -> None:
 
 #: Edge overlay: drawn at this multiple of the cell size, then downsampled (anti-aliasing).
 EDGE_SUPERSAMPLING = 4
+
+#: The most of a mesh's rendered pixels (alpha-weighted) its edge lines may cover; denser edges
+#: are drawn fainter so that the sum stays at this share (see "Edges" above).
+MAX_EDGE_COVERAGE = 0.3
 #: A point of an edge is hidden when another surface lies this much (canonical units) or more
 #: in front of it along the view ray.
 EDGE_DEPTH_TOLERANCE = 1e-3
@@ -355,6 +395,26 @@ def edge_overlay(
     overlay = Image.new("RGBA", (size, size), (*EDGE_RGB, 0))
     overlay.putalpha(alpha)
     return overlay
+
+
+def edge_coverage(overlay: Image.Image, surface: np.ndarray) -> float:
+    """The share of the ``surface`` pixels (``(size, size) bool``) that the edge ``overlay``
+    covers, alpha-weighted (1.0: every surface pixel fully under a line)."""
+    if not surface.any():
+        return 0.0
+    alpha = np.asarray(overlay.getchannel("A"), dtype=np.float64) / 255.0
+    return float(alpha[surface].mean())
+
+
+def limit_edge_coverage(overlay: Image.Image, surface: np.ndarray, limit: float = MAX_EDGE_COVERAGE) -> Image.Image:
+    """``overlay`` with its alpha scaled down so that :func:`edge_coverage` is at most ``limit``."""
+    covered = edge_coverage(overlay, surface)
+    if covered <= limit:
+        return overlay
+    alpha = np.asarray(overlay.getchannel("A"), dtype=np.float64) * (limit / covered)
+    faint = overlay.copy()
+    faint.putalpha(Image.fromarray(np.clip(np.round(alpha), 0, 255).astype(np.uint8), "L"))
+    return faint
 
 
 class _Scene:
@@ -522,7 +582,8 @@ def render_meshes(
                 image = Image.new("RGBA", (size, size), (*BACKGROUND_RGB, 255))
                 image.alpha_composite(Image.fromarray(rgba, "RGBA"))
                 if line_width > 0:
-                    image.alpha_composite(edge_overlay(vertices, faces, int(size), float(line_width)))
+                    overlay = edge_overlay(vertices, faces, int(size), float(line_width))
+                    image.alpha_composite(limit_edge_coverage(overlay, rgba[..., 3] > 0))
                 images.append(np.asarray(image.convert("RGB")))
         finally:
             scene.close()
