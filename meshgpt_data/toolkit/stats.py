@@ -12,11 +12,26 @@ from .info import mesh_table
 def plot_stats(path: str | Path, out_png: str | Path) -> Path:
     """Histograms per category: faces and vertices per mesh, chosen angle, Hausdorff distance,
     and source faces against selected faces (log-log scatter). Writes a PNG."""
+    import matplotlib.pyplot as plt
+
+    fig = stats_figure(path)
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=80)
+    plt.close(fig)
+    return out_png
+
+
+def stats_figure(path: str | Path):
+    """The figure :func:`plot_stats` writes (matplotlib, Agg). Axes that count (models,
+    meshes, faces, vertices) carry whole-number ticks only."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
+    whole = lambda: MaxNLocator(integer=True)  # noqa: E731  (a locator per axis)
     t = mesh_table(path)
     cats = sorted(set(t["category"].tolist()))
     fig, axes = plt.subplots(2, 3, figsize=(15, 8.5))
@@ -33,6 +48,9 @@ def plot_stats(path: str | Path, out_png: str | Path) -> Path:
             ax.hist(values[t["category"] == c], bins=bins, alpha=0.55, label=c)
         ax.set_title(title)
         ax.set_ylabel("models")
+        ax.yaxis.set_major_locator(whole())
+        if key in ("faces", "vertices"):
+            ax.xaxis.set_major_locator(whole())
     ax = axes[1, 1]
     for c in cats:
         m = t["category"] == c
@@ -45,16 +63,15 @@ def plot_stats(path: str | Path, out_png: str | Path) -> Path:
     ax = axes[1, 2]
     ax.hist(t["all_faces"], bins=30, color="gray")
     ax.set_title("faces per stored mesh (all variants)")
+    ax.set_ylabel("meshes")
+    ax.yaxis.set_major_locator(whole())
+    ax.xaxis.set_major_locator(whole())
     for ax in axes.flat[:5]:
         if cats:
             ax.legend(fontsize=8)
     fig.suptitle(f"{Path(path).name}: {len(t['id'])} models")
     fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=80)
-    plt.close(fig)
-    return out_png
+    return fig
 
 
 def run_report(path: str | Path, slowest: int = 10) -> dict:

@@ -108,7 +108,7 @@ class MeshView:
     vertices: np.ndarray
     faces: np.ndarray
     angle: float | None = None
-    hausdorff: float | None = None
+    hausdorff: float | None = None  # the decimated view's distance to the original; none for the others
 
 
 def encode_mesh(vertices: np.ndarray, faces: np.ndarray) -> bytes:
@@ -235,7 +235,7 @@ class DecimatedSource(Source):
         label = "decimated (selected)" if variant == 0 else "decimated (augmentation variant)"
         views.append(MeshView("decimated", f"{label}, {chosen.angle:g}°", chosen.vertices, chosen.faces, chosen.angle, chosen.hausdorff))
         q, qf = quantize_mesh(chosen.vertices, chosen.faces, 128)
-        views.append(MeshView("quantized", "quantized (computed here, 128 levels)", dequantize(q, 128).astype(np.float32), qf.astype(np.int32), chosen.angle, chosen.hausdorff))
+        views.append(MeshView("quantized", "quantized (computed here, 128 levels)", dequantize(q, 128).astype(np.float32), qf.astype(np.int32), chosen.angle))
         return views
 
 
@@ -303,7 +303,7 @@ class TokenizedSource(Source):
                 views.append(original)
         label = "selected" if mesh.variant == "selected" else "augmentation variant"
         views.append(MeshView("decimated", f"decimated ({label}, before discretization), {mesh.angle:g}°", mesh.float_vertices, mesh.float_faces, mesh.angle, mesh.hausdorff))
-        views.append(MeshView("quantized", f"quantized ({self.levels} levels, stored tokens)", dequantize(mesh.vertices, self.levels).astype(np.float32), mesh.faces, mesh.angle, mesh.hausdorff))
+        views.append(MeshView("quantized", f"quantized ({self.levels} levels, stored tokens)", dequantize(mesh.vertices, self.levels).astype(np.float32), mesh.faces, mesh.angle))
         return views
 
 
