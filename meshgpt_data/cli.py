@@ -8,18 +8,18 @@ import sys
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
-app = typer.Typer(
+from .toolkit.cli_help import App, counted
+
+app = App(
     name="meshgpt-data",
     help="Prepare ShapeNet-style mesh collections for MeshGPT: sample data, planar decimation "
     "with Hausdorff selection, sharded zarr datasets, export.",
-    no_args_is_help=True,
-    add_completion=False,
     pretty_exceptions_enable=False,
 )
 err = Console(stderr=True)
@@ -82,7 +82,7 @@ def parse_memory(text: str) -> int:
     try:
         return int(float(t[: len(t) - len(unit)]) * units[unit])
     except ValueError:
-        raise typer.BadParameter(f"{text!r} is not a size like 8G, 512M or 0") from None
+        raise typer.BadParameter(f"{text!r} is not a size like 8G, 512M or 0", param_hint="'--worker-memory'") from None
 
 
 def parse_angles(text: str) -> tuple[float, ...]:
@@ -92,33 +92,53 @@ def parse_angles(text: str) -> tuple[float, ...]:
         part = part.strip()
         if not part:
             continue
-        if "-" in part[1:]:
-            lo, hi = part.split("-", 1)
-            angles.extend(float(a) for a in range(int(lo), int(hi) + 1))
-        else:
-            angles.append(float(part))
+        try:
+            if "-" in part[1:]:
+                lo, hi = (int(x) for x in part.split("-", 1))
+                if lo > hi:
+                    raise typer.BadParameter(f"the range {part!r} runs backwards; write it low to high ({hi}-{lo})", param_hint="'--angles'")
+                angles.extend(float(a) for a in range(lo, hi + 1))
+            else:
+                angles.append(float(part))
+        except ValueError:
+            raise typer.BadParameter(
+                f"{part!r} is not an angle or a range of whole degrees (examples: '1-60', '1,5,10.5', '1-10,15,30')",
+                param_hint="'--angles'",
+            ) from None
     if not angles:
-        raise typer.BadParameter("no angles given")
+        raise typer.BadParameter("no angles given (examples: '1-60', '1,5,10.5')", param_hint="'--angles'")
     return tuple(sorted(set(angles)))
+
+
+#: ``--delimit`` words: Blender's dissolve delimit flags, lower case (``none``: the empty set).
+DELIMIT_FLAGS = ("normal", "material", "seam", "sharp", "uv")
 
 
 def parse_delimit(text: str) -> tuple[str, ...]:
     """``"none"`` (or empty) for no delimit, else comma-separated flags such as ``"normal"``."""
     if text.strip().lower() in ("", "none"):
         return ()
-    return tuple(part.strip().upper() for part in text.split(",") if part.strip())
+    words = [part.strip().lower() for part in text.split(",") if part.strip()]
+    unknown = [w for w in words if w not in DELIMIT_FLAGS]
+    if unknown:
+        raise typer.BadParameter(
+            f"{', '.join(repr(w) for w in unknown)} is not a delimit flag; use none or a comma-separated "
+            f"list of {', '.join(DELIMIT_FLAGS)}",
+            param_hint="'--delimit'",
+        )
+    return tuple(w.upper() for w in words)
 
 
 @app.command()
 def sample(
-    out: Annotated[Path, typer.Argument(help="Directory to write the ShapeNetCore v2-style tree to.")],
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="Directory to write the ShapeNetCore v2-style tree to.")],
     count: Annotated[int, typer.Option(min=1, help="Models per category (chair, table, bench, lamp).")] = 3,
     seed: Annotated[int, typer.Option(help="Seed; the same seed writes byte-identical files.")] = 0,
     low_poly: Annotated[bool, typer.Option("--low-poly", help="Build each model from a few boxes (24 to 96 triangles, no over-tessellation): a family small enough to learn on a CPU (pipelines/micro_meshgpt.sh).")] = False,
 ) -> None:
-    """Write procedurally generated, over-tessellated furniture in the ShapeNetCore v2 layout.
+    """Write a small sample tree of furniture in the ShapeNet layout.
 
-    Y-up OBJ files with materials, UVs and seams split, like ShapeNet's, in the paper's four
+    Procedurally generated, over-tessellated models as Y-up OBJ files with materials, UVs and seams split, like ShapeNet's, in the paper's four
     fine-tuning categories. Some models stay above 800 faces after decimation, on purpose.
     With --low-poly, the same categories built from a few boxes instead.
     """
@@ -126,7 +146,7 @@ def sample(
 
     with user_errors():
         ids = write_sample_tree(out, count=count, seed=seed, low_poly=low_poly)
-    err.print(f"wrote {len(ids)} models to {out}")
+    err.print(f"wrote {counted(len(ids), 'model')} to {out}")
 
 
 class Terminated(KeyboardInterrupt):
@@ -174,7 +194,8 @@ def parse_retry(text: str) -> tuple[str, ...]:
     unknown = [w for w in words if w not in RETRYABLE_REASONS]
     if unknown:
         raise typer.BadParameter(
-            f"{', '.join(unknown)}: only {', '.join(RETRYABLE_REASONS)} (or 'all') can be retried"
+            f"{', '.join(unknown)}: only {', '.join(RETRYABLE_REASONS)} (or 'all') can be retried",
+            param_hint="'--retry'",
         )
     return words
 
@@ -184,19 +205,19 @@ def decimate(
     src: Annotated[
         Path,
         typer.Argument(
-            exists=True, file_okay=False, help="ShapeNetCore v2 root (synset folders) or a folder of OBJ/PLY/OFF/STL/GLB."
+            exists=True, file_okay=False, metavar="SRC", help="ShapeNetCore v2 root (synset folders) or a folder of OBJ/PLY/OFF/STL/GLB."
         ),
     ],
     out: Annotated[Path, typer.Option(help="Dataset directory to write (or resume).")] = Path("data/decimated"),
     category: Annotated[
-        Optional[list[str]], typer.Option(help="Only this category: name or synset id (repeatable).")
+        Optional[list[str]], typer.Option(metavar="NAME", help="Only this category: name or synset id (repeatable).")
     ] = None,
     limit: Annotated[int, typer.Option(min=0, help="Process only N models, spread over the categories (0: all).")] = 0,
     delta: Annotated[float, typer.Option(help="Hausdorff threshold, canonical units (longest side 1).")] = 0.01,
     max_faces: Annotated[int, typer.Option(min=1, help="Keep a model only if its selected variant has at most this many faces.")] = 800,
     angles: Annotated[str, typer.Option(help="Dissolve angles in degrees: a range '1-60', a list '1,5,10', or both.")] = "1-60",
-    up_axis: Annotated[str, typer.Option(help="Vertical axis of the source files (ShapeNet: y); it becomes z.")] = "y",
-    delimit: Annotated[str, typer.Option(help="Blender dissolve delimit: 'none' (default, the Decimate modifier's) or 'normal', which stops at edges of inconsistent winding.")] = "none",
+    up_axis: Annotated[Literal["x", "y", "z"], typer.Option(help="Vertical axis of the source files (ShapeNet: y); it becomes z.")] = "y",
+    delimit: Annotated[str, typer.Option(metavar="<none|normal|...>", help="Blender dissolve delimit: none (default, the Decimate modifier's) or normal, which stops at edges of inconsistent winding; also material, seam, sharp, uv, comma-separated.")] = "none",
     hausdorff_samples: Annotated[int, typer.Option(min=0, help="Edge+face samples per direction, besides every vertex.")] = 4000,
     shard_size: Annotated[int, typer.Option(min=1, help="Models per shard.")] = 256,
     timeout: Annotated[float, typer.Option(min=1, help="Seconds per model before it is recorded as 'timeout'.")] = 300.0,
@@ -204,18 +225,18 @@ def decimate(
     worker_memory: Annotated[str, typer.Option(help="Address-space cap per worker process (RLIMIT_AS), e.g. 8G, 4096M; a model that exceeds it is 'crashed'. 0: no cap.")] = "8G",
     workers: Annotated[Optional[int], typer.Option(min=1, help="Worker processes (default: all cores).")] = None,
     ray: Annotated[Optional[str], typer.Option("--ray", help="Run on an existing Ray cluster at this address (e.g. 'auto', 'host:6379').")] = None,
-    select: Annotated[str, typer.Option("--select", help="Selection rule: 'paper' (the largest Hausdorff distance below --delta, then drop models over --max-faces) or 'within-limit' (the largest distance below --delta among the variants with at most --max-faces faces).")] = "paper",
+    select: Annotated[Literal["paper", "within-limit"], typer.Option("--select", help="paper: the variant with the largest Hausdorff distance below --delta, then drop models over --max-faces; within-limit: the largest below --delta among the variants within --max-faces.")] = "paper",
     retry: Annotated[str, typer.Option(help="Also process again the earlier results with these reasons, whatever the limits: comma-separated from timeout, crashed, worker_memory, or 'all'. (They are retried anyway when --timeout / --worker-memory was raised.)")] = "",
     plan: Annotated[bool, typer.Option("--plan", "--dry-run", help="Write nothing: discover, show per category what a run would reuse and process, the rejections already known, and a cost estimate from timing --plan-sample models.")] = False,
     plan_sample: Annotated[int, typer.Option(min=0, help="With --plan: how many models to time (spread over the categories; 0: no estimate).")] = 6,
-    overwrite: Annotated[bool, typer.Option(help="Delete an existing dataset in --out and start again (a rerun without it reuses every result whose source is unchanged).")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete an existing dataset in --out and start again (a rerun without it reuses every result whose source is unchanged).")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON summary on stdout (progress stays on stderr).")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress on stderr: a live bar on a terminal, else a log line every --log-every seconds.")] = True,
     log_every: Annotated[float, typer.Option(min=0, help="Without a terminal: seconds between progress lines (0: only the first and last).")] = 30.0,
 ) -> None:
-    """Planar-decimate every model, select by Hausdorff distance, write sharded zarr.
+    """Decimate every model and select a variant by Hausdorff distance.
 
-    Each model is cleaned and moved to the canonical frame (z up, longest side 1), dissolved in
+    Writes a sharded zarr dataset. Each model is cleaned and moved to the canonical frame (z up, longest side 1), dissolved in
     Blender at every angle, measured against the original (pymeshlab Hausdorff), and the variant
     with the largest distance below --delta is selected; models whose selection has more than
     --max-faces faces are rejected with a reason.
@@ -333,25 +354,27 @@ def _decimate_plan(src, out, config, workers, retry, sample, as_json, progress, 
 
 @app.command()
 def tokenize(
-    src: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A dataset written by 'decimate'.")] = Path("data/decimated"),
+    src: Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="SRC", help="A dataset written by decimate.")] = Path("data/decimated"),
     out: Annotated[Path, typer.Option(help="Tokenized dataset directory to write (or resume).")] = Path("data/tokenized"),
     levels: Annotated[int, typer.Option(min=2, max=65536, help="Discretization levels per axis (128 = 7 bits).")] = 128,
     max_faces: Annotated[int, typer.Option(min=1, help="Reject meshes with more faces after discretization.")] = 800,
     test_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="Test share of the fine-tuning categories (paper: 0.1).")] = 0.1,
     split_seed: Annotated[int, typer.Option(help="Seed of the id hash that assigns splits.")] = 0,
     finetune_category: Annotated[
-        Optional[list[str]], typer.Option(help="Categories split train/test (synset or name, repeatable; default chair, table, bench, lamp).")
+        Optional[list[str]], typer.Option(metavar="NAME", help="Categories split train/test (synset or name, repeatable; default chair, table, bench, lamp).")
     ] = None,
-    compression: Annotated[str, typer.Option(help="Shard storage: none (memory-mapped by the reader, fastest), lz4 (about 1/3 the disk) or zstd.")] = "none",
+    compression: Annotated[Literal["none", "lz4", "zstd"], typer.Option(help="Shard storage: none (memory-mapped by the reader, fastest), lz4 (about 1/3 the disk) or zstd.")] = "none",
     drop_faces: Annotated[str, typer.Option(help="Leave out faces that 7-bit discretization spoils: 'zero-area' (three distinct vertices on one grid line), 'flipped' (the discretized normal points against the original's), both comma-separated, or 'none' (default: keep them; datasets.md, 'Faces that discretization spoils').")] = "none",
-    overwrite: Annotated[bool, typer.Option(help="Delete an existing tokenized dataset in --out first.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete an existing tokenized dataset in --out first.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON summary on stdout.")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress on stderr: a live bar on a terminal, else a log line every --log-every seconds.")] = True,
     log_every: Annotated[float, typer.Option(min=0, help="Without a terminal: seconds between progress lines.")] = 30.0,
 ) -> None:
-    """Order and discretize every kept mesh (z-y-x vertices, PolyGen face order, 7 bits), with
-    face adjacency and the paper's 9:1 split, into sharded zarr. Reports how many faces the
-    discretization collapses to zero area or flips."""
+    """Order and discretize every kept mesh into a training dataset.
+
+    z-y-x vertex order, PolyGen face order, 7 bits, face adjacency and the paper's 9:1 split,
+    into sharded zarr. Reports how many faces the discretization collapses to zero area or
+    flips."""
     from .formats.spec import FormatError
     from .tokenize.stage import FINETUNE_SYNSETS, TokenizeConfig, TokenizeError, tokenize_dataset
     from .toolkit.progress import make_progress
@@ -403,10 +426,12 @@ def _open_or_fail(dataset: Path):
 
 @app.command()
 def info(
-    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Any dataset this project writes.")],
+    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="DATASET", help="Any dataset this project writes.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """Counts, splits, categories, face-count quantiles and provenance of a dataset."""
+    """Show a dataset's counts, splits, categories and provenance.
+
+    Also the face-count quantiles, and for a run that was stopped, what is staged for the next one."""
     from .toolkit.info import info as dataset_info
 
     _open_or_fail(dataset)
@@ -421,6 +446,8 @@ def info(
     table.add_column("value", justify="right")
     for key in ("complete", "shards", "models", "meshes", "rejected"):
         table.add_row(key, str(report[key]))
+    if report.get("staged", {}).get("models"):
+        table.add_row("staged (not in a shard yet)", str(report["staged"]["models"]))
     for reason, n in report["rejection_counts"].items():
         table.add_row(f"  rejected: {reason}", str(n))
     for split, n in report.get("splits", {}).items():
@@ -430,6 +457,12 @@ def info(
     for q, v in report["selected_faces_quantiles"].items():
         table.add_row(f"  faces q{q}", f"{v:g}")
     console.print(table)
+    staged = report.get("staged", {})
+    if not report["complete"]:
+        held = (f"{counted(staged['models'], 'model')} finished and staged ({staged['kept']} kept, "
+                f"{staged['rejected']} rejected), not yet in a shard" if staged.get("models") else "nothing staged yet")
+        console.print(f"incomplete: a run was stopped; {held}. Rerun the same command to finish it "
+                      "(finished models are reused).", soft_wrap=True, highlight=False)
     prov = report["provenance"]
     console.print(f"source: {prov['source_root']}")
     console.print("versions: " + ", ".join(f"{k} {v}" for k, v in {**prov["versions"], **prov["worker_versions"]}.items()))
@@ -438,15 +471,16 @@ def info(
 
 @app.command()
 def stats(
-    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Any dataset this project writes.")],
+    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="DATASET", help="Any dataset this project writes.")],
     plot: Annotated[Optional[Path], typer.Option(help="PNG file to write the histograms to.")] = None,
     slowest: Annotated[int, typer.Option(min=0, help="How many of the slowest models to list.")] = 10,
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
-    """Where the decimate time went (seconds by stage, the slowest models), what the selection
-    rule cost near the face limit, the quantization face counts of a tokenized dataset; with
-    --plot, histograms per category (faces, vertices, chosen angle, Hausdorff distance, faces
-    before vs after decimation)."""
+    """Show where the decimate time went and what the selection cost.
+
+    Seconds by stage, the slowest models, what the selection rule cost near the face limit, the
+    quantization face counts of a tokenized dataset; with --plot, histograms per category
+    (faces, vertices, chosen angle, Hausdorff distance, faces before vs after decimation)."""
     from .toolkit.stats import plot_stats, run_report
 
     _open_or_fail(dataset)
@@ -500,13 +534,13 @@ def stats(
 
 @app.command()
 def verify(
-    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Any dataset this project writes.")],
-    quick: Annotated[bool, typer.Option(help="Checksums and array-level checks only, no per-mesh checks.")] = False,
+    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="DATASET", help="Any dataset this project writes.")],
+    quick: Annotated[bool, typer.Option("--quick", help="Checksums and array-level checks only, no per-mesh checks.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """Re-check every checksum and invariant; name any truncated or corrupted shard.
+    """Check every checksum and invariant of a dataset.
 
-    Exit code 0 if the dataset passes, 1 if it does not.
+    Names any truncated or corrupted shard. Exit code 0 if the dataset passes, 1 if it does not.
     """
     from .toolkit.verify import verify as verify_dataset
 
@@ -523,38 +557,40 @@ def verify(
 
 @app.command()
 def preview(
-    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A decimated or tokenized dataset.")],
+    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="DATASET", help="A decimated or tokenized dataset.")],
     out: Annotated[Path, typer.Option(help="PNG file to write.")],
-    ids: Annotated[Optional[list[str]], typer.Option("--ids", help="Model ids to show (repeatable; default: the first --count).")] = None,
+    ids: Annotated[Optional[list[str]], typer.Option("--ids", metavar="ID", help="Model ids to show (repeatable; default: the first --count).")] = None,
     count: Annotated[int, typer.Option(min=1, help="How many models when --ids is not given.")] = 6,
     cell_size: Annotated[int, typer.Option(min=64, help="Pixels per cell.")] = 256,
 ) -> None:
-    """Render a grid: original beside decimated beside quantized, with visible edges (Blender)."""
+    """Render a grid of models: original, decimated and quantized.
+
+    One row per model, visible edges drawn, rendered by Blender."""
     from .toolkit.preview import preview as render_preview
 
     _open_or_fail(dataset)
     try:
         with user_errors():
             path = render_preview(dataset, out, ids=ids, count=count, cell_size=cell_size)
-    except KeyError as e:
+    except ValueError as e:
         _fail(str(e))
     err.print(f"wrote {path}")
 
 
 @app.command()
 def export(
-    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A decimated or tokenized dataset.")],
+    dataset: Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="DATASET", help="A decimated or tokenized dataset.")],
     out: Annotated[Path, typer.Option(help="Directory for <synset>/<model_id>.<ext> and manifest.jsonl.")],
-    variants: Annotated[str, typer.Option(help="'selected' (one mesh per model) or 'all' stored variants.")] = "selected",
-    format: Annotated[str, typer.Option("--format", help="obj or ply (canonical frame, dequantized), or npz (arrays as stored).")] = "obj",
+    variants: Annotated[Literal["selected", "all"], typer.Option(help="selected: one mesh per model; all: every stored variant.")] = "selected",
+    format: Annotated[Literal["obj", "ply", "npz"], typer.Option("--format", help="obj or ply (canonical frame, dequantized), or npz (arrays as stored).")] = "obj",
 ) -> None:
-    """Write the kept meshes as OBJ/PLY (for MeshLab/Blender) or NPZ, plus a manifest.jsonl."""
+    """Write the kept meshes as files, with a manifest.jsonl.
+
+    OBJ or PLY (for MeshLab or Blender) or NPZ."""
     from .toolkit.export import export_dataset
 
-    if variants not in ("selected", "all"):
-        _fail("--variants must be 'selected' or 'all'")
-    if format not in ("obj", "ply", "npz"):
-        _fail("--format must be obj, ply or npz")
+    if out.exists() and not out.is_dir():
+        _fail(f"--out {out} is a file; export writes a folder (<synset>/<model_id>.{format} and manifest.jsonl)")
     from .formats.spec import FormatError
 
     _open_or_fail(dataset)
@@ -563,21 +599,21 @@ def export(
             summary = export_dataset(dataset, out, variants=variants, format=format)
     except FormatError as e:
         _fail(str(e))
-    err.print(f"wrote {summary.files} {format.upper()} files for {summary.models} models; manifest {summary.manifest}")
+    err.print(f"wrote {counted(summary.files, format.upper() + ' file')} for {counted(summary.models, 'model')}; manifest {summary.manifest}")
 
 
 @app.command()
 def bench(
     src: Annotated[
         Optional[Path],
-        typer.Argument(exists=True, file_okay=False, help="Source tree (default: the sample tree plus pymeshlab's real meshes)."),
+        typer.Argument(exists=True, file_okay=False, metavar="SRC", help="Source tree (default: the sample tree plus pymeshlab's real meshes)."),
     ] = None,
     workers: Annotated[str, typer.Option(help="Worker counts for the end-to-end runs, e.g. '1,2'.")] = "1,2",
     limit: Annotated[int, typer.Option(min=0, help="Only the first N models (0: all).")] = 0,
     hausdorff_samples: Annotated[int, typer.Option(min=0, help="Edge+face samples per direction.")] = 4000,
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
-    """Time the decimate stage against the bare Blender 60-angle dissolve sweep.
+    """Time the decimate stage against Blender's bare dissolve sweep.
 
     Per model (one worker): bare sweep vs the whole stage, split into load, dissolve, variant
     cleaning, Hausdorff and the rest. End to end: decimate wall time per worker count.
@@ -608,14 +644,16 @@ def bench(
 
 @app.command()
 def browse(
-    source: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A decimated or tokenized dataset, or a folder of mesh files (e.g. meshgpt-model sample output).")],
+    source: Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="SOURCE", help="A decimated or tokenized dataset, or a folder of mesh files (e.g. meshgpt-model sample output).")],
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port to listen on (0: any free port).")] = 8765,
     host: Annotated[str, typer.Option(help="Address to bind; the default serves this machine only.")] = "127.0.0.1",
-    up_axis: Annotated[str, typer.Option(help="For a folder of meshes: the files' vertical axis (x, y or z).")] = "z",
+    up_axis: Annotated[Literal["x", "y", "z"], typer.Option(help="For a folder of meshes: the files' vertical axis.")] = "z",
 ) -> None:
-    """A local web app listing the models with filters and paging; a model page shows the
-    original, decimated and quantized meshes side by side in interactive 3D (three.js, bundled:
-    works offline), with their figures and rejections. Meshes are read straight from the shards."""
+    """Browse a dataset in a local web app, in 3D.
+
+    The models with filters and paging; a model page shows the original, decimated and
+    quantized meshes side by side in interactive 3D (three.js, bundled: works offline), with
+    their figures and rejections. Meshes are read straight from the shards."""
     from .formats.spec import FormatError
     from .toolkit.browse import create_app, open_source, serve
 

@@ -249,7 +249,7 @@ def train_gpt_cmd(
     out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, train_config.json.")],
     preset: Annotated[Literal["tiny", "paper", "paper-800"], typer.Option(help="tiny: a CPU; paper: 24 layers, 16 heads, 768 wide, context 4608 (at most 767 faces); paper-800: context 4802 (800 faces).")] = "tiny",
     tokens: Annotated[Literal["codes", "coordinates"], typer.Option(help="codes (the paper) or coordinates (the naive baseline of 9 tokens per face).")] = "codes",
-    category: Annotated[Optional[list[str]], typer.Option("--categories", help="Only these categories, for fine-tuning (repeatable).")] = None,
+    category: Annotated[Optional[list[str]], typer.Option("--categories", metavar="NAME", help="Only these categories, for fine-tuning (repeatable).")] = None,
     init_from: Annotated[Optional[Path], typer.Option(exists=True, file_okay=False, help="Start from this GPT run's weights (pretrain, then fine-tune).")] = None,
     max_steps: MaxStepsOpt = None,
     epochs: EpochsOpt = None,
@@ -441,7 +441,7 @@ def evaluate_autoencoder_cmd(
 
 
 SamplesOpt = Annotated[Path, typer.Option("--samples", exists=True, file_okay=False, help="Folder of generated meshes (OBJ/PLY/OFF/STL/GLB, searched recursively; a first-level subfolder names the category).")]
-CategoryOpt = Annotated[Optional[list[str]], typer.Option("--category", help="Only these reference categories (names or synset ids; repeatable).")]
+CategoryOpt = Annotated[Optional[list[str]], typer.Option("--category", metavar="NAME", help="Only these reference categories (names or synset ids; repeatable).")]
 PointsOpt = Annotated[int, typer.Option(min=16, help="Points sampled uniformly on each surface (paper: 2048).")]
 UpAxisOpt = Annotated[Literal["x", "y", "z"], typer.Option(help="Vertical axis of the sample files: z for this project's samples, y for ShapeNet-style files.")]
 MetricSeedOpt = Annotated[int, typer.Option(help="Seed of the surface sampling (each shape's points follow from it and the shape's content).")]

@@ -249,7 +249,7 @@ def test_cli_delimit_is_recorded_and_resume_refuses_another(decimated, sample_tr
     r = CliRunner().invoke(app, [*base, "--delimit", "normal"])
     assert r.exit_code == 2 and "delimit differ" in " ".join(r.output.split())
     r = CliRunner().invoke(app, [*base, "--delimit", "upside-down"])
-    assert r.exit_code == 2 and "unknown delimit ['UPSIDE-DOWN']" in " ".join(r.output.split())
+    assert r.exit_code == 2 and "'upside-down' is not a delimit flag" in " ".join(r.output.split())
     r = CliRunner().invoke(app, [*base, "--delimit", "none", "--json"])
     assert r.exit_code == 0, r.output
     assert '"processed": 0' in r.stdout

@@ -110,12 +110,17 @@ class App(typer.Typer):
         return super().command(*args, **kwargs)
 
 
+_IRREGULAR = {"vertex": "vertices", "index": "indices"}
+
+
 def plural(word: str, n: int) -> str:
     """``word`` for one, its plural otherwise (``mesh`` -> ``meshes``, ``model`` -> ``models``)."""
     if n == 1:
         return word
     head, _, last = word.rpartition(" ")
-    if last.endswith(("s", "sh", "ch", "x")):
+    if last in _IRREGULAR:
+        last = _IRREGULAR[last]
+    elif last.endswith(("s", "sh", "ch", "x")):
         last += "es"
     else:
         last += "s"

@@ -100,6 +100,7 @@ def info(path: str | Path) -> dict:
         ),
         "config": index.get("config", {}),
     }
+    report["staged"] = staged_counts(path)
     if "split" in table:
         names, n = np.unique(table["split"], return_counts=True)
         report["splits"] = {s: int(dict(zip(names, n)).get(s, 0)) for s in fmt.SPLITS}
@@ -111,3 +112,20 @@ def info(path: str | Path) -> dict:
         "decimate_config": decimate_index.get("config", {}) if "decimate" in index else None,
     }
     return report
+
+
+def staged_counts(path: str | Path) -> dict:
+    """What a stopped decimate run finished but did not yet write into a shard (its staging
+    folder): ``models``, ``kept``, ``rejected`` and ``unreadable`` (damaged staged files, which
+    the next run processes again). All zero for a complete dataset."""
+    from ..formats.writer import load_staged
+
+    staging = Path(path) / fmt.STAGING_DIR
+    counts = {"models": 0, "kept": 0, "rejected": 0, "unreadable": 0}
+    for item in sorted(staging.glob("*.npz")) if staging.is_dir() else []:
+        counts["models"] += 1
+        try:
+            counts["kept" if load_staged(item, arrays=False).kept else "rejected"] += 1
+        except Exception:  # a torn file from a killed run: the next run redoes that model
+            counts["unreadable"] += 1
+    return counts

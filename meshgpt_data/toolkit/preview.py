@@ -35,10 +35,22 @@ def preview(
     decimated = DecimatedDataset(decimated_path)
     source_root = Path(decimated.index["source_root"])
     up_axis = decimated.index["config"].get("up_axis", "y")
-    chosen = ids or decimated.ids[:count]
+    if index["format"] == fmt.TOKENIZED_FORMAT_NAME:
+        from ..formats.tokenized import TokenizedDataset
+
+        held = TokenizedDataset(path)
+        known = [i for i in decimated.ids if i in held]
+    else:
+        held, known = decimated, decimated.ids
+    unknown = [i for i in ids or [] if i not in held]
+    if unknown:
+        example = f", e.g. {known[0]}" if known else ""
+        raise ValueError(f"{path} holds no model {', '.join(unknown)} (it holds {len(known)} models{example}; "
+                         "meshgpt-data browse lists them)")
+    chosen = ids or known[:count]
     rows = []
     for model_id in chosen:
-        model = decimated[model_id]  # KeyError names an unknown id
+        model = decimated[model_id]
         try:
             v, f, _ = load_clean_mesh(source_root / model.source, up_axis=up_axis)
             original = (v, f, f"{model.id.split('/')[-1][:10]}: original {len(f)} faces")

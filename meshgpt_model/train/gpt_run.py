@@ -16,6 +16,7 @@ from torch import nn
 
 from meshgpt_data.mesh.quantize import dequantize
 from meshgpt_data.mesh.structure import soup_structure
+from meshgpt_data.toolkit.cli_help import counted
 from meshgpt_data.toolkit.export import obj_text
 
 from ..nn.autoencoder import MeshAutoencoder
@@ -453,13 +454,15 @@ def sample_meshes(
     def describe() -> str:
         """Faces so far in the mesh (or batch) under way, tokens/s, and upper bounds of the time
         left: every mesh may run to ``steps_cap`` (it ends sooner when the model emits END)."""
+        if done >= num:
+            return f"{stem}: {len(records)}/{num} written [{duration(ticker.elapsed())}]"
         steps = max(0, counter.calls - state["calls0"] - 1)  # the first pass reads the prompt
         elapsed = time.monotonic() - state["t_mesh"]
         per_second = steps / elapsed if elapsed > 0 and steps else state["rate"]  # positions per second
         n = state["n"]
         first = len(prefixes[min(done, num - 1)]) // per_face
         label = f"{stem} {done + 1}/{num}" if n == 1 else f"{stem}s {done + 1}-{done + n}/{num}"
-        text = f"{label}: {first + steps // per_face} faces so far ({steps:,} tokens"
+        text = f"{label}: {counted(first + steps // per_face, 'face')} so far ({steps:,} tokens"
         if per_second:
             left = max(0, steps_cap - steps) / per_second
             later = -(-max(0, num - done - n) // (1 if beam else batch_size)) * steps_cap / per_second
@@ -515,7 +518,7 @@ def sample_meshes(
                     records.append(rec)
                     done += 1
                     if progress:
-                        ticker.note(f"wrote {path.name}: {rec['faces']} faces, {rec['vertices']} vertices, "
+                        ticker.note(f"wrote {path.name}: {counted(rec['faces'], 'face')}, {counted(rec['vertices'], 'vertex')}, "
                                     + ("ended with END" if ended else "stopped at the face limit (no END)")
                                     + f", {seconds:.1f} s")
     except KeyboardInterrupt as e:
