@@ -212,9 +212,9 @@ def train_autoencoder_cmd(
     progress: ProgressOpt = True,
     progress_every: ProgressEveryOpt = 30.0,
 ) -> None:
-    """Train the autoencoder: mesh faces to codes and back (paper Sec. 3.1).
+    """Train the autoencoder: mesh faces to codes and back.
 
-    A graph-conv encoder, a per-vertex residual vector quantizer and a ResNet decoder, trained
+    The paper's Sec. 3.1: a graph-conv encoder, a per-vertex residual vector quantizer and a ResNet decoder, trained
     on the train and pretrain splits with online augmentation. Stops at --max-steps (default
     1000), after --epochs, or at --time-limit; Ctrl-C or SIGTERM finish the current step and
     write a checkpoint first. An --out that holds a run needs --resume or --overwrite. Ends
@@ -278,9 +278,9 @@ def train_gpt_cmd(
     progress: ProgressOpt = True,
     progress_every: ProgressEveryOpt = 30.0,
 ) -> None:
-    """Train the GPT on the frozen autoencoder's codes (paper Sec. 3.2).
+    """Train the GPT on the frozen autoencoder's codes.
 
-    A decoder-only transformer over each mesh's code sequence. Sequences longer than the context
+    The paper's Sec. 3.2: a decoder-only transformer over each mesh's code sequence. Sequences longer than the context
     train as windows of the context length, starting every half context (whole faces). Stops
     and resumes like train autoencoder; ends with the held-out next-token loss and accuracy on
     stderr and in metrics.csv.
@@ -472,9 +472,9 @@ def evaluate_generation_cmd(
     table: Annotated[Optional[Path], typer.Option(help="Also write the rows as a markdown table in the layout of the paper's Table 1.")] = None,
     method: Annotated[str, typer.Option(help="Method name for the table's Method column.")] = "MeshGPT",
 ) -> None:
-    """Score generated meshes against a reference split (paper Table 1).
+    """Score generated meshes against a reference split.
 
-    MMD (x10^3), COV (%), 1-NNA (%) and mean |V|, |F|, from the Chamfer distance (mean squared
+    The paper's Table 1: MMD (x10^3), COV (%), 1-NNA (%) and mean |V|, |F|, from the Chamfer distance (mean squared
     nearest-point distance, both directions summed) on 2048 points per surface. Meshes that
     cannot be sampled (no faces, zero area, unreadable) are listed under invalid_samples and left
     out. Warns when either set is too small for the figures to mean much.
@@ -519,9 +519,9 @@ def evaluate_novelty_cmd(
     strip_size: Annotated[int, typer.Option(min=32, help="Pixels per cell of a strip.")] = 256,
     as_json: Annotated[bool, typer.Option("--json", help="Print novelty.json's summary as JSON.")] = False,
 ) -> None:
-    """Find each sample's nearest training shapes (shape novelty, paper Sec. 4.3).
+    """Find each sample's nearest training shapes.
 
-    Nearest by Chamfer distance, both sets normalised into [0,1]^3 per axis, as the paper does to
+    Shape novelty (paper Sec. 4.3): nearest by Chamfer distance, both sets normalised into [0,1]^3 per axis, as the paper does to
     discount the scale augmentation of generated shapes. Low distances mean retrieved-looking
     shapes, high ones novel. Warns when either set is too small for the figures to mean much.
     """
@@ -559,9 +559,9 @@ def evaluate_fid_cmd(
     seed: Annotated[int, typer.Option(help="KID subset draws.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
-    """FID and KID between two folders of renders (paper Table 1).
+    """FID and KID between two folders of renders.
 
-    Over Inception-v3 pool3 features. Images are resized to 299x299 (bilinear) and scaled to [-1, 1] as pytorch-fid does; RGBA
+    As in the paper's Table 1, over Inception-v3 pool3 features. Images are resized to 299x299 (bilinear) and scaled to [-1, 1] as pytorch-fid does; RGBA
     images are composited over white (pytorch-fid drops alpha; this project's renders are RGB). FID in float64 from the features' means and covariances; KID: unbiased MMD^2
     with the cubic polynomial kernel, mean and std over subsets.
     """
