@@ -585,6 +585,8 @@ class Trainer:
         #: Wall-clock seconds trained by this run in all its invocations, and the seconds at which
         #: the warm-up ended (None before): the clock of a time-budget run's schedule.
         self.trained_seconds, self.warmup_end_seconds = 0.0, None
+        #: The last step's seconds (saved: a resumed time-budget run with less left does nothing).
+        self.last_step_seconds = 0.0
         self._resumed = False
         self.evaluator = evaluator
         self.device = resolve_device(config.device)
@@ -642,6 +644,7 @@ class Trainer:
         self.step, self.epoch, self.offset = state["step"], state["epoch"], state["offset"]
         self.trained_seconds = float(state.get("trained_seconds", 0.0))
         self.warmup_end_seconds = state.get("warmup_end_seconds")
+        self.last_step_seconds = float(state.get("last_step_seconds", 0.0))
         self._resumed = True
         if self.dist.main:
             trim_metrics(self.out / "metrics.csv", self.step)
@@ -658,6 +661,7 @@ class Trainer:
             "world_size": self.dist.world,
             "trained_seconds": self.trained_seconds,
             "warmup_end_seconds": self.warmup_end_seconds,
+            "last_step_seconds": self.last_step_seconds,
         }
         save_checkpoint(self.checkpoint_dir, self.model, self.model_config, self.optimizer, self.scheduler, state)
 
@@ -943,9 +947,11 @@ class Trainer:
 
         try:
             with ticker:
-                if cfg.time_budget and self.trained_seconds >= limit:
-                    result.stopped = STOP_TIME_LIMIT  # resumed after its budget was spent: nothing to train
-                while (not total or self.step < total) and not (cfg.time_budget and self.trained_seconds >= limit):
+                # a time-budget run resumed with less left than a step: nothing to train
+                spent = cfg.time_budget and self.trained_seconds + self.last_step_seconds > limit
+                if spent:
+                    result.stopped = STOP_TIME_LIMIT
+                while (not total or self.step < total) and not spent:
                     step_start = time.perf_counter()
                     state["step_started"] = step_start
                     sums: dict[str, float] = {}
@@ -976,6 +982,7 @@ class Trainer:
                     self.scheduler.step()
                     self.optimizer.zero_grad(set_to_none=True)
                     step_times.append(now - step_start)
+                    self.last_step_seconds = now - step_start
                     if len(step_times) == self.PROBE_STEPS:
                         try:
                             self._check_time_schedule(float(np.median(step_times)))
