@@ -1,6 +1,7 @@
 """meshgpt-model train gpt, sample and complete, through the CLI, on a tiny frozen autoencoder."""
 
 import json
+import os
 
 import pytest
 
@@ -361,3 +362,72 @@ def test_sample_prompted_with_training_shapes_keeps_each_prompt(gpt, tokenized, 
     r = runner.invoke(app, ["sample", str(gpt), "--out", str(tmp_path / "c"), "--beam", "0", "--length-penalty", "1",
                             "--device", "cpu"])
     assert r.exit_code == 2 and "--beam" in r.output
+
+
+# -- sampling as a user sees it: progress inside each mesh, each mesh kept as soon as it is done ----
+
+
+def sample_cli(*args) -> list[str]:
+    import sys
+    from pathlib import Path
+
+    return [str(Path(sys.executable).parent / "meshgpt-model"), *map(str, args)]
+
+
+def test_sample_and_complete_show_progress_inside_each_mesh_on_stderr(gpt, tokenized, tmp_path):
+    import subprocess
+
+    from meshgpt_data.mesh.quantize import dequantize
+    from meshgpt_data.toolkit.export import obj_text
+
+    r = subprocess.run(sample_cli("sample", gpt, "--out", tmp_path / "s", "--num", "2", "--beam", "2", "--max-faces", "40",
+                                  "--device", "cpu", "--progress-every", "0.1"),
+                       capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == ""
+    lines = r.stderr.splitlines()
+    # up front: how long a mesh can run, and how to bound it
+    assert lines[0].startswith("sample: 2 meshes from ") and "beam search, width 2" in lines[0]
+    assert "each ends at END or after 361 tokens (40 faces, --max-faces)" in lines[0]  # 40 faces x 9 codes + END
+    inside = [x for x in lines if x.startswith("sample 1/2: ") and "faces so far" in x]
+    assert inside and any("tokens/s" in x and "this mesh at most" in x and "all at most" in x for x in inside), lines
+    assert [x.split(":")[0] for x in lines if x.startswith("wrote sample-")] == ["wrote sample-0000.obj", "wrote sample-0001.obj"]
+    assert lines[-1] == f"wrote 2 meshes to {tmp_path / 's'} (manifest {tmp_path / 's' / 'manifest.jsonl'})"
+
+    mesh = TokenizedDataset(tokenized)[0]
+    partial = tmp_path / "partial.obj"
+    partial.write_text(obj_text(dequantize(mesh.vertices), mesh.faces[:4]))
+    r = subprocess.run(sample_cli("complete", gpt, "--partial", partial, "--up-axis", "z", "--out", tmp_path / "c",
+                                  "--num", "1", "--beam", "0", "--max-faces", "8", "--device", "cpu"),
+                       capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.splitlines()[0].startswith("completion: 1 mesh from ")
+    assert r.stderr.splitlines()[-1].startswith("wrote 1 completion of ")
+
+
+def test_ctrl_c_during_sampling_keeps_every_finished_mesh_and_says_so(gpt, tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    out = tmp_path / "s"
+    proc = subprocess.Popen(sample_cli("sample", gpt, "--out", out, "--num", "500", "--beam", "0", "--batch-size", "1",
+                                       "--max-faces", "30", "--device", "cpu"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.time() + 120
+    manifest = out / "manifest.jsonl"
+    while time.time() < deadline and not (manifest.exists() and manifest.read_text().count("\n") >= 2):
+        time.sleep(0.05)  # each mesh's manifest line is there as soon as the mesh is (flushed)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    records = [json.loads(x) for x in manifest.read_text().splitlines()]
+    assert 2 <= len(records) < 500
+    last = stderr.strip().splitlines()[-1]
+    assert last == (f"interrupted: kept {len(records)} finished meshes ({records[0]['file']} .. {records[-1]['file']}) "
+                    f"and their manifest lines in {out}; the one under way was dropped")
+    files = sorted(p.name for p in out.iterdir() if p.name != "manifest.jsonl")
+    assert files == sorted(rec["file"] for rec in records)  # no half-written mesh, none unlisted
+    for rec in records:
+        assert (out / rec["file"]).read_text().count("\nf ") == rec["faces"]
