@@ -48,8 +48,8 @@ stage() {  # stage NAME COMMAND...: run once, record its seconds
     echo $((SECONDS - start)) > "$out/.done/$name"
 }
 
-resume_flag() {  # --resume when a training run left a checkpoint
-    if [ -f "$1/checkpoint/trainer.json" ]; then echo --resume; fi
+resume_flag() {  # --resume when a training run left a checkpoint; --overwrite when it died before its first
+    if [ -f "$1/checkpoint/trainer.json" ]; then echo --resume; elif [ -e "$1/metrics.csv" ]; then echo --overwrite; fi
 }
 
 train_gpt() {  # train_gpt NAME TOKENS

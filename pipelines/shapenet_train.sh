@@ -56,7 +56,9 @@ stage() {
     "$@"
     echo $((SECONDS - start)) > "$out/.done/$name"
 }
-resume_flag() { if [ -f "$1/checkpoint/trainer.json" ]; then echo --resume; fi; }
+# --resume when a training run left a checkpoint; --overwrite when it died before its first (train
+# refuses a folder that holds a run otherwise)
+resume_flag() { if [ -f "$1/checkpoint/trainer.json" ]; then echo --resume; elif [ -e "$1/metrics.csv" ]; then echo --overwrite; fi; }
 launch() { torchrun --standalone --nproc_per_node "$gpus" -m meshgpt_model.cli "$@"; }
 
 stage autoencoder launch train autoencoder --data "$data" --out "$out/autoencoder" --preset paper \
