@@ -135,8 +135,8 @@ def test_browse_shows_the_hausdorff_distance_under_the_decimated_mesh_only(token
 
 def test_dense_originals_stay_readable_in_the_preview():
     """An over-tessellated mesh (a box subdivided to 3,072 faces, like the sample originals) keeps
-    its shading: the edges it would draw are thinned to at most 30 % of its surface, while a
-    12-face box keeps full-strength edges."""
+    its shading: the edges it would draw are thinned to cover at most MAX_EDGE_COVERAGE of its
+    surface, while a 12-face box keeps full-strength edges."""
     from meshgpt_data.blender.grid import MAX_EDGE_COVERAGE, edge_coverage, edge_overlay, limit_edge_coverage, render_meshes
 
     def box(subdivisions):

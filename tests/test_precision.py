@@ -180,7 +180,7 @@ def test_bf16_sampling_loads_bf16_gpt_weights(runs, tokenized):
 
 def test_bad_precision_is_a_clear_error(runs, tmp_path):
     r = runner.invoke(app, ["sample", str(runs[("gpt", "fp32")]), "--out", str(tmp_path / "s"), "--precision", "fp16"])
-    assert r.exit_code == 2 and "--precision must be auto, bf16 or fp32" in r.output
+    assert r.exit_code == 2 and "Invalid value for '--precision'" in r.output and "'auto', 'bf16', 'fp32'" in r.output
 
 
 def test_throughput_columns_in_metrics(runs, tokenized, tmp_path, monkeypatch):

@@ -113,10 +113,20 @@ def test_cells_not_blank(grid):
         assert _cell(pixels, r, 2).std() == 0
 
 
-def test_edges_visible(grid):
+def _edge_fraction(edged: np.ndarray, plain: np.ndarray) -> float:
+    """Pixels the edge lines darkened (against the same render without edges). Dense meshes get
+    fainter lines (grid.MAX_EDGE_COVERAGE), so edges are told by the change, not by a colour."""
+    return float((plain.astype(int).max(axis=2) - edged.astype(int).max(axis=2) > 25).mean())
+
+
+def test_edges_visible(grid, tmp_path):
     pixels = _pixels(grid)
-    fine, coarse = _dark_fraction(_cell(pixels, 0, 0)), _dark_fraction(_cell(pixels, 0, 1))
-    assert coarse > 0.002  # even 12 faces show their edges
+    plain_path = tmp_path / "plain.png"
+    render_grid(ROWS, plain_path, cell_size=CELL, titles=TITLES, line_width=0)
+    plain = _pixels(plain_path)
+    fine = _edge_fraction(_cell(pixels, 0, 0), _cell(plain, 0, 0))
+    coarse = _edge_fraction(_cell(pixels, 0, 1), _cell(plain, 0, 1))
+    assert _dark_fraction(_cell(pixels, 0, 1)) > 0.002  # even 12 faces show their edges, in full strength
     assert fine > 3 * coarse
     # the same mesh renders the same wherever its cell is
     assert np.array_equal(_cell(pixels, 0, 0), _cell(pixels, 1, 1))
@@ -157,7 +167,11 @@ def test_cycles_fallback(tmp_path):
         pixels = np.asarray(image).astype(np.int16)
     fine, coarse = pixels[2:94, 2:94], pixels[2:94, 98:190]
     assert fine.std() > 20 and coarse.std() > 20
-    assert _dark_fraction(fine) > 2 * _dark_fraction(coarse) > 0
+    render_grid(rows, tmp_path / "plain.png", cell_size=96, engine="cycles", line_width=0)
+    with Image.open(tmp_path / "plain.png") as image:
+        plain = np.asarray(image).astype(np.int16)
+    assert _edge_fraction(fine, plain[2:94, 2:94]) > 2 * _edge_fraction(coarse, plain[2:94, 98:190]) > 0
+    assert _dark_fraction(coarse) > 0
 
 
 def test_ragged_rows_and_bad_input(tmp_path):

@@ -310,8 +310,10 @@ def configure_output(scene, engine: str, size: int) -> None:
 EDGE_SUPERSAMPLING = 4
 
 #: The most of a mesh's rendered pixels (alpha-weighted) its edge lines may cover; denser edges
-#: are drawn fainter so that the sum stays at this share (see "Edges" above).
-MAX_EDGE_COVERAGE = 0.3
+#: are drawn fainter so that the sum stays at this share (see "Edges" above). Measured at 256
+#: pixels on the quickstart's models: decimated and quantized meshes cover 0.23-0.34 (kept as
+#: they are), the over-tessellated originals 0.77-0.88.
+MAX_EDGE_COVERAGE = 0.4
 #: A point of an edge is hidden when another surface lies this much (canonical units) or more
 #: in front of it along the view ray.
 EDGE_DEPTH_TOLERANCE = 1e-3
