@@ -312,6 +312,11 @@ def _sampled(records: list[dict], out: Path, noun: str, extra: str = "") -> None
     typer.echo(f"wrote {counted(len(records), noun)}{extra} to {out} (manifest {out / 'manifest.jsonl'})", err=True)
 
 
+def _interrupted(message: str, e: KeyboardInterrupt) -> None:
+    typer.echo(message, err=True)
+    raise typer.Exit(128 + getattr(e, "signum", signal.SIGINT))
+
+
 def _stopped_sampling(e, noun: str) -> None:
     """Ctrl-C / SIGTERM during sampling: what was kept, exit 130 / 143."""
     kept = e.records
@@ -364,6 +369,8 @@ def sample(
                                     progress_every=progress_every)
     except SamplingStopped as e:
         _stopped_sampling(e, "mesh")
+    except KeyboardInterrupt as e:  # before the first mesh started (loading the model)
+        _interrupted("interrupted before the first mesh: nothing was written", e)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     _sampled(records, out, "mesh")
@@ -407,6 +414,8 @@ def complete(
                                     progress_every=progress_every)
     except SamplingStopped as e:
         _stopped_sampling(e, "completion")
+    except KeyboardInterrupt as e:  # before the first completion started
+        _interrupted("interrupted before the first completion: nothing was written", e)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     _sampled(records, out, "completion", f" of {partial} ({len(prefix)} prefix tokens)")

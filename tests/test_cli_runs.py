@@ -186,3 +186,27 @@ def test_a_warm_up_that_cannot_end_in_the_budget_is_refused_after_three_steps(to
     constant = make_trainer(lambda: SlowModel(0.03), tokenized, tmp_path / "const", max_steps=0, time_limit=0.5 / 60,
                             warmup_steps=1000)
     assert constant.train().stopped == "time_limit"  # a constant schedule only warns
+
+
+def test_mistakes_are_answered_before_torch_loads(tokenized, tmp_path):
+    """The checks that need no model run before the heavy imports (bench/cli_latency.py times them)."""
+    ae = fake_run(tmp_path / "ae", CHECKPOINT_FORMAT)
+    script = f"""
+import sys
+from meshgpt_model.cli import app
+cases = [
+    ["sample", {str(ae)!r}, "--out", {str(tmp_path / "s")!r}],
+    ["train", "autoencoder", "--data", {str(tokenized)!r}, "--out", {str(ae)!r}],
+    ["train", "autoencoder", "--data", {str(tokenized)!r}, "--out", "x", "--preset", "huge"],
+    ["train", "autoencoder", "--data", {str(tokenized)!r}, "--out", "x", "--device", "tpu"],
+]
+for args in cases:
+    try:
+        app(args, prog_name="meshgpt-model")
+    except SystemExit as e:
+        assert e.code == 2, (args, e.code)
+print("torch" in sys.modules, "torch_geometric" in sys.modules, "bpy" in sys.modules)
+"""
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["False", "False", "False"]
