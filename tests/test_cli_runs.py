@@ -6,6 +6,7 @@ and --time-limit alone is the run's length with a schedule defined over the cloc
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -36,6 +37,12 @@ def cli(*args, timeout=300, env=None):
 
 def steps(run: Path) -> list[int]:
     return [int(r["step"]) for r in csv.DictReader(open(run / "metrics.csv"))]
+
+
+def seconds(text: str) -> int:
+    """Seconds of a progress duration: ``9s``, ``4m12s``, ``2h05m``."""
+    h, m, s = (re.search(rf"(\d+){u}", text) for u in "hms")
+    return sum(int(x[1]) * k for x, k in ((h, 3600), (m, 60), (s, 1)) if x)
 
 
 def fake_run(folder: Path, fmt: str, step: int = 3) -> Path:
@@ -135,7 +142,11 @@ def test_time_limit_alone_trains_until_the_limit_with_progress_lines_on_stderr(t
     lines = r.stderr.splitlines()
     progress = [x for x in lines if x.startswith("train: step")]
     assert len(progress) >= 4, r.stderr  # a line every 2 s without a terminal
-    assert any("(--time-limit 0.25)" in x and "eta" in x for x in progress), progress
+    timed = [x for x in progress if "(--time-limit 0.25)" in x]
+    assert timed, progress
+    for line in timed:  # the ETA is the time left of the limit: it and the time so far add up to 15 s
+        eta, so_far = re.search(r"eta (\S+) \(--time-limit 0.25\) \[(\S+)\]$", line).groups()
+        assert 13 <= seconds(eta) + seconds(so_far) <= 16, line
     assert not any("/1,000" in x for x in progress)  # no hidden step cap
     assert any("its --time-limit of 0.25 minutes" in x for x in lines), lines
     assert not any("--resume" in x for x in lines)  # the run is complete

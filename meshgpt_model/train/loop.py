@@ -868,7 +868,7 @@ class Trainer:
         limit = cfg.time_limit * 60.0
         left_time = None
         if limit:
-            used = (self.trained_seconds if cfg.time_budget else 0.0) + elapsed
+            used = (state["seconds_before"] if cfg.time_budget else 0.0) + elapsed
             left_time = max(0.0, limit - used)
         left_steps = per_step * (total - self.step) if (per_step is not None and total) else None
         if left_steps is not None and (left_time is None or left_steps <= left_time):
@@ -930,7 +930,7 @@ class Trainer:
         seconds_before = self.trained_seconds
         limit = cfg.time_limit * 60.0
         state = {"total": total, "first_step": self.step, "t0": t0, "last_end": t0, "figures": {}, "rate": "",
-                 "step_started": None}
+                 "step_started": None, "seconds_before": seconds_before}
         ticker = Ticker(lambda: self.describe(state), every=self.progress_every,
                         enabled=self.progress and self.dist.main)
         batches = self._batches()
