@@ -322,7 +322,8 @@ def _stopped_sampling(e, noun: str) -> None:
     kept = e.records
     files = f" ({kept[0]['file']} .. {kept[-1]['file']})" if len(kept) > 1 else (f" ({kept[0]['file']})" if kept else "")
     word = "terminated (SIGTERM)" if e.signum == signal.SIGTERM else "interrupted"
-    typer.echo(f"{word}: kept {counted(len(kept), 'finished ' + noun)}{files} and their manifest lines in {e.out}; "
+    lines = "its manifest line" if len(kept) == 1 else "their manifest lines"
+    typer.echo(f"{word}: kept {counted(len(kept), 'finished ' + noun)}{files} and {lines} in {e.out}; "
                "the one under way was dropped", err=True)
     raise typer.Exit(128 + e.signum)
 

@@ -476,7 +476,7 @@ def sample_meshes(
     if progress:
         more = " more" if longest_prefix else ""
         ticker.note(f"{stem}: {num} mesh{'es' if num != 1 else ''} from {run} on {dev.type}, {how}; each ends at END "
-                    f"or after {steps_cap:,}{more} tokens ({(steps_cap - 1) // per_face}{more} faces"
+                    f"or after {steps_cap:,}{more} tokens ({steps_cap // per_face}{more} faces"
                     + (", --max-faces" if max_faces else ", the model's limit; --max-faces N stops sooner")
                     + f"); writing to {out}")
     manifest = open(out / "manifest.jsonl", "w")
