@@ -419,7 +419,7 @@ def complete(
         _interrupted("interrupted before the first completion: nothing was written", e)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
-    _sampled(records, out, "completion", f" of {partial} ({len(prefix)} prefix tokens)")
+    _sampled(records, out, "completion", f" of {partial} ({len(prefix):,} prefix tokens)")
 
 
 SplitChoice = Literal["train", "test", "pretrain", "all"]
