@@ -11,6 +11,7 @@ autoencoder, ``data.json``; ``plot`` adds ``curves.png``. :func:`prepare_out` is
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -107,6 +108,8 @@ def prepare_out(out: str | Path, kind: str, resume: bool = False, overwrite: boo
     present = holds_run(out)
     found = run_kind(out)
     if overwrite:
+        if int(os.environ.get("RANK", "0")) != 0:
+            return  # under torchrun only rank 0 clears the run (before the process group's first barrier)
         for name in present:
             path = out / name
             shutil.rmtree(path) if path.is_dir() else path.unlink()
