@@ -43,6 +43,8 @@ def test_evaluate_generation_warns_on_three_samples_against_the_test_split(token
     assert warnings == report["warnings"] and len(warnings) >= 2
     assert warnings[0].startswith(f"only {n_ref} reference shape")
     assert any(w.startswith("only 3 generated meshes") for w in warnings)
+    # progress in a log: plain lines, not a bar drawn at the end
+    assert "━" not in r.stderr and "chamfer gen x ref: 3/" in r.stderr and "(100.0%)" in r.stderr
     r = subprocess.run([str(BIN / "meshgpt-model"), "evaluate", "novelty", "--samples", str(samples), "--train", str(tokenized),
                         "--out", str(tmp_path / "nov"), "--points", "256", "--device", "cpu", "--no-strips", "--json"],
                        capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})

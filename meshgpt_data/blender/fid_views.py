@@ -85,7 +85,9 @@ import contextlib
 import json
 import math
 import os
+import sys
 import tempfile
+import time
 from collections.abc import Callable, Iterable
 from pathlib import Path, PurePosixPath
 from types import TracebackType
@@ -641,13 +643,22 @@ def _write_json(path: Path, data: Any) -> None:
 
 
 class _Progress:
-    """A rich progress bar on stderr, or nothing."""
+    """A rich progress bar on stderr on a terminal; elsewhere (a log) a line when rendering starts,
+    one every :attr:`EVERY` seconds as meshes finish, and one at the end; or nothing."""
+
+    #: Seconds between progress lines without a terminal.
+    EVERY = 30.0
 
     def __init__(self, enabled: bool, total: int | None):
         self.bar = None
+        self.lines = None
         if not enabled:
             return
         from rich.console import Console
+
+        if not Console(stderr=True).is_terminal:
+            self.lines = {"total": total, "done": 0, "counts": {}, "started": time.monotonic(), "last": 0.0}
+            return
         from rich.progress import (
             BarColumn,
             MofNCompleteColumn,
@@ -676,15 +687,37 @@ class _Progress:
     def __enter__(self) -> Self:
         if self.bar is not None:
             self.bar.start()
+        if self.lines is not None:
+            self._line()
         return self
 
     def __exit__(self, *exc) -> None:
         if self.bar is not None:
             self.bar.stop()
+        if self.lines is not None and exc[0] is None:
+            self._line()
+
+    def _line(self) -> None:
+        state = self.lines
+        elapsed = time.monotonic() - state["started"]
+        total, done = state["total"], state["done"]
+        text = f"render: {done:,}" + (f"/{total:,} meshes" if total else " meshes")
+        if total and 0 < done < total:
+            left = elapsed * (total - done) / done
+            text += f", eta {int(left // 60)}m{int(left % 60):02d}s"
+        text += "".join(f", {k} {v:,}" for k, v in state["counts"].items())
+        sys.stderr.write(text + f" [{int(elapsed // 60)}m{int(elapsed % 60):02d}s]\n")
+        sys.stderr.flush()
+        state["last"] = time.monotonic()
 
     def update(self, counts: dict[str, int]) -> None:
         if self.bar is not None:
             self.bar.update(self.task, advance=1, **counts)
+        if self.lines is not None:
+            self.lines["done"] += 1
+            self.lines["counts"] = dict(counts)
+            if time.monotonic() - self.lines["last"] >= self.EVERY:
+                self._line()
 
 
 def _load(item: Any) -> tuple[np.ndarray, np.ndarray]:

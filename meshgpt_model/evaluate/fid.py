@@ -507,7 +507,7 @@ def image_features(paths: Sequence[str | Path], model: InceptionV3Features, batc
     device : str or torch.device
         ``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:N"``.
     progress : bool
-        Show a rich progress bar on stderr.
+        Show progress on stderr: a bar on a terminal, a line every 30 s elsewhere.
     description : str
         Label of the progress bar.
 
@@ -516,22 +516,14 @@ def image_features(paths: Sequence[str | Path], model: InceptionV3Features, batc
     np.ndarray
         ``(N, 2048)`` float64, row ``i`` for ``paths[i]``.
     """
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeRemainingColumn,
-    )
+    from ..train.progress import task_progress
 
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, not {batch_size}")
     dev = resolve_device(device)
     model = model.to(dev).eval()
     out = np.empty((len(paths), FEATURE_DIM), np.float64)
-    bar = Progress(TextColumn(f"[bold]{description}"), BarColumn(), MofNCompleteColumn(),
-                   TimeRemainingColumn(), console=Console(stderr=True), disable=not progress)
+    bar = task_progress(progress, description=description)
     task = bar.add_task(description, total=len(paths))
     with bar, torch.inference_mode():
         for start in range(0, len(paths), batch_size):

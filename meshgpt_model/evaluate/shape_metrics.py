@@ -690,15 +690,7 @@ def _write_strips(records, shapes, train_shapes, folder: Path, size: int, progre
 
 
 def _progress(enabled: bool):
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    """A bar on a terminal, a line every 30 s in a log (:func:`~meshgpt_model.train.progress.task_progress`)."""
+    from ..train.progress import task_progress
 
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True), disable=not enabled)
+    return task_progress(enabled)

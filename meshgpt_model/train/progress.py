@@ -103,3 +103,85 @@ class Ticker:
 
     def elapsed(self) -> float:
         return time.monotonic() - self.started
+
+
+class TaskProgress:
+    """The part of ``rich.progress.Progress`` the evaluation commands use (``add_task``,
+    ``advance``, ``update``, a context manager), for a log: a line when a task starts, one every
+    ``every`` seconds while one runs (from a background thread), one when it completes."""
+
+    def __init__(self, every: float = 30.0, stream=None):
+        self.every = every
+        self.stream = stream if stream is not None else sys.stderr
+        self.tasks: list[dict] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _line(self, task: dict) -> str:
+        done, total = task["completed"], task["total"]
+        elapsed = time.monotonic() - task["started"]
+        text = f"{task['description']}: {done:,.0f}" + (f"/{total:,.0f} ({100 * done / total:.1f}%)" if total else "")
+        if total and done and done < total:
+            text += f", eta {duration(elapsed * (total - done) / done)}"
+        return text + f" [{duration(elapsed)}]"
+
+    def _print(self, text: str) -> None:
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def add_task(self, description: str, total: float | None = None, completed: float = 0, **fields) -> int:
+        task = {"description": description, "total": total, "completed": completed, "started": time.monotonic(),
+                "finished": False}
+        with self._lock:
+            self.tasks.append(task)
+            self._print(self._line(task))
+        return len(self.tasks) - 1
+
+    def update(self, task_id: int, completed: float | None = None, advance: float | None = None,
+               total: float | None = None, **fields) -> None:
+        with self._lock:
+            task = self.tasks[task_id]
+            if total is not None:
+                task["total"] = total
+            if completed is not None:
+                task["completed"] = completed
+            if advance:
+                task["completed"] += advance
+            if task["total"] and task["completed"] >= task["total"] and not task["finished"]:
+                task["finished"] = True
+                self._print(self._line(task))
+
+    def advance(self, task_id: int, advance: float = 1) -> None:
+        self.update(task_id, advance=advance)
+
+    def __enter__(self) -> "TaskProgress":
+        if self.every > 0:
+            self._thread = threading.Thread(target=self._tick, daemon=True, name="progress")
+            self._thread.start()
+        return self
+
+    def _tick(self) -> None:
+        while not self._stop.wait(self.every):
+            with self._lock:
+                for task in self.tasks:
+                    if not task["finished"]:
+                        self._print(self._line(task))
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+
+def task_progress(enabled: bool, every: float = 30.0, description: str = "{task.description}"):
+    """rich's progress bar on a terminal; :class:`TaskProgress` lines anywhere else; a disabled
+    bar (same methods, no output) when ``enabled`` is False."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    console = Console(stderr=True)
+    if enabled and not console.is_terminal:
+        return TaskProgress(every)
+    return Progress(TextColumn(f"[bold]{description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TimeRemainingColumn(), console=console, disable=not enabled)
