@@ -20,6 +20,7 @@ from meshgpt_data.toolkit.export import obj_text
 from ..nn.autoencoder import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, AutoencoderConfig, MeshAutoencoder
 from .data import MeshTokenDataset, collate_meshes, mesh_item
 from .loop import Evaluator, TrainConfig, Trainer, autocast, init_distributed, resolve_device
+from .runs import prepare_out
 
 #: The autoencoder learns the vocabulary of every shape but the test split (paper: all 55
 #: ShapeNet categories; the fine-tuning categories' test models are held out).
@@ -54,6 +55,8 @@ def train_autoencoder(
     progress: bool = True,
     evaluate: bool = True,
     model_options: dict | None = None,
+    overwrite: bool = False,
+    progress_every: float = 30.0,
 ):
     """Train (or, with ``resume``, continue) an autoencoder; returns the finished Trainer
     (``trainer.result`` says why it stopped and holds the final held-out figures).
@@ -62,11 +65,14 @@ def train_autoencoder(
     :data:`EVAL_TRAIN_MESHES` training meshes are evaluated un-augmented every
     ``config.eval_every`` steps and at the end (:class:`AutoencoderEvaluator`).
     ``model_options``: :class:`AutoencoderConfig` fields that replace the preset's (e.g.
-    ``face_graph``, ``commitment_weight``, ``commitment_reduction``)."""
+    ``face_graph``, ``commitment_weight``, ``commitment_reduction``). A directory that holds a
+    run is continued with ``resume`` or replaced with ``overwrite`` (:func:`.runs.prepare_out`);
+    anything else is refused."""
     options = dict(model_options or {})
     levels = TokenizedDataset(data).levels
     if options.get("levels", levels) != levels:
         raise ValueError(f"{data} is discretized to {levels} levels, not {options['levels']}")
+    prepare_out(out, "autoencoder", resume=resume, overwrite=overwrite)
     # The bins are the data's: the preset's 128 (7 bits) give way to what the dataset was tokenized with.
     model_config = dataclasses.replace(AutoencoderConfig.preset(preset), **{**options, "levels": levels})
     # Join the process group (under torchrun) before building the model: the quantizer decides at
@@ -84,7 +90,8 @@ def train_autoencoder(
     evaluator = AutoencoderEvaluator(data, splits) if evaluate else None
     if evaluator is not None and not evaluator.sets:
         evaluator = None
-    trainer = Trainer(model, meta, dataset, collate_meshes, out, config, progress=progress, evaluator=evaluator)
+    trainer = Trainer(model, meta, dataset, collate_meshes, out, config, progress=progress, evaluator=evaluator,
+                      progress_every=progress_every)
     if resume and not trainer.resume():
         raise FileNotFoundError(f"--resume: {out} has no checkpoint to resume from")
     if trainer.step == 0:
