@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import benchmark_summary as bs
@@ -30,12 +32,22 @@ SAMPLE_TARGETS = {"valid_share": (">=", 0.90), "cov": (">=", 40.0), "one_nna": (
 SECONDS_TARGET = 3600
 
 
+def wall_seconds(out: Path) -> int:
+    """End-to-end wall clock: the earlier invocations' (OUT/.done/.wall, one line each) plus this
+    one's so far (MICRO_STARTED, set by the pipeline). The lanes run side by side, so the sum of
+    the stages' seconds would count the overlap twice."""
+    wall = out / ".done" / ".wall"
+    total = sum(int(x) for x in wall.read_text().split()) if wall.is_file() else 0
+    started = os.environ.get("MICRO_STARTED")
+    return total + (int(time.time()) - int(started) if started else 0)
+
+
 def summarise(out: Path, grid_rows: int = 8) -> dict:
     from meshgpt_data.formats.tokenized import TokenizedDataset
 
     seconds = bs.stages(out)
     summary: dict = {"benchmark": "micro", "out": str(out), "machine": bs.machine(), "stages_seconds": seconds,
-                     "seconds": sum(seconds.values())}
+                     "seconds": wall_seconds(out)}
     data = out / "tokenized"
     if (data / "index.json").is_file():
         ds = TokenizedDataset(data)

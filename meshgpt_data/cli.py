@@ -22,7 +22,7 @@ app = App(
     "with Hausdorff selection, sharded zarr datasets, export.",
     pretty_exceptions_enable=False,
 )
-err = Console(stderr=True)
+err = Console(stderr=True, soft_wrap=True, highlight=False)  # one line per message, whatever the width
 
 
 def _fail(message: str, code: int = 2) -> None:

@@ -170,11 +170,14 @@ def _report(trainer) -> None:
         raise typer.Exit(128 + result.signal)
 
 
-TemperatureOpt = Annotated[float, typer.Option(min=0.0, help="Sampling temperature (0: greedy); with --beam, the scale of the beams' Gumbel noise (0: deterministic beam search).")]
+#: The default sampler of ``sample`` and ``complete``: plain sampling at temperature 0.5, chosen from
+#: measurements of validity, face counts and coverage (docs/micro_benchmark.md, "Samplers").
+DEFAULT_TEMPERATURE = 0.5
+TemperatureOpt = Annotated[float, typer.Option(min=0.0, help="Sampling temperature (default 0.5; 0: greedy); with --beam, the scale of the beams' Gumbel noise (0: deterministic beam search, the authors' with --prompt-from).")]
 TopKOpt = Annotated[Optional[int], typer.Option(min=1, help="With --beam 0: keep the k likeliest tokens (the authors: 200).")]
 TopPOpt = Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="With --beam 0: nucleus mass (the authors: 0.95).")]
 MaxFacesOpt = Annotated[int, typer.Option(min=0, help="Stop each mesh at this many faces, prefix included (0: the model's limit, 256 for tiny, 767 for paper). Bounds the time a mesh can take.")]
-BeamOpt = Annotated[int, typer.Option(min=0, help="Beam width (the paper samples with beam search, 6 is the authors' width); 0: plain sampling, about width times cheaper.")]
+BeamOpt = Annotated[int, typer.Option(min=0, help="0 (default): plain sampling. N: beam search of width N (the paper's beam sampling; the authors use 6 and prompt each mesh, see --prompt-from), about N times the work.")]
 LengthPenaltyOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Beam search: rank finished beams by log-probability / length^a (0: likeliest, favours short meshes; 1: mean per token). Default: the authors' rule (a beam ends when END is the step's best candidate).")]
 
 
@@ -336,10 +339,10 @@ def sample(
     run: RunArg,
     out: Annotated[Path, typer.Option(help="Directory for sample-NNNN.obj and manifest.jsonl.")],
     num: Annotated[int, typer.Option(min=1, help="Meshes to generate.")] = 4,
-    temperature: TemperatureOpt = 1.0,
+    temperature: TemperatureOpt = DEFAULT_TEMPERATURE,
     top_k: TopKOpt = None,
     top_p: TopPOpt = None,
-    beam: BeamOpt = 6,
+    beam: BeamOpt = 0,
     seed: Annotated[int, typer.Option(help="Same seed, same meshes.")] = 0,
     batch_size: Annotated[int, typer.Option(min=1, help="Sequences generated together with --beam 0 (beams run one mesh at a time).")] = 8,
     merge_distance: MergeOpt = 0.01,
@@ -355,9 +358,9 @@ def sample(
 ) -> None:
     """Generate meshes with a trained GPT run.
 
-    Beam search of width 6 by default (the paper samples with beam search; 6 is the authors'
-    width), or plain sampling with --beam 0 (the authors' alternative: --top-k 200 --top-p
-    0.95). Each mesh runs until the model emits END or reaches the face limit (--max-faces);
+    Plain sampling at temperature 0.5 by default (measured the most valid of the unconditional
+    samplers, docs/micro_benchmark.md); --top-k 200 --top-p 0.95 --temperature 1 is the authors'
+    sampling; --beam 6 --temperature 0 --prompt-from DATA their prompted beam search. Each mesh runs until the model emits END or reaches the face limit (--max-faces);
     its codes are decoded by the autoencoder and close vertices merged. Each OBJ and its
     manifest.jsonl line are written as soon as the mesh is done, so Ctrl-C keeps them.
     """
@@ -386,10 +389,10 @@ def complete(
     partial: Annotated[Path, typer.Option(exists=True, dir_okay=False, help="A partial mesh (OBJ/PLY/OFF/STL/GLB).")],
     out: Annotated[Path, typer.Option(help="Directory for completion-NNNN.obj and manifest.jsonl.")],
     num: Annotated[int, typer.Option(min=1, help="Completions to generate.")] = 4,
-    temperature: TemperatureOpt = 1.0,
+    temperature: TemperatureOpt = DEFAULT_TEMPERATURE,
     top_k: TopKOpt = None,
     top_p: TopPOpt = None,
-    beam: BeamOpt = 6,
+    beam: BeamOpt = 0,
     up_axis: Annotated[Literal["x", "y", "z"], typer.Option(help="Vertical axis of the partial mesh's file (ShapeNet: y).")] = "y",
     seed: Annotated[int, typer.Option(help="Same seed, same completions.")] = 0,
     merge_distance: MergeOpt = 0.01,
@@ -403,7 +406,7 @@ def complete(
     """Complete a partial mesh with a trained GPT run.
 
     The partial mesh is normalised, ordered and encoded; its codes are the prefix, and the rest
-    is beam-searched (default width 6) or sampled (--beam 0) as in sample, close vertices
+    is sampled (default) or beam-searched (--beam N) as in sample, close vertices
     merged. Each completion is written as soon as it is done.
     """
     _require(run, "gpt", "complete")

@@ -9,7 +9,8 @@
 # TOKENIZED: `pipelines/shapenet.sh`'s tokenized ShapeNetCore v2 (train/test split of the four
 # categories, every other category "pretrain"); GPUS: processes per node for torchrun (default 1).
 # Steps are knobs (environment): AE_STEPS (default 60000), GPT_STEPS (200000), TUNE_STEPS (20000),
-# NUM_SAMPLES (1000), BEAM (6: the CLI's default beam sampling). Every training stage checkpoints
+# NUM_SAMPLES (1000), SAMPLE_ARGS (extra `sample` options; empty: the CLI's default sampling;
+# the authors' prompted beam search: "--beam 6 --temperature 0 --prompt-from $TOKENIZED"). Every training stage checkpoints
 # every 1,000 steps and on SIGTERM (a cluster's pre-emption); rerunning the command resumes it
 # (--resume) and skips finished stages (OUT/.done/<stage>).
 #
@@ -35,7 +36,7 @@ ae_steps="${AE_STEPS:-60000}"
 gpt_steps="${GPT_STEPS:-200000}"
 tune_steps="${TUNE_STEPS:-20000}"
 num="${NUM_SAMPLES:-1000}"
-beam="${BEAM:-6}"
+read -r -a sample_args <<< "${SAMPLE_ARGS:-}"
 accum="${GRAD_ACCUM:-$(( 8 / gpus > 0 ? 8 / gpus : 1 ))}"
 categories=(chair table bench lamp)
 mkdir -p "$out/.done"
@@ -72,7 +73,7 @@ for cat in "${categories[@]}"; do
     stage "finetune_$cat" launch train gpt --data "$data" --autoencoder "$out/autoencoder" --out "$out/gpt_$cat" \
         --preset paper --categories "$cat" --init-from "$out/gpt_pretrain" --max-steps "$tune_steps" \
         --grad-accum "$accum" --checkpoint-every 1000 --eval-every 2000 $(resume_flag "$out/gpt_$cat")
-    stage "sample_$cat" meshgpt-model sample "$out/gpt_$cat" --out "$out/samples/$cat" --num "$num" --beam "$beam" --seed 0
+    stage "sample_$cat" meshgpt-model sample "$out/gpt_$cat" --out "$out/samples/$cat" --num "$num" --seed 0 "${sample_args[@]}"
     stage "evaluate_$cat" bash -c "meshgpt-model evaluate generation --samples '$out/samples/$cat' --reference '$data' --split test --category '$cat' --json --table '$out/table_$cat.md' > '$out/generation_$cat.json'"
     stage "novelty_$cat" meshgpt-model evaluate novelty --samples "$out/samples/$cat" --train "$data" --split train \
         --category "$cat" --out "$out/novelty/$cat"

@@ -227,7 +227,7 @@ def test_cli_errors_are_clear(tmp_path):
     r = runner.invoke(app, ["decimate", str(tmp_path / "src"), "--out", str(tmp_path / "o"), "--category", "sofa"])
     assert r.exit_code == 2 and "unknown category 'sofa'" in flat(r.output)
     r = runner.invoke(app, ["decimate", str(tmp_path / "src"), "--up-axis", "w"])
-    assert r.exit_code == 2 and "up_axis must be x, y or z" in flat(r.output)
+    assert r.exit_code == 2 and "'--up-axis'" in flat(r.output) and "'w' is not one of 'x', 'y', 'z'" in flat(r.output)
 
 
 def test_cli_export_of_a_non_dataset(tmp_path):

@@ -244,12 +244,15 @@ def test_beam_samples_with_one_seed_differ_and_repeat(gpt, tmp_path, monkeypatch
     assert all(rec["beam"] == 3 and rec["tokens"] <= 6 * 9 + 1 for rec in records)  # 6 faces of D = 9 + END
 
 
-def test_sample_defaults_to_beam_sampling_of_width_6(gpt, tmp_path):
+def test_sample_defaults_to_plain_sampling_at_temperature_half(gpt, tmp_path):
+    # The measured default (docs/micro_benchmark.md): beam sampling with Gumbel noise gave no valid
+    # mesh, plain sampling at 0.5 the most.
     r = runner.invoke(app, ["sample", str(gpt), "--out", str(tmp_path), "--num", "1", "--max-faces", "2", "--device", "cpu"])
     assert r.exit_code == 0, r.output
     (rec,) = [json.loads(x) for x in (tmp_path / "manifest.jsonl").read_text().splitlines()]
-    assert rec["beam"] == 6 and rec["temperature"] == 1.0
-    r = runner.invoke(app, ["sample", str(gpt), "--out", str(tmp_path), "--top-k", "200", "--device", "cpu"])
+    assert rec["beam"] == 0 and rec["temperature"] == 0.5
+    r = runner.invoke(app, ["sample", str(gpt), "--out", str(tmp_path / "b"), "--beam", "6", "--top-k", "200",
+                            "--device", "cpu"])
     assert r.exit_code == 2 and "--beam 0" in r.output
 
 
@@ -453,3 +456,16 @@ def test_ctrl_c_during_sampling_keeps_every_finished_mesh_and_says_so(gpt, tmp_p
     assert files == sorted(rec["file"] for rec in records)  # no half-written mesh, none unlisted
     for rec in records:
         assert (out / rec["file"]).read_text().count("\nf ") == rec["faces"]
+
+
+def test_fine_layers_default_to_the_presets_layout(tokenized, tmp_path):
+    # micro is hierarchical (1 layer over each face's tokens), tiny flat; --fine-layers overrides.
+    common = [c for c in COMMON if c not in ("--preset", "tiny")]
+    seen = {}
+    for name, preset, extra in (("micro", "micro", []), ("micro-flat", "micro", ["--fine-layers", "0"]),
+                                ("tiny", "tiny", []), ("tiny-hier", "tiny", ["--fine-layers", "2"])):
+        r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--out", str(tmp_path / name), "--tokens",
+                                "coordinates", "--preset", preset, "--max-steps", "1", "--no-evaluate", *common, *extra])
+        assert r.exit_code == 0, r.output
+        seen[name] = MeshGPTRun.load(tmp_path / name).gpt.config.fine_layers
+    assert seen == {"micro": 1, "micro-flat": 0, "tiny": 0, "tiny-hier": 2}

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -21,10 +22,12 @@ def test_micro_pipeline_runs_resumes_and_summarises(tmp_path):
     out = tmp_path / "micro"
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
            "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}", "PYTHON": sys.executable,
-           "COUNT": "5", "CONTROL_COUNT": "1", "TEST_FRACTION": "0.4", "AE_MINUTES": "0.05", "GPT_MINUTES": "0.05",
+           "COUNT": "5", "TEST_FRACTION": "0.4", "AE_MINUTES": "0.05", "GPT_MINUTES": "0.05", "COORD_MINUTES": "0.05",
            "NUM_SAMPLES": "2", "SAMPLE_ARGS": "--beam 0 --max-faces 8", "GRID_ROWS": "1", "BATCH_SIZE": "2"}
+    started = time.monotonic()
     r = subprocess.run(["bash", str(ROOT / "pipelines" / "micro_meshgpt.sh"), str(out)], env=env,
                        capture_output=True, text=True, timeout=1500)
+    elapsed = time.monotonic() - started
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary == json.loads((out / "summary.json").read_text())
@@ -35,7 +38,7 @@ def test_micro_pipeline_runs_resumes_and_summarises(tmp_path):
         assert key in summary, key
     assert summary["levels"] == 32 and summary["counts"]["test"] >= 1
     assert 0.0 <= summary["ae_test_triangle_accuracy"] <= 1.0
-    assert summary["seconds"] > 0 and summary["samples"] == 2
+    assert 0 < summary["seconds"] <= elapsed + 1 and summary["samples"] == 2  # the wall clock: the lanes overlap
     # the autoencoder and the coordinates GPT trained side by side, the latter with no autoencoder
     coords = json.loads((out / "gpt_coordinates" / "checkpoint" / "config.json").read_text())
     assert coords["autoencoder"] is None and coords["gpt"]["levels"] == 32

@@ -204,9 +204,9 @@ def test_train_autoencoder_cli_takes_face_graph_commitment_and_schedule(tokenize
     lrs = [float(row.split(",")[1]) for row in (out / "metrics.csv").read_text().splitlines()[1:]]
     assert lrs == pytest.approx([1e-3 * lr_factor(s, train) for s in range(1, 5)])
     bad = runner.invoke(app, [*args[:5], str(tmp_path / "x"), "--face-graph", "corner"])
-    assert bad.exit_code == 2 and "--face-graph must be edge or vertex" in bad.output
+    assert bad.exit_code == 2 and "'--face-graph'" in bad.output and "'corner' is not one of 'edge', 'vertex'" in bad.output
     bad = runner.invoke(app, [*args[:5], str(tmp_path / "y"), "--gradient-estimator", "gumbel"])
-    assert bad.exit_code == 2 and "--gradient-estimator must be straight-through or rotation" in bad.output
+    assert bad.exit_code == 2 and "'--gradient-estimator'" in bad.output and "'gumbel' is not one of 'straight-through', 'rotation'" in bad.output
 
 
 # -- the gradient estimator: straight-through (the paper) or the rotation trick --------------------

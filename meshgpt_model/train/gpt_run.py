@@ -359,11 +359,6 @@ def tokens_to_mesh(model: MeshGPTRun, tokens: list[int], merge_distance: float =
     return soup_to_mesh(coords, model.levels, merge_distance)
 
 
-#: The CLI's default beam width: the paper samples with beam search ("beam sampling"), the
-#: authors' code with width 6.
-DEFAULT_BEAM = 6
-
-
 class SamplingStopped(KeyboardInterrupt):
     """Ctrl-C (or SIGTERM, ``signum``) during :func:`sample_meshes`: ``records`` are the meshes
     written and listed in the manifest before it; the mesh under way was dropped."""
