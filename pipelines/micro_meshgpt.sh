@@ -18,7 +18,9 @@
 # COUNT (300 models per category), LEVELS (32 bins per axis), TEST_FRACTION (0.1), AE_MINUTES (10),
 # GPT_MINUTES (28, the learned-token GPT), COORD_MINUTES (30, the coordinates GPT), NUM_SAMPLES
 # (empty: as many as the test split), SAMPLE_ARGS (extra `sample` options; empty: the CLI's
-# defaults), DEVICE (cpu), BATCH_SIZE (empty: the micro presets'), GRID_ROWS (8), PYTHON (python).
+# defaults), TRAIN_ARGS (extra options of every `train` command, e.g. "--warmup-steps 2" for a
+# budget of seconds), DEVICE (cpu), BATCH_SIZE (empty: the micro presets'), GRID_ROWS (8),
+# PYTHON (python).
 # Each finished stage leaves OUT/.done/<stage> holding its seconds; a rerun skips finished stages,
 # and an interrupted training stage continues from its checkpoint (--resume) with a fresh budget.
 # OUT/.done/.wall holds each invocation's wall-clock seconds.
@@ -33,6 +35,7 @@ gpt_minutes="${GPT_MINUTES:-28}"
 coord_minutes="${COORD_MINUTES:-30}"
 device="${DEVICE:-cpu}"
 read -r -a sample_args <<< "${SAMPLE_ARGS:-}"
+read -r -a train_args <<< "${TRAIN_ARGS:-}"
 batch_args=()
 [ -n "${BATCH_SIZE:-}" ] && batch_args=(--batch-size "$BATCH_SIZE")
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -66,14 +69,16 @@ data_stages() {  # data_stages DIR SEED COUNT TEST_FRACTION: a low-poly tree, de
 
 train_autoencoder() {
     meshgpt-model train autoencoder --data "$out/tokenized" --out "$out/ae" --preset micro \
-        --time-limit "$ae_minutes" --eval-every 1000 --device "$device" "${batch_args[@]}" $(resume_flag "$out/ae")
+        --time-limit "$ae_minutes" --eval-every 1000 --device "$device" "${batch_args[@]}" "${train_args[@]}" \
+        $(resume_flag "$out/ae")
 }
 
 train_gpt() {  # train_gpt NAME TOKENS MINUTES
     local ae=()
     [ "$2" = codes ] && ae=(--autoencoder "$out/ae")
     meshgpt-model train gpt --data "$out/tokenized" "${ae[@]}" --out "$out/$1" --preset micro --tokens "$2" \
-        --time-limit "$3" --eval-every 1000 --device "$device" "${batch_args[@]}" $(resume_flag "$out/$1")
+        --time-limit "$3" --eval-every 1000 --device "$device" "${batch_args[@]}" "${train_args[@]}" \
+        $(resume_flag "$out/$1")
 }
 
 sample_gpt() {  # sample_gpt NAME: NUM_SAMPLES meshes from OUT/gpt_NAME into OUT/samples_NAME

@@ -459,13 +459,14 @@ def test_ctrl_c_during_sampling_keeps_every_finished_mesh_and_says_so(gpt, tmp_p
 
 
 def test_fine_layers_default_to_the_presets_layout(tokenized, tmp_path):
-    # micro is hierarchical (1 layer over each face's tokens), tiny flat; --fine-layers overrides.
+    # Left out, --fine-layers is the preset's (flat for both); given, it overrides.
     common = [c for c in COMMON if c not in ("--preset", "tiny")]
     seen = {}
-    for name, preset, extra in (("micro", "micro", []), ("micro-flat", "micro", ["--fine-layers", "0"]),
+    for name, preset, extra in (("micro", "micro", []), ("micro-hier", "micro", ["--fine-layers", "1"]),
                                 ("tiny", "tiny", []), ("tiny-hier", "tiny", ["--fine-layers", "2"])):
         r = runner.invoke(app, ["train", "gpt", "--data", str(tokenized), "--out", str(tmp_path / name), "--tokens",
-                                "coordinates", "--preset", preset, "--max-steps", "1", "--no-evaluate", *common, *extra])
+                                "coordinates", "--preset", preset, "--max-steps", "1", "--warmup-steps", "0", "--no-evaluate", *common,
+                                *extra])
         assert r.exit_code == 0, r.output
         seen[name] = MeshGPTRun.load(tmp_path / name).gpt.config.fine_layers
-    assert seen == {"micro": 1, "micro-flat": 0, "tiny": 0, "tiny-hier": 2}
+    assert seen == {"micro": 0, "micro-hier": 1, "tiny": 0, "tiny-hier": 2}

@@ -23,7 +23,8 @@ def test_micro_pipeline_runs_resumes_and_summarises(tmp_path):
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
            "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}", "PYTHON": sys.executable,
            "COUNT": "5", "TEST_FRACTION": "0.4", "AE_MINUTES": "0.05", "GPT_MINUTES": "0.05", "COORD_MINUTES": "0.05",
-           "NUM_SAMPLES": "2", "SAMPLE_ARGS": "--beam 0 --max-faces 8", "GRID_ROWS": "1", "BATCH_SIZE": "2"}
+           "NUM_SAMPLES": "2", "SAMPLE_ARGS": "--beam 0 --max-faces 8", "GRID_ROWS": "1", "BATCH_SIZE": "2",
+           "TRAIN_ARGS": "--warmup-steps 2"}  # a warm-up that ends within the seconds of these budgets
     started = time.monotonic()
     r = subprocess.run(["bash", str(ROOT / "pipelines" / "micro_meshgpt.sh"), str(out)], env=env,
                        capture_output=True, text=True, timeout=1500)

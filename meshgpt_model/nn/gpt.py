@@ -230,11 +230,11 @@ PRESETS = {
         vocab_size=4097, code_dim=32, codes_per_face=9, context_length=2305, n_layer=2, n_head=4, n_embd=128
     ),
     # The micro benchmark's (pipelines/micro_meshgpt.sh): low-poly shapes of at most 96 faces, the
-    # micro autoencoder's 1,024 codes, D = 9; hierarchical (not the paper's layout): four layers
-    # over one token per face and one over each face's tokens (docs/micro_benchmark.md).
+    # micro autoencoder's 1,024 codes, D = 9; four layers, flat (the paper's layout: on learned
+    # codes it learned about twice as fast per step as the hierarchical one, docs/micro_benchmark.md).
     "micro": GPTConfig(
         vocab_size=1025, code_dim=32, codes_per_face=9, max_faces=96, context_length=9 * 96 + 1, n_layer=4,
-        n_head=4, n_embd=128, fine_layers=1
+        n_head=4, n_embd=128
     ),
 }
 

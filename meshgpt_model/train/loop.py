@@ -176,11 +176,12 @@ TRAIN_PRESETS: dict[tuple[str, str], dict] = {
                                warmup_steps=2000, schedule="cosine", min_lr=6e-5, batch_size=8, grad_accum=8),
     ("gpt", "tiny"): dict(lr=1e-3, weight_decay=0.01, betas=(0.9, 0.95), amsgrad=False,
                           warmup_steps=100, schedule="constant", min_lr=0.0, batch_size=8, grad_accum=1),
-    # The micro benchmark's: the tiny settings, the autoencoder at batch 32 (docs/micro_benchmark.md).
+    # The micro benchmark's: the tiny settings, the autoencoder at batch 32, the GPT's rate decayed by
+    # a cosine to a tenth (over the clock with --time-limit) (docs/micro_benchmark.md).
     ("autoencoder", "micro"): dict(lr=2e-3, weight_decay=0.01, betas=(0.9, 0.99), amsgrad=False,
                                    warmup_steps=100, schedule="constant", min_lr=0.0, batch_size=32, grad_accum=1),
     ("gpt", "micro"): dict(lr=1e-3, weight_decay=0.01, betas=(0.9, 0.95), amsgrad=False,
-                           warmup_steps=100, schedule="constant", min_lr=0.0, batch_size=8, grad_accum=1),
+                           warmup_steps=100, schedule="cosine", min_lr=1e-4, batch_size=8, grad_accum=1),
 }
 
 
