@@ -134,7 +134,7 @@ def sample(
     out: Annotated[Path, typer.Argument(metavar="OUT", help="Directory to write the ShapeNetCore v2-style tree to.")],
     count: Annotated[int, typer.Option(min=1, help="Models per category (chair, table, bench, lamp).")] = 3,
     seed: Annotated[int, typer.Option(help="Seed; the same seed writes byte-identical files.")] = 0,
-    low_poly: Annotated[bool, typer.Option("--low-poly", help="Build each model from two to four boxes (32 to 48 triangles, no over-tessellation): a family small enough to learn on a CPU (pipelines/micro_meshgpt.sh).")] = False,
+    low_poly: Annotated[bool, typer.Option("--low-poly", help="Build each model from two to four boxes (24 to 48 triangles, no over-tessellation): a family small enough to learn on a CPU (pipelines/micro_meshgpt.sh).")] = False,
 ) -> None:
     """Write a small sample tree of furniture in the ShapeNet layout.
 

@@ -107,7 +107,7 @@ def _sigterm_stops():
 DataOpt = Annotated[Path, typer.Option("--data", exists=True, file_okay=False, help="A tokenized dataset (meshgpt-data tokenize).")]
 RunArg = Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="RUN", help="A training run directory (or its checkpoint/).")]
 DeviceOpt = Annotated[str, typer.Option(callback=_device, metavar="<auto|cpu|cuda|cuda:N>", help="Where to run; auto: CUDA when available.")]
-PrecisionOpt = Annotated[Literal["auto", "bf16", "fp32"], typer.Option(help="auto: bf16 on CUDA, fp32 on CPU. bf16 is autocast; batch norms, quantizer and losses stay fp32.")]
+PrecisionOpt = Annotated[Literal["auto", "bf16", "fp32"], typer.Option(help="auto: bf16 on CUDA, and for training on CPUs with bf16 instructions (avx512_bf16, amx_bf16); fp32 otherwise. bf16 is autocast; batch norms, quantizer and losses stay fp32.")]
 WorkersOpt = Annotated[int, typer.Option(min=0, help="DataLoader worker processes that build the batches (0: in this process). The batches are the same either way.")]
 CompileOpt = Annotated[bool, typer.Option("--compile/--no-compile", help="torch.compile the model's dense parts; the first steps are slow while it compiles. Falls back to eager with a warning where compile is unavailable.")]
 ProgressOpt = Annotated[bool, typer.Option(help="Progress on stderr: a live line on a terminal, else a line every --progress-every seconds.")]

@@ -55,12 +55,28 @@ def runs(tokenized, tmp_path_factory):
     return out
 
 
-def test_resolve_precision_defaults():
-    assert resolve_precision("auto", torch.device("cpu")) == "fp32"
+def test_resolve_precision_defaults(monkeypatch):
+    from meshgpt_model.train import loop
+
+    for fast, expected in ((True, "bf16"), (False, "fp32")):  # auto on a CPU: bf16 where it has the instructions
+        monkeypatch.setattr(loop, "cpu_has_fast_bf16", lambda fast=fast: fast)
+        assert resolve_precision("auto", torch.device("cpu")) == expected
+        assert resolve_precision("auto", torch.device("cpu"), training=False) == "fp32"  # sampling: CUDA only
+        assert resolve_precision("fp32", torch.device("cpu")) == "fp32"
     assert resolve_precision("auto", torch.device("cuda")) == "bf16"
     assert resolve_precision("bf16", torch.device("cpu")) == "bf16"
     with pytest.raises(ValueError, match="precision must be one of"):
         resolve_precision("fp16", torch.device("cpu"))
+
+
+def test_cpu_bf16_detection_reads_the_cpu_flags():
+    from meshgpt_model.train.loop import cpu_has_fast_bf16
+
+    try:
+        flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
+    except (OSError, StopIteration):
+        flags = []
+    assert cpu_has_fast_bf16() == bool({"avx512_bf16", "amx_bf16"} & set(flags))
 
 
 @pytest.mark.parametrize("model", ["autoencoder", "gpt"])

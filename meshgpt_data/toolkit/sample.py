@@ -427,7 +427,7 @@ _BUILDERS = {"03001627": _chair, "04379243": _table, "02828884": _bench, "036366
 # --------------------------------------------------------------------------- low-poly categories
 #
 # ``low_poly=True``: the same four categories built from two to four closed parts (boxes, and a
-# low-sided pyramid or frustum for the lamp shade), written without over-tessellation: 32 to 48
+# low-sided pyramid or frustum for the lamp shade), written without over-tessellation: 24 to 48
 # triangles per model. A family small enough for a model to learn on a CPU in minutes (the micro
 # benchmark, pipelines/micro_meshgpt.sh), continuous in every size. Parts are chunky: none is
 # thinner than about 1/16 of the model's longest side, two bins of a 5-bit grid, so coarse
@@ -811,7 +811,7 @@ def write_sample_tree(root: str | os.PathLike, count: int = 3, seed: int = 0, lo
       Any integer; the same ``(count, seed, low_poly)`` writes byte-identical files.
     low_poly
       Build each model from two to four closed parts (boxes and a low-sided lamp shade), without
-      over-tessellation (32 to 48 triangles; see the low-poly builders above) instead of the
+      over-tessellation (24 to 48 triangles; see the low-poly builders above) instead of the
       over-tessellated furniture.
 
     Returns

@@ -418,7 +418,7 @@ def sample_meshes(
     Decoded meshes have their close vertices merged (``merge_distance``, a fraction of the
     bounding-box diagonal; 0: equal bins only).
 
-    ``precision`` (auto: bf16 on CUDA, fp32 elsewhere): bf16 loads the GPT's weights as bf16
+    ``precision`` (auto: bf16 on CUDA, fp32 elsewhere, CPUs with bf16 instructions included): bf16 loads the GPT's weights as bf16
     (half the memory; its activations and KV cache are then bf16, the sampling softmax fp32) and
     runs the decoder under :func:`~meshgpt_model.train.loop.autocast`. ``compile``: torch.compile the GPT
     (:func:`~meshgpt_model.train.loop.compile_model`; each new sequence length compiles once
@@ -443,11 +443,11 @@ def sample_meshes(
     # bf16: the GPT's weights themselves (and with them its KV cache) are bf16, half the memory
     # of fp32 weights under autocast (which would also cast them at every step); the decoder
     # keeps fp32 weights and runs under autocast.
-    bf16 = resolve_precision(precision, dev) == "bf16"
+    bf16 = resolve_precision(precision, dev, training=False) == "bf16"
     model = MeshGPTRun.load(run, dev, gpt_dtype=torch.bfloat16 if bf16 else None)
     if compile:
         compile_model(model, dev, model.gpt.sampling_compile_targets())
-    amp = autocast(dev, precision)
+    amp = autocast(dev, "bf16" if bf16 else "fp32")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     generator = torch.Generator(device=dev).manual_seed(seed)

@@ -34,6 +34,7 @@ model in DistributedDataParallel, shards the data by rank, and only rank 0 logs 
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 import os
@@ -99,7 +100,8 @@ class TrainConfig:
     checkpoint_every: int = 500
     device: str = "auto"
     num_workers: int = 0
-    #: "auto" (bf16 on CUDA, fp32 elsewhere), "bf16" (autocast to bfloat16) or "fp32".
+    #: "auto" (bf16 on CUDA and on CPUs with bf16 instructions, fp32 elsewhere:
+    #: :func:`resolve_precision`), "bf16" (autocast to bfloat16) or "fp32".
     precision: str = "auto"
     #: torch.compile the model's dense parts (:func:`compile_model`); falls back with a warning.
     compile: bool = False
@@ -148,7 +150,7 @@ class TrainConfig:
 #: loader's workers give the same batches as the main process, see :class:`EpochItems`).
 RUN_LENGTH_KEYS = ("max_steps", "epochs", "time_limit", "eval_every", "compile", "num_workers")
 
-#: ``--precision`` values: "auto" is bf16 on CUDA, fp32 elsewhere.
+#: ``--precision`` values: "auto" is bf16 on CUDA and on CPUs with bf16 instructions, fp32 elsewhere.
 PRECISIONS = ("auto", "bf16", "fp32")
 
 #: ``TrainResult.stopped`` values besides ``signal <NAME>``.
@@ -257,15 +259,35 @@ def build_optimizer(model: nn.Module, config: TrainConfig, device: torch.device 
 # -- precision and compilation ---------------------------------------------------------------------
 
 
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """``"bf16"`` or ``"fp32"`` for ``--precision`` (``auto``: bf16 on CUDA, fp32 elsewhere).
+@functools.lru_cache(maxsize=1)
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (the ``avx512_bf16`` or ``amx_bf16`` flag of
+    /proc/cpuinfo; False where that file is missing). On a Sapphire Rapids Xeon, one thread, a
+    bf16 matmul ran about 7x the fp32 GFLOP/s and an autoencoder step 1.5x faster
+    (docs/micro_benchmark.md); without those instructions bf16 is emulated and slower."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return bool(flags & {"avx512_bf16", "amx_bf16"})
+    except OSError:
+        pass
+    return False
 
-    bf16 on CPU works (it is what the tests run, as the stand-in for the GPU path) but is slower
-    than fp32 on most CPUs, hence fp32 as CPU default."""
+
+def resolve_precision(precision: str, device: torch.device, training: bool = True) -> str:
+    """``"bf16"`` or ``"fp32"`` for ``--precision``. ``auto``: bf16 on CUDA; for training and
+    evaluation also on a CPU with bf16 instructions (:func:`cpu_has_fast_bf16`), where autocast
+    is faster and trains as well (parameters, optimizer state, batch norms, the quantizer and
+    the losses stay fp32, see :func:`autocast`); fp32 elsewhere. ``training`` False (sampling,
+    which would load the GPT's weights themselves as bf16): bf16 on CUDA only."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, not {precision!r}")
     if precision == "auto":
-        return "bf16" if device.type == "cuda" else "fp32"
+        if device.type == "cuda":
+            return "bf16"
+        return "bf16" if training and device.type == "cpu" and cpu_has_fast_bf16() else "fp32"
     return precision
 
 
