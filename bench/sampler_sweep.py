@@ -6,10 +6,11 @@ the face counts are compared with the test split's. One JSON object per sampler,
     python bench/sampler_sweep.py RUN --data TOKENIZED --out DIR [--num N] [--only NAME ...]
 
 The candidates (the CLI options each adds to `sample`):
-  ancestral     --beam 0                                 plain sampling, temperature 1
-  authors-topp  --beam 0 --top-k 200 --top-p 0.95        the authors' sampling
+  ancestral     --beam 0 --temperature 1                 plain sampling, temperature 1
+  authors-topp  --beam 0 --top-k 200 --top-p 0.95 --temperature 1   the authors' sampling
   t0.7          --beam 0 --temperature 0.7
-  t0.5          --beam 0 --temperature 0.5
+  t0.5          --beam 0 --temperature 0.5               the CLI's default
+  t0.3          --beam 0 --temperature 0.3
   t0.5-topp     --beam 0 --temperature 0.5 --top-p 0.95
   beam-gumbel   --beam 6 --temperature 1                 beam search with Gumbel noise on the kept beams
   beam-prompted --beam 6 --temperature 0 --prompt-from DATA   the authors' inference: each mesh
@@ -27,11 +28,12 @@ import sys
 import time
 from pathlib import Path
 
-SAMPLERS = {
-    "ancestral": ["--beam", "0"],
-    "authors-topp": ["--beam", "0", "--top-k", "200", "--top-p", "0.95"],
+SAMPLERS = {  # every option given, so that the CLI's defaults do not change what a name means
+    "ancestral": ["--beam", "0", "--temperature", "1"],
+    "authors-topp": ["--beam", "0", "--top-k", "200", "--top-p", "0.95", "--temperature", "1"],
     "t0.7": ["--beam", "0", "--temperature", "0.7"],
     "t0.5": ["--beam", "0", "--temperature", "0.5"],
+    "t0.3": ["--beam", "0", "--temperature", "0.3"],
     "t0.5-topp": ["--beam", "0", "--temperature", "0.5", "--top-p", "0.95"],
     "beam-gumbel": ["--beam", "6", "--temperature", "1"],
     "beam-prompted": ["--beam", "6", "--temperature", "0", "--prompt-from", "{data}"],

@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 from .toolkit.cli_help import App, counted
+from .toolkit.signals import Terminated, sigterm_stops
 
 app = App(
     name="meshgpt-data",
@@ -147,31 +148,6 @@ def sample(
     with user_errors():
         ids = write_sample_tree(out, count=count, seed=seed, low_poly=low_poly)
     err.print(f"wrote {counted(len(ids), 'model')} to {out}")
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (a batch scheduler stopping the job, ``kill``), raised in the main thread so that a
-    run unwinds as on Ctrl-C: workers stopped, finished work kept."""
-
-
-@contextmanager
-def sigterm_stops():
-    """Turn SIGTERM into :class:`Terminated` while the block runs (main thread only)."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise Terminated()
-
-    before = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, before)
 
 
 def _stopped(e: KeyboardInterrupt, work: str = "models") -> None:

@@ -10,13 +10,13 @@ from __future__ import annotations
 import json
 import re
 import signal
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import typer
 
 from meshgpt_data.toolkit.cli_help import App, counted
+from meshgpt_data.toolkit.signals import sigterm_stops
 
 app = App(
     name="meshgpt-model",
@@ -84,24 +84,6 @@ def _prepare_out(out: Path, kind: str, resume: bool, overwrite: bool) -> None:
             prepare_out(out, kind, resume=resume, overwrite=False)
     except RunError as e:
         _fail(str(e))
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread so that sampling stops as on Ctrl-C."""
-
-    signum = 15
-
-
-@contextmanager
-def _sigterm_stops():
-    def handler(signum, frame):
-        raise Terminated()
-
-    before = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, before)
 
 
 DataOpt = Annotated[Path, typer.Option("--data", exists=True, file_okay=False, help="A tokenized dataset (meshgpt-data tokenize).")]
@@ -368,7 +350,7 @@ def sample(
     from .train.gpt_run import SamplingStopped, sample_meshes
 
     try:
-        with _sigterm_stops():
+        with sigterm_stops():
             records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size,
                                     merge_distance=merge_distance, max_faces=max_faces,
                                     precision=precision, compile=compile, length_penalty=length_penalty,
@@ -413,7 +395,7 @@ def complete(
     from .train.gpt_run import SamplingStopped, partial_prefix, sample_meshes
 
     try:
-        with _sigterm_stops():
+        with sigterm_stops():
             prefix = partial_prefix(run, partial, up_axis=up_axis, device=device)
             records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, prefix=prefix,
                                     stem="completion", merge_distance=merge_distance, max_faces=max_faces,
@@ -703,8 +685,8 @@ def plot(
 
 
 def _quiet_library_logs() -> None:
-    """vector-quantize-pytorch logs (loguru) a warning at every autoencoder run whose first
-    batch has fewer vertex vectors than codes ("k-means init received 630 vectors for a codebook
+    """vector-quantize-pytorch logs (loguru) a warning at every autoencoder run whose k-means
+    initialisation gets fewer vertex vectors than codes (a small training set; "k-means init received 630 vectors for a codebook
     of 4096 - duplicates will be sampled"). It is expected at this scale and says nothing a user
     can act on, so it becomes one line of ours, once; other messages of the library pass
     unchanged. The one place that filters the library's log."""
@@ -724,8 +706,9 @@ def _quiet_library_logs() -> None:
                 said.append(True)
                 found = re.search(r"received (\d+) vectors for a codebook of (\d+)", text)
                 counts = f" ({int(found[1]):,} vertex vectors for {int(found[2]):,} codes)" if found else ""
-                sys.stderr.write(f"note: the codebook starts from k-means on the first batch{counts}; codes beyond "
-                                 "the batch start as copies and are re-seeded from the data as training goes on\n")
+                sys.stderr.write(f"note: the codebook starts from k-means on fewer vertex vectors than codes{counts}: "
+                                 "the training set holds no more; codes beyond them start as copies and are "
+                                 "re-seeded from the data as training goes on\n")
             return
         sys.stderr.write(f"{record['level'].name.lower()}: {text}\n")
 

@@ -64,7 +64,7 @@ def test_a_run_is_refused_resumed_or_overwritten_and_its_metrics_never_mix(token
     assert r.stdout == ""  # progress and the report are on stderr
     # vector-quantize-pytorch's k-means warning is one line of ours, once
     assert "k-means init received" not in r.stderr
-    assert r.stderr.count("note: the codebook starts from k-means on the first batch") == 1
+    assert r.stderr.count("note: the codebook starts from k-means on fewer vertex vectors than codes") == 1
     before = (run / "metrics.csv").read_text()
     weights = (run / "checkpoint" / "model.safetensors").read_bytes()
 
