@@ -271,3 +271,17 @@ def test_resuming_a_finished_run_keeps_the_metric_columns(tokenized, tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
     assert [r["step"] for r in rows] == ["1", "2", "2"]
     assert rows[-1]["loss"] == "" and float(rows[-1]["test_calls"]) == 1.0  # under its own header
+
+
+def test_resume_on_another_world_size_is_refused(tokenized, tmp_path):
+    # The data offset is per rank: resuming a 2-process run in one process (or the reverse)
+    # would skip or repeat items, so it is refused with what to do.
+    make_trainer(None, tokenized, tmp_path / "run", max_steps=2).train()
+    state_file = tmp_path / "run" / "checkpoint" / "trainer.json"
+    state = json.loads(state_file.read_text())
+    assert state["world_size"] == 1
+    assert make_trainer(None, tokenized, tmp_path / "run", resume=True).step == 2  # the same world: fine
+    state_file.write_text(json.dumps({**state, "world_size": 2}))
+    with pytest.raises(RuntimeError, match=r"written by 2 training processes and this run has 1: .*"
+                                           r"resume with 2 \(torchrun --nproc-per-node 2\)"):
+        make_trainer(None, tokenized, tmp_path / "run", resume=True)

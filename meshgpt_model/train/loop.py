@@ -663,6 +663,13 @@ class Trainer:
         if saved != self.config.trajectory():
             changed = sorted(k for k in saved if saved[k] != self.config.trajectory().get(k))
             raise RuntimeError(f"{ckpt} was written with other training settings ({', '.join(changed)}); use a new --out")
+        world = int(state.get("world_size", 1))
+        if world != self.dist.world:  # each rank's place in the data (offset) is per rank: it would skip or repeat items
+            raise RuntimeError(
+                f"{ckpt} was written by {world} training process{'es' if world != 1 else ''} and this run has "
+                f"{self.dist.world}: each process's place in the data is its own, so items would be skipped or "
+                f"repeated; resume with {world} (torchrun --nproc-per-node {world}"
+                f"{'' if world > 1 else ', or no torchrun'}) or start a new --out")
         load_weights(ckpt, self.model)
         saved = load_file(str(ckpt / "optimizer.safetensors"))
         opt = {k[4:]: v for k, v in saved.items() if k.startswith("opt.")}
