@@ -28,6 +28,7 @@ import json
 import os
 import platform
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,25 @@ QUERIES, CANDIDATES = 300, 16
 #: The paper's Table 3 (ShapeNet chairs), for reference; not measured here.
 PAPER = {"codes": {"cov": 43.28, "mmd": 3.29, "one_nna": 75.51, "ae": 0.9849},
          "coordinates": {"cov": 27.50, "mmd": 4.51, "one_nna": 93.15}}
+
+
+def run_pipeline(script: str, out: Path) -> None:
+    """``--run``: run ``pipelines/SCRIPT OUT`` and print its last line (the summary's JSON)."""
+    r = subprocess.run(["bash", str(ROOT / "pipelines" / script), str(out)], check=True, stdout=subprocess.PIPE,
+                       text=True)
+    print(r.stdout.strip().splitlines()[-1])
+
+
+def summarise_and_print(summarise, out: Path, grid_rows: int, quiet: bool) -> None:
+    """Write ``out``'s summary.json with ``summarise(out, grid_rows)``; print it unless ``quiet``."""
+    sys.path.insert(0, str(ROOT))
+    try:
+        import bpy  # noqa: F401  (before anything that may load pymeshlab; the grid renders with it)
+    except ImportError:
+        pass
+    summary = summarise(out, grid_rows)
+    if not quiet:
+        print(json.dumps(summary))
 
 
 def read_json(path: Path):

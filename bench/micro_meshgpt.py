@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -132,22 +131,14 @@ def main() -> None:
     p.add_argument("--quiet", action="store_true", help="write summary.json without printing it")
     args = p.parse_args()
     if args.run:
-        r = subprocess.run(["bash", str(bs.ROOT / "pipelines" / "micro_meshgpt.sh"), str(args.out)], check=True,
-                           stdout=subprocess.PIPE, text=True)
-        print(r.stdout.strip().splitlines()[-1])
+        bs.run_pipeline("micro_meshgpt.sh", args.out)
         return
-    sys.path.insert(0, str(bs.ROOT))
     if args.write_soups is not None:
+        sys.path.insert(0, str(bs.ROOT))
         n = bs.write_soups(args.out, args.write_soups, args.seed)
         print(f"wrote {n} soups to {args.write_soups}", file=sys.stderr)
         return
-    try:
-        import bpy  # noqa: F401  (before anything that may load pymeshlab; the grid renders with it)
-    except ImportError:
-        pass
-    summary = summarise(args.out, args.grid_rows)
-    if not args.quiet:
-        print(json.dumps(summary))
+    bs.summarise_and_print(summarise, args.out, args.grid_rows, args.quiet)
 
 
 if __name__ == "__main__":

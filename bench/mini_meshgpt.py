@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import benchmark_summary as bs
@@ -78,18 +76,9 @@ def main() -> None:
     p.add_argument("--quiet", action="store_true", help="write summary.json without printing it")
     args = p.parse_args()
     if args.run:
-        r = subprocess.run(["bash", str(bs.ROOT / "pipelines" / "mini_meshgpt.sh"), str(args.out)], check=True,
-                           stdout=subprocess.PIPE, text=True)
-        print(r.stdout.strip().splitlines()[-1])
+        bs.run_pipeline("mini_meshgpt.sh", args.out)
         return
-    sys.path.insert(0, str(bs.ROOT))
-    try:
-        import bpy  # noqa: F401  (before anything that may load pymeshlab; the grid renders with it)
-    except ImportError:
-        pass
-    summary = summarise(args.out, args.grid_rows)
-    if not args.quiet:
-        print(json.dumps(summary))
+    bs.summarise_and_print(summarise, args.out, args.grid_rows, args.quiet)
 
 
 if __name__ == "__main__":
