@@ -60,6 +60,19 @@ def summarise_and_print(summarise, out: Path, grid_rows: int, quiet: bool) -> No
         print(json.dumps(summary))
 
 
+def write_outputs(out: Path, summary: dict, table_text: str, grid_rows: int) -> dict:
+    """Write ``OUT/table.md``, ``OUT/grid.png`` (``grid_rows`` samples; 0: none; a failure is
+    recorded in the summary, the figures matter more than the picture) and ``OUT/summary.json``."""
+    (out / "table.md").write_text(table_text)
+    try:
+        path = grid(out, rows=grid_rows) if grid_rows else None
+        summary["grid"] = str(path) if path else None
+    except Exception as e:  # noqa: BLE001
+        summary["grid"] = f"failed: {type(e).__name__}: {e}"
+    (out / "summary.json").write_text(json.dumps(summary) + "\n")
+    return summary
+
+
 def read_json(path: Path):
     try:
         return json.loads(path.read_text()) if path.is_file() else None

@@ -17,7 +17,6 @@ control) must miss every one. Definitions: bench/benchmark_summary.py.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -90,14 +89,7 @@ def summarise(out: Path, grid_rows: int = 8) -> dict:
         "held_out": bs.sample_targets(methods["held_out"], SAMPLE_TARGETS),
         "soup": bs.sample_targets(methods["soup"], SAMPLE_TARGETS),
     }
-    (out / "table.md").write_text(table(summary))
-    try:
-        path = bs.grid(out, rows=grid_rows) if grid_rows else None
-        summary["grid"] = str(path) if path else None
-    except Exception as e:  # noqa: BLE001  (the figures matter more than the picture)
-        summary["grid"] = f"failed: {type(e).__name__}: {e}"
-    (out / "summary.json").write_text(json.dumps(summary) + "\n")
-    return summary
+    return bs.write_outputs(out, summary, table(summary), grid_rows)
 
 
 def table(summary: dict) -> str:

@@ -14,7 +14,6 @@ samples valid, COV >= 40, 1-NNA <= 80, < 25 % near-copies.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import benchmark_summary as bs
@@ -58,14 +57,7 @@ def summarise(out: Path, grid_rows: int = 8) -> dict:
               "train shapes of 4 procedural categories, 7-bit; unconditional samples vs the whole test split; COV, MMD "
               "(x 10^3), 1-NNA (%) over valid samples, Chamfer on 2048 points (longest side 1); near-copies against the "
               f"training set's median nearest-neighbour distance ({bs.fmt(split.get('train_median_nearest_chamfer'), '{:.5f}')})."]
-    (out / "table.md").write_text("\n".join(lines) + "\n")
-    try:
-        path = bs.grid(out, rows=grid_rows) if grid_rows else None
-        summary["grid"] = str(path) if path else None
-    except Exception as e:  # noqa: BLE001  (the figures matter more than the picture)
-        summary["grid"] = f"failed: {type(e).__name__}: {e}"
-    (out / "summary.json").write_text(json.dumps(summary) + "\n")
-    return summary
+    return bs.write_outputs(out, summary, "\n".join(lines) + "\n", grid_rows)
 
 
 def main() -> None:

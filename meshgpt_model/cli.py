@@ -253,7 +253,7 @@ def train_gpt_cmd(
     seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation before encoding.")] = True,
     augment_draws: Annotated[int, typer.Option(min=0, help="Cycle this many augmentations per mesh and encode each once (later epochs read cached codes); 0: a fresh augmentation every epoch.")] = 0,
-    fine_layers: Annotated[Optional[int], typer.Option(min=0, help="0: the paper's flat GPT. N > 0: hierarchical (not the paper's): the preset's layers run over one token per face, N more over each face's tokens. Default: the preset's (hierarchical for micro, flat otherwise).")] = None,
+    fine_layers: Annotated[Optional[int], typer.Option(min=0, help="0: the paper's flat GPT. N > 0: hierarchical (not the paper's): the preset's layers run over one token per face, N more over each face's tokens. Default: the preset's (flat for every preset).")] = None,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
     log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics.csv rows.")] = 10,
     eval_every: EvalEveryOpt = 0,
@@ -342,8 +342,8 @@ def sample(
 
     Plain sampling at temperature 0.5 by default (measured the most valid of the unconditional
     samplers, docs/micro_benchmark.md); --top-k 200 --top-p 0.95 --temperature 1 is the authors'
-    sampling; --beam 6 --temperature 0 --prompt-from DATA their prompted beam search. Each mesh runs until the model emits END or reaches the face limit (--max-faces);
-    its codes are decoded by the autoencoder and close vertices merged. Each OBJ and its
+    sampling; --beam 6 --temperature 0 --prompt-from DATA their prompted beam search. Each mesh
+    runs until the model emits END or reaches the face limit (--max-faces); its codes are decoded by the autoencoder and close vertices merged. Each OBJ and its
     manifest.jsonl line are written as soon as the mesh is done, so Ctrl-C keeps them.
     """
     _require(run, "gpt", "sample")

@@ -42,21 +42,8 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 python="${PYTHON:-python}"
 mkdir -p "$out/.done"
 export MICRO_STARTED="${MICRO_STARTED:-$(date +%s)}"  # this invocation's start, for the summary's wall clock
-stage() {  # stage NAME COMMAND...: run once, record its seconds
-    local name="$1"; shift
-    if [ -f "$out/.done/$name" ]; then
-        echo "[micro] $name: done before ($(cat "$out/.done/$name") s)" >&2
-        return
-    fi
-    echo "[micro] $name" >&2
-    local start=$SECONDS
-    "$@"
-    echo $((SECONDS - start)) > "$out/.done/$name"
-}
-
-resume_flag() {  # --resume when a training run left a checkpoint
-    if [ -f "$1/checkpoint/trainer.json" ]; then echo --resume; fi
-}
+stage_tag=micro
+source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"  # stage, resume_flag
 
 data_stages() {  # data_stages DIR SEED COUNT TEST_FRACTION: a low-poly tree, decimated and tokenized
     local dir="$1" s="$2" n="$3" tf="$4" name="${5:-}"

@@ -36,21 +36,8 @@ batch_args=()
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 mkdir -p "$out/.done"
 
-stage() {  # stage NAME COMMAND...: run once, record its seconds
-    local name="$1"; shift
-    if [ -f "$out/.done/$name" ]; then
-        echo "[mini] $name: done before ($(cat "$out/.done/$name") s)" >&2
-        return
-    fi
-    echo "[mini] $name" >&2
-    local start=$SECONDS
-    "$@"
-    echo $((SECONDS - start)) > "$out/.done/$name"
-}
-
-resume_flag() {  # --resume when a training run left a checkpoint; --overwrite when it died before its first
-    if [ -f "$1/checkpoint/trainer.json" ]; then echo --resume; elif [ -e "$1/metrics.csv" ]; then echo --overwrite; fi
-}
+stage_tag=mini
+source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"  # stage, resume_flag
 
 train_gpt() {  # train_gpt NAME TOKENS
     meshgpt-model train gpt --data "$out/tokenized" --autoencoder "$out/ae" --out "$out/$1" \

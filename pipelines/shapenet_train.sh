@@ -49,17 +49,8 @@ if [ -n "${AE_FACES_PER_S:-}" ] && [ -n "${GPT_TOKENS_PER_S:-}" ]; then
     }' >&2
 fi
 
-stage() {
-    local name="$1"; shift
-    if [ -f "$out/.done/$name" ]; then echo "[shapenet] $name: done before" >&2; return; fi
-    echo "[shapenet] $name" >&2
-    local start=$SECONDS
-    "$@"
-    echo $((SECONDS - start)) > "$out/.done/$name"
-}
-# --resume when a training run left a checkpoint; --overwrite when it died before its first (train
-# refuses a folder that holds a run otherwise)
-resume_flag() { if [ -f "$1/checkpoint/trainer.json" ]; then echo --resume; elif [ -e "$1/metrics.csv" ]; then echo --overwrite; fi; }
+stage_tag=shapenet
+source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"  # stage, resume_flag
 launch() { torchrun --standalone --nproc_per_node "$gpus" -m meshgpt_model.cli "$@"; }
 
 stage autoencoder launch train autoencoder --data "$data" --out "$out/autoencoder" --preset paper \

@@ -55,9 +55,11 @@ class MeshGPTRun(nn.Module):
         self._code_cache: dict[tuple[int, int], torch.Tensor] = {}
         if autoencoder is None and gpt_config.tokens == "codes":
             raise ValueError("a GPT on learned tokens needs the autoencoder whose codes they are")
-        self.autoencoder = autoencoder.eval() if autoencoder is not None else None
-        for p in self.autoencoder.parameters() if autoencoder is not None else []:
-            p.requires_grad_(False)
+        self.autoencoder = autoencoder
+        if autoencoder is not None:
+            autoencoder.eval()
+            for p in autoencoder.parameters():
+                p.requires_grad_(False)
         if gpt is None:
             table = autoencoder.quantizer.codebook.detach().clone() if gpt_config.tokens == "codes" else None
             gpt = GPT(gpt_config, code_embeddings=table)
@@ -284,12 +286,13 @@ def train_gpt(
     init_distributed(device)
     ae = MeshAutoencoder.load(checkpoint_of(autoencoder), "cpu") if autoencoder is not None else None
     base = GPTConfig.preset(preset)
+    source_data = TokenizedDataset(data)
     if ae is not None:
-        check_levels(ae.config.levels, TokenizedDataset(data), f"the autoencoder {autoencoder}")
+        check_levels(ae.config.levels, source_data, f"the autoencoder {autoencoder}")
     if tokens == "codes":
         gpt_config = base.with_autoencoder(ae.config)
     else:
-        gpt_config = base.with_coordinates(ae.config.levels if ae is not None else TokenizedDataset(data).levels)
+        gpt_config = base.with_coordinates(source_data.levels)  # the autoencoder's, when given (checked above)
     gpt_config = gpt_config.with_fine_layers(base.fine_layers if fine_layers is None else fine_layers)
     torch.manual_seed(config.seed)
     model = MeshGPTRun(ae, gpt_config)
@@ -418,7 +421,7 @@ def sample_meshes(
     Decoded meshes have their close vertices merged (``merge_distance``, a fraction of the
     bounding-box diagonal; 0: equal bins only).
 
-    ``precision`` (auto: bf16 on CUDA, fp32 elsewhere, CPUs with bf16 instructions included): bf16 loads the GPT's weights as bf16
+    ``precision`` (auto: bf16 on CUDA only): bf16 loads the GPT's weights as bf16
     (half the memory; its activations and KV cache are then bf16, the sampling softmax fp32) and
     runs the decoder under :func:`~meshgpt_model.train.loop.autocast`. ``compile``: torch.compile the GPT
     (:func:`~meshgpt_model.train.loop.compile_model`; each new sequence length compiles once
