@@ -8,7 +8,8 @@ configuration in a fresh process: the autoencoder (``prepare``/``run``/``matrix`
     #    (default: this one, which then needs both packages; this repository goes on PYTHONPATH):
     python bench/compare_lucidrains.py matrix --batch /tmp/ae_batch.npz [--theirs-python PEER/bin/python]
     # GPT: our GPT against meshgpt-pytorch's MeshTransformer at its default size, random codes
-    python bench/compare_lucidrains.py gpt-matrix --theirs-python PEER/bin/python [--repeats 2]
+    python bench/compare_lucidrains.py gpt-matrix --theirs-python PEER/bin/python [--repeats 2] \
+        [--activation-checkpointing]   # ours also trains with it: rows and summaries of their own
 
 Autoencoder, matched sizes: lucidrains' encoder (SAGEConv widths 64-128-256-256-576 for "paper"),
 residual VQ (use_residual_lfq=False: the paper's RVQ, depth 2, codebook 16384 x 192) and a ResNet
@@ -303,9 +304,13 @@ def gpt_run(args) -> None:
     tokens = args.meshes * (args.faces * 6 + 1)  # predicted per step: every code and the END/EOS
     row = {"impl": args.impl, "size": args.size, "mode": args.mode, "parameters": parameters,
            "meshes": args.meshes, "faces": args.faces, "weights": args.weights,
-           "loaded": args.checkpoint is not None}
+           "loaded": args.checkpoint is not None, "activation_checkpointing": args.activation_checkpointing}
+    if args.activation_checkpointing and (args.impl != "ours" or args.mode != "train"):
+        raise SystemExit("--activation-checkpointing is for our training only")
     if args.mode == "train":
         model.train()
+        if args.impl == "ours":
+            model.activation_checkpointing = args.activation_checkpointing  # as ``train gpt --activation-checkpointing``
         if args.impl == "ours":
             inputs, targets = collate_examples([training_example(c, model.config) for c in codes])
 
@@ -355,27 +360,34 @@ def gpt_matrix(args) -> None:
                 raise SystemExit(f"gpt-save failed: {done.stderr[-800:]}")
         for repeat in range(args.repeats):
             for mode, meshes, faces in configs:
-                # ours samples twice: fp32 weights, and bf16 weights (``sample --precision bf16``)
-                runs = [("ours", w) for w in (("fp32", "bf16") if mode == "sample" else ("fp32",))] + [("lucidrains", "fp32")]
+                # ours samples twice: fp32 weights, and bf16 weights (``sample --precision bf16``);
+                # with --activation-checkpointing ours also trains with it
+                variants = ("fp32", "bf16") if mode == "sample" else ("fp32", "checkpointed") if args.activation_checkpointing else ("fp32",)
+                runs = [("ours", w) for w in variants] + [("lucidrains", "fp32")]
                 for impl, weights in runs:
                     if impl not in args.impls.split(","):
                         continue
                     extra_args = ["--checkpoint", str(checkpoint), "--weights", weights] if impl == "ours" and mode == "sample" else []
+                    if weights == "checkpointed":
+                        extra_args, weights = ["--activation-checkpointing"], "fp32"
                     row = _fresh(_python_of(args, impl),
                                  ["gpt-run", "--impl", impl, "--size", args.size, "--mode", mode, "--meshes", str(meshes),
                                   "--faces", str(faces * args.faces_scale // 100 or 1), "--steps", str(args.steps),
                                   "--threads", str(args.threads), *extra_args],
-                                 {"impl": impl, "size": args.size, "mode": mode, "meshes": meshes, "faces": faces, "weights": weights},
+                                 {"impl": impl, "size": args.size, "mode": mode, "meshes": meshes, "faces": faces, "weights": weights,
+                                  "activation_checkpointing": "--activation-checkpointing" in extra_args},
                                  {"repeat": repeat})
                     rows.append(row)
     for mode, meshes, faces in GPT_CONFIGS:
         mine = [r for r in rows if r.get("mode") == mode and r.get("meshes") == meshes and "error" not in r]
         theirs = [r for r in mine if r["impl"] == "lucidrains"]
-        for weights in ("fp32", "bf16"):
-            ours = [r for r in mine if r["impl"] == "ours" and r.get("weights", "fp32") == weights]
+        for weights, checkpointed, label in (("fp32", False, ""), ("bf16", False, " (ours: bf16 weights)"),
+                                             ("fp32", True, " (ours: activation checkpointing)")):
+            ours = [r for r in mine if r["impl"] == "ours" and r.get("weights", "fp32") == weights
+                    and r.get("activation_checkpointing", False) == checkpointed]
             if ours and theirs:
                 print(json.dumps({
-                    "summary": f"{mode} {meshes}x{mine[0]['faces']}" + (" (ours: bf16 weights)" if weights == "bf16" else ""),
+                    "summary": f"{mode} {meshes}x{mine[0]['faces']}{label}",
                     "speed_ratios": [round(a["tokens_per_second"] / b["tokens_per_second"], 2) for a, b in zip(ours, theirs)],
                     "memory_ratios": [round(a["peak_rss_above_imports_mb"] / b["peak_rss_above_imports_mb"], 2)
                                       for a, b in zip(ours, theirs)]}))
@@ -412,6 +424,8 @@ def main() -> None:
             b.add_argument("--faces", type=int, required=True)
             b.add_argument("--steps", type=int, default=1, help="timed training steps after the warm-up")
             b.add_argument("--checkpoint", type=Path, help="ours: load this gpt-save checkpoint (as `sample` does)")
+            b.add_argument("--activation-checkpointing", action="store_true",
+                           help="ours, training: recompute each block in the backward pass (train gpt --activation-checkpointing)")
             b.add_argument("--weights", choices=["fp32", "bf16"], default="fp32",
                            help="ours, sampling: load the weights as bf16 (`sample --precision bf16`)")
         else:
@@ -421,6 +435,8 @@ def main() -> None:
             b.add_argument("--faces-scale", type=int, default=100, help="percent of each configuration's faces (for smoke runs)")
             b.add_argument("--impls", default="ours,lucidrains")
             b.add_argument("--only", default="", help="e.g. train:2x800,sample:1x100 (default: all)")
+            b.add_argument("--activation-checkpointing", action="store_true",
+                           help="ours also trains with activation checkpointing (its own rows and summaries)")
     args = p.parse_args()
     {"prepare": prepare, "run": run_one, "matrix": matrix, "gpt-save": gpt_save, "gpt-run": gpt_run,
      "gpt-matrix": gpt_matrix}[args.what](args)
