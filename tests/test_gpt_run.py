@@ -458,6 +458,41 @@ def test_ctrl_c_during_sampling_keeps_every_finished_mesh_and_says_so(gpt, tmp_p
         assert (out / rec["file"]).read_text().count("\nf ") == rec["faces"]
 
 
+def test_a_ctrl_c_swallowed_by_a_library_still_stops_sampling_after_that_mesh(gpt, tmp_path, monkeypatch):
+    # Code that catches every exception (trimesh has many `except BaseException`) can swallow
+    # the KeyboardInterrupt of a Ctrl-C; sampling must still stop, at the next mesh boundary,
+    # and keep what it wrote. Without the noted signal it ran on to --num.
+    import signal
+    import threading
+    import time
+
+    from meshgpt_model.train import gpt_run
+
+    assert threading.current_thread() is threading.main_thread()  # where signal handlers run
+    real, calls = gpt_run.soup_to_mesh, []
+
+    def swallowing(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1.0)  # the handler runs here and its KeyboardInterrupt is swallowed
+            except BaseException:
+                pass
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(gpt_run, "soup_to_mesh", swallowing)
+    out = tmp_path / "s"
+    with pytest.raises(gpt_run.SamplingStopped) as stopped:
+        gpt_run.sample_meshes(gpt, out, num=6, beam=0, batch_size=1, max_faces=4, device="cpu", progress=False)
+    assert stopped.value.signum == signal.SIGINT
+    kept = [r["file"] for r in stopped.value.records]
+    assert 1 <= len(kept) < 6  # stopped after the mesh whose decoding swallowed it
+    assert sorted(p.name for p in out.iterdir()) == sorted(["manifest.jsonl", *kept])
+    assert len((out / "manifest.jsonl").read_text().splitlines()) == len(kept)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+
 def test_fine_layers_default_to_the_presets_layout(tokenized, tmp_path):
     # Left out, --fine-layers is the preset's (flat for both); given, it overrides.
     common = [c for c in COMMON if c not in ("--preset", "tiny")]

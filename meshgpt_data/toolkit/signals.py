@@ -30,3 +30,47 @@ def sigterm_stops():
         yield
     finally:
         signal.signal(signal.SIGTERM, before)
+
+
+class Stopped(KeyboardInterrupt):
+    """A SIGINT / SIGTERM noted by :func:`noted_signals` whose own exception was lost (caught
+    by code that swallows every exception) and raised again at the next safe point."""
+
+    def __init__(self, signum: int):
+        super().__init__()
+        self.signum = signum
+
+
+@contextmanager
+def noted_signals():
+    """Note every SIGINT / SIGTERM while the block runs, then let the handler in place act as
+    before (Python's Ctrl-C, :func:`sigterm_stops`). Yields ``check``: call it at points where
+    stopping is safe; it raises :class:`Stopped` when a signal came and its exception did not
+    reach the caller (a library's ``except BaseException`` can swallow one), so a long loop
+    stops at the next such point instead of running on. Main thread only, as signal handlers."""
+    noted: list[int] = []
+
+    def check() -> None:
+        if noted:
+            raise Stopped(noted[0])
+
+    if threading.current_thread() is not threading.main_thread():
+        yield check
+        return
+    before = {}
+
+    def handler(signum, frame):
+        noted.append(signum)
+        previous = before[signum]
+        if callable(previous):
+            previous(signum, frame)
+        elif previous != signal.SIG_IGN:
+            raise Stopped(signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        before[sig] = signal.signal(sig, handler)
+    try:
+        yield check
+    finally:
+        for sig, previous in before.items():
+            signal.signal(sig, previous)

@@ -20,6 +20,7 @@ from meshgpt_data.mesh.quantize import dequantize
 from meshgpt_data.mesh.structure import soup_structure
 from meshgpt_data.toolkit.cli_help import counted
 from meshgpt_data.toolkit.export import obj_text
+from meshgpt_data.toolkit.signals import noted_signals
 
 from ..nn.autoencoder import MeshAutoencoder
 from ..nn.gpt import GPT, GPTConfig, collate_examples, length_groups, training_example, training_windows
@@ -525,8 +526,9 @@ def sample_meshes(
                     + f"); writing to {out}")
     manifest = open(out / "manifest.jsonl", "w")
     try:
-        with ticker:
+        with ticker, noted_signals() as stop_if_signalled:
             while done < num:
+                stop_if_signalled()  # a Ctrl-C whose exception a library swallowed stops here
                 n = 1 if beam else min(batch_size, num - done)
                 state.update(calls0=counter.calls, t_mesh=time.monotonic(), n=n)
                 t = time.perf_counter()
