@@ -360,22 +360,24 @@ def gpt_matrix(args) -> None:
                 raise SystemExit(f"gpt-save failed: {done.stderr[-800:]}")
         for repeat in range(args.repeats):
             for mode, meshes, faces in configs:
-                # ours samples twice: fp32 weights, and bf16 weights (``sample --precision bf16``);
-                # with --activation-checkpointing ours also trains with it
-                variants = ("fp32", "bf16") if mode == "sample" else ("fp32", "checkpointed") if args.activation_checkpointing else ("fp32",)
-                runs = [("ours", w) for w in variants] + [("lucidrains", "fp32")]
-                for impl, weights in runs:
+                # (impl, weights, activation checkpointing): ours samples twice, with fp32 and
+                # bf16 weights (``sample --precision bf16``); with --activation-checkpointing ours
+                # also trains with it
+                if mode == "sample":
+                    ours = [("ours", "fp32", False), ("ours", "bf16", False)]
+                else:
+                    ours = [("ours", "fp32", False)] + [("ours", "fp32", True)] * args.activation_checkpointing
+                for impl, weights, checkpointed in ours + [("lucidrains", "fp32", False)]:
                     if impl not in args.impls.split(","):
                         continue
                     extra_args = ["--checkpoint", str(checkpoint), "--weights", weights] if impl == "ours" and mode == "sample" else []
-                    if weights == "checkpointed":
-                        extra_args, weights = ["--activation-checkpointing"], "fp32"
+                    extra_args += ["--activation-checkpointing"] * checkpointed
                     row = _fresh(_python_of(args, impl),
                                  ["gpt-run", "--impl", impl, "--size", args.size, "--mode", mode, "--meshes", str(meshes),
                                   "--faces", str(faces * args.faces_scale // 100 or 1), "--steps", str(args.steps),
                                   "--threads", str(args.threads), *extra_args],
                                  {"impl": impl, "size": args.size, "mode": mode, "meshes": meshes, "faces": faces, "weights": weights,
-                                  "activation_checkpointing": "--activation-checkpointing" in extra_args},
+                                  "activation_checkpointing": checkpointed},
                                  {"repeat": repeat})
                     rows.append(row)
     for mode, meshes, faces in GPT_CONFIGS:

@@ -1,5 +1,6 @@
 """SIGTERM as an exception: a batch scheduler stopping the job (or ``kill``) unwinds a command as
-Ctrl-C does, so that workers stop and finished work is kept. Shared by both CLIs."""
+Ctrl-C does, so that workers stop and finished work is kept; and signals noted, so that a long
+loop stops even when a library swallowed the exception. Shared by both CLIs."""
 
 from __future__ import annotations
 
@@ -8,10 +9,23 @@ import threading
 from contextlib import contextmanager
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread by :func:`sigterm_stops`."""
+class Stopped(KeyboardInterrupt):
+    """A stop by signal ``signum``, unwinding as Ctrl-C does."""
 
-    signum = signal.SIGTERM
+    def __init__(self, signum: int = signal.SIGINT):
+        super().__init__()
+        self.signum = signum
+
+
+class Terminated(Stopped):
+    """SIGTERM, raised in the main thread by :func:`sigterm_stops` (and :func:`noted_signals`)."""
+
+    def __init__(self):
+        super().__init__(signal.SIGTERM)
+
+
+def _stopped(signum: int) -> Stopped:
+    return Terminated() if signum == signal.SIGTERM else Stopped(signum)
 
 
 @contextmanager
@@ -32,27 +46,19 @@ def sigterm_stops():
         signal.signal(signal.SIGTERM, before)
 
 
-class Stopped(KeyboardInterrupt):
-    """A SIGINT / SIGTERM noted by :func:`noted_signals` whose own exception was lost (caught
-    by code that swallows every exception) and raised again at the next safe point."""
-
-    def __init__(self, signum: int):
-        super().__init__()
-        self.signum = signum
-
-
 @contextmanager
 def noted_signals():
     """Note every SIGINT / SIGTERM while the block runs, then let the handler in place act as
     before (Python's Ctrl-C, :func:`sigterm_stops`). Yields ``check``: call it at points where
-    stopping is safe; it raises :class:`Stopped` when a signal came and its exception did not
-    reach the caller (a library's ``except BaseException`` can swallow one), so a long loop
-    stops at the next such point instead of running on. Main thread only, as signal handlers."""
+    stopping is safe; it raises :class:`Stopped` (:class:`Terminated` for SIGTERM) when a
+    signal came and its exception did not reach the caller (a library's ``except
+    BaseException`` can swallow one), so a long loop stops at the next such point instead of
+    running on. Main thread only, as signal handlers."""
     noted: list[int] = []
 
     def check() -> None:
         if noted:
-            raise Stopped(noted[0])
+            raise _stopped(noted[0])
 
     if threading.current_thread() is not threading.main_thread():
         yield check
@@ -65,7 +71,7 @@ def noted_signals():
         if callable(previous):
             previous(signum, frame)
         elif previous != signal.SIG_IGN:
-            raise Stopped(signum)
+            raise _stopped(signum)
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         before[sig] = signal.signal(sig, handler)
