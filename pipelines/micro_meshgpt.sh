@@ -15,7 +15,8 @@
 #   bash pipelines/micro_meshgpt.sh OUT
 #
 # Knobs (environment): SEED (0: the sample tree's seed; the held-out control uses SEED + 1000000),
-# COUNT (300 models per category), LEVELS (32 bins per axis), TEST_FRACTION (0.1), AE_MINUTES (10),
+# COUNT (300 models per category), LEVELS (32 bins per axis), MAX_FACES (800: tokenize rejects meshes with
+# more faces), TEST_FRACTION (0.1), AE_MINUTES (10),
 # GPT_MINUTES (38, the learned-token GPT), COORD_MINUTES (40, the coordinates GPT), NUM_SAMPLES
 # (empty: as many as the test split), SAMPLE_ARGS (extra `sample` options; empty: the CLI's
 # defaults), TRAIN_ARGS (extra options of every `train` command, e.g. "--warmup-steps 2" for a
@@ -29,6 +30,7 @@ out="${1:?usage: bash pipelines/micro_meshgpt.sh OUT}"
 seed="${SEED:-0}"
 count="${COUNT:-300}"
 levels="${LEVELS:-32}"
+max_faces="${MAX_FACES:-800}"
 test_fraction="${TEST_FRACTION:-0.1}"
 ae_minutes="${AE_MINUTES:-10}"
 gpt_minutes="${GPT_MINUTES:-38}"
@@ -51,7 +53,7 @@ data_stages() {  # data_stages DIR SEED COUNT TEST_FRACTION: a low-poly tree, de
     # Low-poly boxes barely change under the planar dissolve: three angles show it does nothing.
     stage "decimate$name" meshgpt-data decimate "$dir/shapenet" --out "$dir/decimated" --angles 1,10,30 --no-progress
     stage "tokenize$name" meshgpt-data tokenize "$dir/decimated" --out "$dir/tokenized" --levels "$levels" \
-        --test-fraction "$tf" --no-progress
+        --max-faces "$max_faces" --test-fraction "$tf" --no-progress
 }
 
 train_autoencoder() {
