@@ -2,7 +2,8 @@
 # The micro MeshGPT benchmark: a shape distribution small enough for an hour on two CPU cores to
 # learn, held out, scored with the paper's metrics and two controls. Resumable, the CLI only:
 #   sample (--low-poly: furniture of two to four boxes) -> decimate -> tokenize (--levels LEVELS,
-#   the paper's 9:1 split), then two lanes, one core each:
+#   --max-faces MAX_FACES: the models of at most 36 faces, the paper's 9:1 split), then two lanes,
+#   one core each:
 #     A: train autoencoder (micro) -> evaluate it (test split) -> train the GPT on its codes ->
 #        sample -> evaluate generation (test split) and novelty (train split)
 #     B: train the coordinates GPT ("w/o Learned Tokens", no autoencoder) -> sample -> evaluate;
@@ -15,8 +16,8 @@
 #   bash pipelines/micro_meshgpt.sh OUT
 #
 # Knobs (environment): SEED (0: the sample tree's seed; the held-out control uses SEED + 1000000),
-# COUNT (300 models per category), LEVELS (32 bins per axis), MAX_FACES (800: tokenize rejects meshes with
-# more faces), TEST_FRACTION (0.1), AE_MINUTES (10),
+# COUNT (450 models drawn per category; about 60 % have at most 36 faces), LEVELS (32 bins per axis),
+# MAX_FACES (36: tokenize rejects models with more faces), TEST_FRACTION (0.1), AE_MINUTES (10),
 # GPT_MINUTES (38, the learned-token GPT), COORD_MINUTES (40, the coordinates GPT), NUM_SAMPLES
 # (empty: as many as the test split), SAMPLE_ARGS (extra `sample` options; empty: the CLI's
 # defaults), TRAIN_ARGS (extra options of every `train` command, e.g. "--warmup-steps 2" for a
@@ -28,9 +29,9 @@
 set -euo pipefail
 out="${1:?usage: bash pipelines/micro_meshgpt.sh OUT}"
 seed="${SEED:-0}"
-count="${COUNT:-300}"
+count="${COUNT:-450}"
 levels="${LEVELS:-32}"
-max_faces="${MAX_FACES:-800}"
+max_faces="${MAX_FACES:-36}"
 test_fraction="${TEST_FRACTION:-0.1}"
 ae_minutes="${AE_MINUTES:-10}"
 gpt_minutes="${GPT_MINUTES:-38}"
@@ -93,10 +94,14 @@ soups() {  # the negative control: random triangle soups with the learned-token 
 }
 
 data_stages "$out" "$seed" "$count" "$test_fraction"
-test_count="$(meshgpt-data info "$out/tokenized" --json | "$python" -c 'import json, sys; print(json.load(sys.stdin)["splits"]["test"])')"
+read -r test_count control_count < <(meshgpt-data info "$out/tokenized" --json | "$python" -c '
+import json, math, sys
+info = json.load(sys.stdin)
+test = info["splits"]["test"]
+# the held-out control: a draw per category that keeps about as many models as the test split
+# holds once --max-faces has rejected its share, all of them "test"
+print(test, max(1, math.ceil(test * int(sys.argv[1]) / max(1, info["models"]))))' "$count")
 num="${NUM_SAMPLES:-$test_count}"
-# the held-out control: about as many models as the test split holds, all of them "test"
-control_count=$(( (test_count + 3) / 4 ))
 data_stages "$out/control" "$((seed + 1000000))" "$control_count" 1.0 _control
 
 lane_a() {
