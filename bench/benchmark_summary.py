@@ -178,6 +178,25 @@ def copies(out: Path, name: str, threshold: float | None) -> dict | None:
 # --------------------------------------------------------------------------- methods and controls
 
 
+def valid_by_faces(out: Path, name: str) -> dict[str, list[int]] | None:
+    """``{faces: [valid, samples]}`` over the decoded samples of ``name`` (their manifest's
+    structure records, keyed by the decoded face count), or None without a manifest (exported
+    shapes)."""
+    manifest = out / f"samples_{name}" / "manifest.jsonl"
+    if not manifest.is_file():
+        return None
+    counts: dict[int, list[int]] = {}
+    for line in manifest.read_text().splitlines():
+        rec = json.loads(line) if line.strip() else {}
+        structure = rec.get("structure") if isinstance(rec, dict) else None
+        if not isinstance(structure, dict) or "faces" not in structure:
+            continue
+        row = counts.setdefault(int(structure["faces"]), [0, 0])
+        row[0] += bool(structure.get("valid"))
+        row[1] += 1
+    return {str(k): counts[k] for k in sorted(counts)}
+
+
 def method(out: Path, name: str, threshold: float | None) -> dict:
     """One method's (or control's) figures from its evaluate generation JSON and novelty."""
     gen = read_json(out / f"generation_{name}.json")
@@ -204,6 +223,7 @@ def method(out: Path, name: str, threshold: float | None) -> dict:
         "nearest_train_chamfer_median": c.get("nearest_chamfer_median"),
         "reference_structure": gen["structure"]["reference"],
         "unsampled": len(gen.get("invalid_samples", [])),
+        "valid_by_faces": valid_by_faces(out, name),
     }
 
 

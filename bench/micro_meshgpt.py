@@ -109,6 +109,11 @@ def table(summary: dict) -> str:
               "two-face edges after the 1 % close-vertex merge. Near-copies: valid samples closer to a training shape "
               f"than the training set's median nearest-neighbour distance ({bs.fmt(split.get('train_median_nearest_chamfer'), '{:.5f}')}; "
               f"{bs.fmt(split.get('test_near_train_share'), '{:.0%}')} of the test shapes are that close)."]
+    by_faces = [f"{label}: " + ", ".join(f"{k} faces {v[0]}/{v[1]}" for k, v in m[name]["valid_by_faces"].items())
+                for name, label in (("codes", "learned tokens"), ("coordinates", "coordinates"))
+                if m[name].get("valid_by_faces")]
+    if by_faces:
+        lines += ["", "Valid samples by decoded face count (valid/samples): " + "; ".join(by_faces) + "."]
     return "\n".join(lines) + "\n"
 
 

@@ -265,3 +265,28 @@ def test_quantizer_residuals_bench_agrees_with_the_models_codes(run, tokenized):
     assert energy[-1] == pytest.approx(model_energy, rel=1e-3, abs=1e-5)
     assert report["corners"] == 3 * int(mask.sum()) == codes.shape[0] * 3
     assert 1 <= report["distinct_code_tuples"] <= report["corners"]
+
+
+def test_reconstruction_structure_bench_counts_what_evaluate_counts(run, tokenized):
+    """bench/reconstruction_structure.py (docs/micro_benchmark.md): every mesh of the split scored
+    once, and its faces decoded wrong add up to what `evaluate autoencoder` reports (1 - triangle
+    accuracy, by an independent code path)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    res = subprocess.run([sys.executable, str(root / "bench" / "reconstruction_structure.py"), str(run), "--data",
+                          str(tokenized), "--split", "train"], capture_output=True, text=True, timeout=300, cwd=root)
+    assert res.returncode == 0, res.stderr[-2000:]
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    train = TokenizedDataset(tokenized, split="train")
+    assert report["meshes"] == len(train) == sum(report["reasons"].values())
+    assert report["valid_share"] == report["reasons"].get("valid", 0) / len(train)
+    r = runner.invoke(app, ["evaluate", "autoencoder", str(run), "--data", str(tokenized), "--split", "train",
+                            "--device", "cpu", "--precision", "fp32", "--json"])
+    assert r.exit_code == 0, r.output
+    scored = json.loads(r.stdout)
+    wrong = sum(int(k) * n for k, n in report["meshes_by_wrong_faces"].items())
+    assert sum(report["meshes_by_wrong_faces"].values()) == len(train)
+    assert wrong == round((1 - scored["triangle_accuracy"]) * scored["faces"])

@@ -52,7 +52,19 @@ def test_micro_pipeline_runs_resumes_and_summarises(tmp_path):
     held = summary["methods"]["held_out"]
     assert held["valid_share"] == 1.0 and held["manifold_edge_share_median"] >= 0.95
     assert held["cov"] is not None
+    # valid samples by decoded face count: every sample counted once, the valid ones as valid_share says
+    for name in ("codes", "coordinates"):
+        m = summary["methods"][name]
+        rows = m["valid_by_faces"].values()
+        assert sum(n for _, n in rows) == m["samples"] == 2
+        assert sum(v for v, _ in rows) == round(m["valid_share"] * m["samples"])
+    # the face limit: no tokenized model (nor any held-out control model) above 36 faces
+    for data in (out / "tokenized", out / "control" / "tokenized"):
+        info = json.loads(subprocess.run(["meshgpt-data", "info", str(data), "--json"], env=env, capture_output=True,
+                                         text=True, check=True).stdout)
+        assert info["config"]["max_faces"] == 36 and info["selected_faces_quantiles"]["1"] <= 36
     table = (out / "table.md").read_text()
+    assert "Valid samples by decoded face count" in table
     assert "control: random triangle soups" in table and "control: held-out shapes" in table
     # a rerun skips every finished stage
     r2 = subprocess.run(["bash", str(ROOT / "pipelines" / "micro_meshgpt.sh"), str(out)], env=env,
