@@ -94,13 +94,14 @@ soups() {  # the negative control: random triangle soups with the learned-token 
 }
 
 data_stages "$out" "$seed" "$count" "$test_fraction"
-read -r test_count control_count < <(meshgpt-data info "$out/tokenized" --json | "$python" -c '
+counts="$(meshgpt-data info "$out/tokenized" --json | "$python" -c '
 import json, math, sys
 info = json.load(sys.stdin)
 test = info["splits"]["test"]
 # the held-out control: a draw per category that keeps about as many models as the test split
 # holds once --max-faces has rejected its share, all of them "test"
-print(test, max(1, math.ceil(test * int(sys.argv[1]) / max(1, info["models"]))))' "$count")
+print(test, max(1, math.ceil(test * int(sys.argv[1]) / max(1, info["models"]))))' "$count")"
+read -r test_count control_count <<< "$counts"
 num="${NUM_SAMPLES:-$test_count}"
 data_stages "$out/control" "$((seed + 1000000))" "$control_count" 1.0 _control
 
