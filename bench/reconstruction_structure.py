@@ -17,13 +17,12 @@ from pathlib import Path
 
 def reconstruction_structure(run: Path, data: Path, split: str = "test", batch_size: int = 16) -> dict:
     import numpy as np
-    import torch
 
     from meshgpt_data.formats.tokenized import TokenizedDataset
     from meshgpt_data.mesh.quantize import dequantize
     from meshgpt_data.mesh.structure import soup_structure
     from meshgpt_model.nn.autoencoder import MeshAutoencoder
-    from meshgpt_model.train.autoencoder_run import _batches, checkpoint_of
+    from meshgpt_model.train.autoencoder_run import checkpoint_of, decoded_meshes
 
     model = MeshAutoencoder.load(checkpoint_of(run), "cpu")
     model.eval()
@@ -31,17 +30,11 @@ def reconstruction_structure(run: Path, data: Path, split: str = "test", batch_s
     reasons: collections.Counter = collections.Counter()
     wrong: collections.Counter = collections.Counter()
     shares = []
-    with torch.no_grad():
-        for idx, batch in _batches(dataset, batch_size):
-            codes, mask = model.encode(batch)
-            coords = model.decode_codes(codes, mask)["coordinates"].numpy()
-            for row, i in enumerate(idx):
-                mesh = dataset[i]
-                c = coords[row, : int(batch["face_counts"][row])]
-                s = soup_structure(dequantize(c.reshape(-1, 3), dataset.levels).reshape(-1, 3, 3), ended=True)
-                reasons["valid" if s["valid"] else s["reason"]] += 1
-                shares.append(s["manifold_edge_share"])
-                wrong[int((~(c == mesh.vertices[mesh.faces].reshape(-1, 9)).all(-1)).sum())] += 1
+    for mesh, c in decoded_meshes(model, dataset, batch_size):
+        s = soup_structure(dequantize(c.reshape(-1, 3), dataset.levels).reshape(-1, 3, 3), ended=True)
+        reasons["valid" if s["valid"] else s["reason"]] += 1
+        shares.append(s["manifold_edge_share"])
+        wrong[int((~(c == mesh.vertices[mesh.faces].reshape(-1, 9)).all(-1)).sum())] += 1
     n = len(shares)
     return {"run": str(run), "data": str(data), "split": split, "meshes": n,
             "valid_share": reasons["valid"] / n if n else None, "reasons": dict(reasons),

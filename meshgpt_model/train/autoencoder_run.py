@@ -238,6 +238,19 @@ def soup_to_mesh(
 
 
 @torch.no_grad()
+def decoded_meshes(model: MeshAutoencoder, dataset: TokenizedDataset, batch_size: int = 16, device=None):
+    """Yield ``(mesh, coordinates)`` for every mesh of ``dataset`` in order: the stored mesh and
+    its faces encoded and decoded from its own codes, ``(F, 9)`` integer coordinates."""
+    dev = device if device is not None else next(model.parameters()).device
+    for idx, batch in _batches(dataset, batch_size):
+        batch_dev = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
+        codes, mask = model.encode(batch_dev)
+        coords = model.decode_codes(codes, mask)["coordinates"].cpu().numpy()
+        for row, i in enumerate(idx):
+            yield dataset[i], coords[row, : int(batch["face_counts"][row])]
+
+
+@torch.no_grad()
 def reconstruct(
     run: str | Path, data: str | Path, out: str | Path, split: str | None = "test",
     limit: int = 0, batch_size: int = 16, device: str = "auto", merge_distance: float = MERGE_DISTANCE,
@@ -254,24 +267,19 @@ def reconstruct(
     out.mkdir(parents=True, exist_ok=True)
     n = 0
     with open(out / "manifest.jsonl", "w") as manifest:
-        for idx, batch in _batches(dataset, batch_size):
-            batch_dev = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
-            codes, mask = model.encode(batch_dev)
-            coords = model.decode_codes(codes, mask)["coordinates"].cpu().numpy()
-            for row, i in enumerate(idx):
-                if limit and n >= limit:
-                    return n
-                mesh = dataset[i]
-                nf = int(batch["face_counts"][row])
-                v, f = soup_to_mesh(coords[row, :nf], levels, merge_distance)
-                base = out / mesh.id
-                base.parent.mkdir(parents=True, exist_ok=True)
-                Path(f"{base}.orig.obj").write_text(obj_text(dequantize(mesh.vertices, levels), mesh.faces, f"{mesh.id} stored"))
-                Path(f"{base}.recon.obj").write_text(obj_text(v, f, f"{mesh.id} reconstructed by {run}"))
-                target = mesh.vertices[mesh.faces].reshape(-1, 9)
-                exact = float((coords[row, :nf] == target).all(-1).mean())
-                manifest.write(json.dumps({"id": mesh.id, "faces": nf, "recon_faces": int(len(f)), "triangle_accuracy": exact}) + "\n")
-                n += 1
+        for mesh, coords in decoded_meshes(model, dataset, batch_size, dev):
+            if limit and n >= limit:
+                return n
+            nf = len(coords)
+            v, f = soup_to_mesh(coords, levels, merge_distance)
+            base = out / mesh.id
+            base.parent.mkdir(parents=True, exist_ok=True)
+            Path(f"{base}.orig.obj").write_text(obj_text(dequantize(mesh.vertices, levels), mesh.faces, f"{mesh.id} stored"))
+            Path(f"{base}.recon.obj").write_text(obj_text(v, f, f"{mesh.id} reconstructed by {run}"))
+            target = mesh.vertices[mesh.faces].reshape(-1, 9)
+            exact = float((coords == target).all(-1).mean())
+            manifest.write(json.dumps({"id": mesh.id, "faces": nf, "recon_faces": int(len(f)), "triangle_accuracy": exact}) + "\n")
+            n += 1
     return n
 
 
