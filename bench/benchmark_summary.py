@@ -154,6 +154,15 @@ def split_statistics(data: Path, queries: int = QUERIES, candidates: int = CANDI
     return out
 
 
+def levels_of(out: Path) -> int:
+    """The grid of the run's tokenized dataset (``OUT/tokenized``; 128 without one): what the
+    structure check of meshes without a manifest needs for its merge radius."""
+    from meshgpt_data.formats.tokenized import TokenizedDataset
+
+    data = out / "tokenized"
+    return TokenizedDataset(data).levels if (data / "index.json").is_file() else 128
+
+
 def copies(out: Path, name: str, threshold: float | None) -> dict | None:
     """Near-copies among the samples of ``name`` (see the module docstring)."""
     from meshgpt_model.evaluate.shape_metrics import sample_items, sample_structures
@@ -162,7 +171,7 @@ def copies(out: Path, name: str, threshold: float | None) -> dict | None:
     folder = out / f"samples_{name}"
     if nov is None or threshold is None or not folder.is_dir():
         return None
-    structures = sample_structures(folder, list(sample_items(folder)))
+    structures = sample_structures(folder, list(sample_items(folder)), levels_of(out))
     nearest = {s["sample"]: s["nearest"][0]["chamfer"] for s in nov["samples"]}
     valid = [nearest[k] for k, s in structures.items() if s["valid"] and k in nearest]
     every = list(nearest.values())
@@ -213,6 +222,7 @@ def method(out: Path, name: str, threshold: float | None) -> dict:
     return {
         "samples": structure["meshes"],
         "valid_share": structure["valid_share"],
+        "valid_share_cleaned": structure.get("valid_share_cleaned"),
         "reasons": structure["reasons"],
         "manifold_edge_share_median": manifold.get("median"),
         "vertices_per_face_median": vpf.get("median"),
@@ -278,7 +288,7 @@ def grid(out: Path, name: str = "codes", rows: int = 8) -> Path | None:
     from meshgpt_data.mesh.reading import read_mesh
     from meshgpt_model.evaluate.shape_metrics import dataset_items
 
-    structures = sample_structures(folder, list(sample_items(folder)))
+    structures = sample_structures(folder, list(sample_items(folder)), levels_of(out))
     train = {item[0]: item for item in dataset_items(out / "tokenized", "train")}
     cells = []
     for rec in nov["samples"]:
@@ -306,17 +316,18 @@ def fmt(x, f="{:.2f}") -> str:
 def table_rows(rows: list[tuple[str, dict]], ae_accuracy: float | None) -> list[str]:
     """Markdown rows: COV, MMD, 1-NNA over valid samples, then valid, edge-manifold share, faces,
     copies, the autoencoder's held-out triangle accuracy; and the same metrics over all samples."""
-    lines = ["| Method | COV ↑ | MMD ↓ | 1-NNA | valid | edge uses on 2-face edges (median) | faces (median) | "
-             "near-copies | AE test tri. acc. | COV / MMD / 1-NNA over all samples |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    lines = ["| Method | COV ↑ | MMD ↓ | 1-NNA | valid | valid after cleanup | edge uses on 2-face edges (median) | "
+             "faces (median) | near-copies | AE test tri. acc. | COV / MMD / 1-NNA over all samples |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for label, m in rows:
         if "error" in m or "missing" in m:
-            lines.append(f"| {label} | {m.get('error', 'not run')} | | | | | | | | |")
+            lines.append(f"| {label} | {m.get('error', 'not run')} | | | | | | | | | |")
             continue
         a = m["all"]
         acc = fmt(ae_accuracy, "{:.1%}") if label.startswith("MeshGPT") else ""
         lines.append(f"| {label} | {fmt(m['cov'])} | {fmt(m['mmd'])} | {fmt(m['one_nna'])} | "
-                     f"{fmt(m['valid_share'], '{:.0%}')} | {fmt(m['manifold_edge_share_median'])} | "
+                     f"{fmt(m['valid_share'], '{:.0%}')} | {fmt(m.get('valid_share_cleaned'), '{:.0%}')} | "
+                     f"{fmt(m['manifold_edge_share_median'])} | "
                      f"{fmt(m['sample_faces_median'], '{:.0f}')} | {fmt(m['copy_share'], '{:.0%}')} | {acc} | "
                      f"{fmt(a['cov'])} / {fmt(a['mmd'])} / {fmt(a['one_nna'])} |")
     return lines

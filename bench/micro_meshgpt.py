@@ -69,11 +69,11 @@ def summarise(out: Path, grid_rows: int = 8) -> dict:
     summary["methods"] = methods
     codes = methods["codes"]
     # The headline figures, flat: the learned-token GPT's, then the baseline's under "coordinates".
-    keys = ("valid_share", "manifold_edge_share_median", "cov", "mmd", "one_nna", "copy_share", "samples",
+    keys = ("valid_share", "valid_share_cleaned", "manifold_edge_share_median", "cov", "mmd", "one_nna", "copy_share", "samples",
             "sample_faces_median")
     summary.update({k: codes.get(k) for k in keys})
     summary["coordinates"] = {k: methods["coordinates"].get(k) for k in keys}
-    summary["soup_control"] = {k: methods["soup"].get(k) for k in ("cov", "one_nna", "valid_share", "all")}
+    summary["soup_control"] = {k: methods["soup"].get(k) for k in ("cov", "one_nna", "valid_share", "valid_share_cleaned", "all")}
     summary["held_out_control"] = {k: methods["held_out"].get(k) for k in keys}
     targets = {"ae_test_triangle_accuracy": {"value": summary["ae_test_triangle_accuracy"], "target": ">= 0.95",
                                              "met": bs.check(summary["ae_test_triangle_accuracy"], ">=", 0.95)},
@@ -97,9 +97,9 @@ def table(summary: dict) -> str:
     lines = bs.table_rows([(label, m[name]) for name, label in METHODS.items()], summary["ae_test_triangle_accuracy"])
     p = bs.PAPER
     lines += [f"| *paper, ShapeNet chairs: MeshGPT* | *{p['codes']['cov']}* | *{p['codes']['mmd']}* | "
-              f"*{p['codes']['one_nna']}* | | | | | *98.49 %* | |",
+              f"*{p['codes']['one_nna']}* | | | | | | *98.49 %* | |",
               f"| *paper, ShapeNet chairs: w/o Learned Tokens* | *{p['coordinates']['cov']}* | "
-              f"*{p['coordinates']['mmd']}* | *{p['coordinates']['one_nna']}* | | | | | | |"]
+              f"*{p['coordinates']['mmd']}* | *{p['coordinates']['one_nna']}* | | | | | | | |"]
     counts, split = summary.get("counts", {}), summary.get("split", {})
     lines += ["", f"Micro benchmark (pipelines/micro_meshgpt.sh): {counts.get('test', '?')} test / "
               f"{counts.get('train', '?')} train low-poly shapes of 4 procedural categories, {summary.get('levels', '?')} "

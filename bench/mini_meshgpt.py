@@ -51,8 +51,8 @@ def summarise(out: Path, grid_rows: int = 8) -> dict:
     lines = bs.table_rows([(label, summary["methods"][n]) for n, label in METHODS.items()],
                           ae["triangle_accuracy"] if ae else None)
     counts, split = summary.get("counts", {}), summary.get("split", {})
-    lines += ["| *paper, ShapeNet chairs: MeshGPT* | *43.28* | *3.29* | *75.51* | | | | | *98.49 %* | |",
-              "| *paper, ShapeNet chairs: w/o Learned Tokens* | *27.50* | *4.51* | *93.15* | | | | | | |", "",
+    lines += ["| *paper, ShapeNet chairs: MeshGPT* | *43.28* | *3.29* | *75.51* | | | | | | *98.49 %* | |",
+              "| *paper, ShapeNet chairs: w/o Learned Tokens* | *27.50* | *4.51* | *93.15* | | | | | | | |", "",
               f"Mini benchmark (pipelines/mini_meshgpt.sh): {counts.get('test', '?')} test / {counts.get('train', '?')} "
               "train shapes of 4 procedural categories, 7-bit; unconditional samples vs the whole test split; COV, MMD "
               "(x 10^3), 1-NNA (%) over valid samples, Chamfer on 2048 points (longest side 1); near-copies against the "

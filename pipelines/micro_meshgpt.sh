@@ -18,7 +18,9 @@
 # Knobs (environment): SEED (0: the sample tree's seed; the held-out control uses SEED + 1000000),
 # COUNT (450 models drawn per category; about 60 % have at most 36 faces), LEVELS (32 bins per axis),
 # MAX_FACES (36: tokenize rejects models with more faces), TEST_FRACTION (0.1), AE_MINUTES (10),
-# GPT_MINUTES (38, the learned-token GPT), COORD_MINUTES (40, the coordinates GPT), NUM_SAMPLES
+# GPT_MINUTES (38, the learned-token GPT), COORD_MINUTES (40, the coordinates GPT); AE_STEPS,
+# GPT_STEPS, COORD_STEPS (empty: the minutes; a number: that many optimizer steps instead, the
+# cosine decaying over them, so another machine reproduces the same point of training), NUM_SAMPLES
 # (empty: as many as the test split), SAMPLE_ARGS (extra `sample` options; empty: the CLI's
 # defaults), TRAIN_ARGS (extra options of every `train` command, e.g. "--warmup-steps 2" for a
 # budget of seconds), DEVICE (cpu), BATCH_SIZE (empty: the micro presets'), GRID_ROWS (8),
@@ -36,6 +38,9 @@ test_fraction="${TEST_FRACTION:-0.1}"
 ae_minutes="${AE_MINUTES:-10}"
 gpt_minutes="${GPT_MINUTES:-38}"
 coord_minutes="${COORD_MINUTES:-40}"
+run_length() {  # run_length STEPS MINUTES: a train command's budget, steps when given
+    if [ -n "$1" ]; then echo "--max-steps $1"; else echo "--time-limit $2"; fi
+}
 device="${DEVICE:-cpu}"
 read -r -a sample_args <<< "${SAMPLE_ARGS:-}"
 read -r -a train_args <<< "${TRAIN_ARGS:-}"
@@ -59,20 +64,20 @@ data_stages() {  # data_stages DIR SEED COUNT TEST_FRACTION: a low-poly tree, de
 
 train_autoencoder() {
     meshgpt-model train autoencoder --data "$out/tokenized" --out "$out/ae" --preset micro \
-        --time-limit "$ae_minutes" --eval-every 1000 --device "$device" "${batch_args[@]}" "${train_args[@]}" \
+        $(run_length "${AE_STEPS:-}" "$ae_minutes") --eval-every 1000 --device "$device" "${batch_args[@]}" "${train_args[@]}" \
         $(resume_flag "$out/ae")
 }
 
-train_gpt() {  # train_gpt NAME TOKENS MINUTES
+train_gpt() {  # train_gpt NAME TOKENS MINUTES STEPS
     local ae=()
     [ "$2" = codes ] && ae=(--autoencoder "$out/ae")
     meshgpt-model train gpt --data "$out/tokenized" "${ae[@]}" --out "$out/$1" --preset micro --tokens "$2" \
-        --time-limit "$3" --eval-every 1000 --device "$device" "${batch_args[@]}" "${train_args[@]}" \
+        $(run_length "${4:-}" "$3") --eval-every 1000 --device "$device" "${batch_args[@]}" "${train_args[@]}" \
         $(resume_flag "$out/$1")
 }
 
 sample_gpt() {  # sample_gpt NAME: NUM_SAMPLES meshes from OUT/gpt_NAME into OUT/samples_NAME
-    meshgpt-model sample "$out/gpt_$1" --out "$out/samples_$1" --num "$num" --seed "$seed" --device "$device" \
+    meshgpt-model sample "$out/gpt_$1" --out "$out/samples_$1" --num "$num" --seed "$seed" --device "$device" --overwrite \
         "${sample_args[@]}"
 }
 
@@ -86,7 +91,7 @@ evaluate_samples() {  # evaluate_samples NAME: OUT/samples_NAME against the test
 }
 
 held_out_shapes() {  # the positive control's shapes: a fresh draw, every model exported as OBJ
-    meshgpt-data export "$out/control/tokenized" --out "$out/samples_held_out" --format obj
+    meshgpt-data export "$out/control/tokenized" --out "$out/samples_held_out" --format obj --overwrite
 }
 
 soups() {  # the negative control: random triangle soups with the learned-token samples' face counts
@@ -108,13 +113,13 @@ data_stages "$out/control" "$((seed + 1000000))" "$control_count" 1.0 _control
 lane_a() {
     stage train_autoencoder train_autoencoder
     stage evaluate_autoencoder bash -c "meshgpt-model evaluate autoencoder '$out/ae' --data '$out/tokenized' --split test --device '$device' --json > '$out/ae_test.json' && meshgpt-model evaluate autoencoder '$out/ae' --data '$out/tokenized' --split train --device '$device' --json > '$out/ae_train.json'"
-    stage train_gpt_codes train_gpt gpt_codes codes "$gpt_minutes"
+    stage train_gpt_codes train_gpt gpt_codes codes "$gpt_minutes" "${GPT_STEPS:-}"
     stage sample_codes sample_gpt codes
     stage evaluate_codes evaluate_samples codes
 }
 
 lane_b() {
-    stage train_gpt_coordinates train_gpt gpt_coordinates coordinates "$coord_minutes"
+    stage train_gpt_coordinates train_gpt gpt_coordinates coordinates "$coord_minutes" "${COORD_STEPS:-}"
     stage sample_coordinates sample_gpt coordinates
     stage evaluate_coordinates evaluate_samples coordinates
     stage held_out_shapes held_out_shapes

@@ -22,7 +22,7 @@ def test_micro_pipeline_runs_resumes_and_summarises(tmp_path):
     out = tmp_path / "micro"
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
            "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}", "PYTHON": sys.executable,
-           "COUNT": "5", "TEST_FRACTION": "0.4", "AE_MINUTES": "0.05", "GPT_MINUTES": "0.05", "COORD_MINUTES": "0.05",
+           "COUNT": "5", "TEST_FRACTION": "0.4", "AE_STEPS": "3", "GPT_STEPS": "4", "COORD_MINUTES": "0.05",
            "NUM_SAMPLES": "2", "SAMPLE_ARGS": "--beam 0 --max-faces 8", "GRID_ROWS": "1", "BATCH_SIZE": "2",
            "TRAIN_ARGS": "--warmup-steps 2"}  # a warm-up that ends within the seconds of these budgets
     started = time.monotonic()
@@ -33,12 +33,18 @@ def test_micro_pipeline_runs_resumes_and_summarises(tmp_path):
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary == json.loads((out / "summary.json").read_text())
     # the keys the benchmark promises
-    for key in ("ae_test_triangle_accuracy", "valid_share", "manifold_edge_share_median", "soup_control", "cov", "mmd",
+    for key in ("ae_test_triangle_accuracy", "valid_share", "valid_share_cleaned", "manifold_edge_share_median", "soup_control", "cov", "mmd",
                 "one_nna", "copy_share", "test_near_train_share", "seconds", "samples", "sample_faces_median",
                 "test_faces_median", "coordinates", "targets", "controls", "machine"):
         assert key in summary, key
     assert summary["levels"] == 32 and summary["counts"]["test"] >= 1
     assert 0.0 <= summary["ae_test_triangle_accuracy"] <= 1.0
+    # budgets in steps where given (AE_STEPS, GPT_STEPS), in minutes otherwise (COORD_MINUTES)
+    assert summary["training_steps"]["ae"] == 3 and summary["training_steps"]["gpt_codes"] == 4
+    assert summary["training_steps"]["gpt_coordinates"] >= 1
+    for name in ("codes", "coordinates", "held_out", "soup"):
+        m = summary["methods"][name]
+        assert m["valid_share"] <= m["valid_share_cleaned"] <= 1.0, name  # the cleanup only forgives
     assert 0 < summary["seconds"] <= elapsed + 1 and summary["samples"] == 2  # the wall clock: the lanes overlap
     # the autoencoder and the coordinates GPT trained side by side, the latter with no autoencoder
     coords = json.loads((out / "gpt_coordinates" / "checkpoint" / "config.json").read_text())

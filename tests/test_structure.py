@@ -62,7 +62,7 @@ def test_the_close_vertex_merge_closes_one_bin_cracks_and_zero_area_faces_are_al
     cracked = corners.copy()
     hit = rng.random(cracked.shape[:2]) < 0.2  # a fifth of the corners one bin off along x
     cracked[..., 0] += hit / 127
-    welded_only = soup_structure(cracked, merge_fraction=0.0)
+    welded_only = soup_structure(cracked, merge=0.0)
     assert not welded_only["valid"]
     merged = soup_structure(cracked)
     assert merged["valid"] and merged["manifold_edge_share"] == 1.0

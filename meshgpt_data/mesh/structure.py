@@ -7,9 +7,18 @@ triangles scattered over the right volume scores well on them. A mesh is *valid*
 2. it has at least :data:`MIN_FACES` faces,
 3. its decoded faces, welded where corners are equal, hold no face that repeats a vertex and no
    duplicate face (two faces over the same three vertices),
-4. after the authors' close-vertex merge (vertices within :data:`MERGE_FRACTION` of the
+4. after the authors' close-vertex merge (vertices within :func:`merge_fraction` of the
    bounding-box diagonal merge, MeshLab-style, as ``sample`` does), at least
    :data:`MIN_MANIFOLD_EDGE_SHARE` of its edge uses lie on edges shared by exactly two faces.
+
+The merge radius is a number of grid bins: the authors' 1 % of the diagonal at 128 levels
+(about two bins on a unit shape), the same number of bins at any other level count, so a
+one-bin crack closes at 32 levels as it does at 128.
+
+A mesh is *valid after cleanup* (``valid_cleaned``) when it passes the same checks after the
+authors' post-processing instead: close vertices merged, faces that repeat a vertex and
+duplicate faces removed (MeshLab), then at least :data:`MIN_FACES` faces and the edge share of
+step 4. Strict validity is the target; the cleaned figure is what the authors' inference scores.
 
 Zero-area faces (three distinct vertices on a line) do not make a mesh invalid: real data has
 them after 7-bit snapping. Faces that collapse only under the merge (thin slivers) are dropped
@@ -29,12 +38,27 @@ from .geometry import merge_close_vertices
 
 #: Fewest faces of a valid mesh.
 MIN_FACES = 4
-#: Close-vertex merge distance, as a fraction of the bounding-box diagonal (the authors' 1 %).
+#: Close-vertex merge distance at :data:`REFERENCE_LEVELS`, as a fraction of the bounding-box
+#: diagonal (the authors' 1 %); :func:`merge_fraction` scales it to other grids.
 MERGE_FRACTION = 0.01
+#: The grid :data:`MERGE_FRACTION` is stated for (the paper's 7-bit coordinates).
+REFERENCE_LEVELS = 128
 #: Least share of edge uses on edges shared by exactly two faces, after the merge.
 MIN_MANIFOLD_EDGE_SHARE = 0.8
 #: The checks, in the order a mesh fails them (``reason`` of an invalid mesh).
 REASONS = ("not_ended", "too_few_faces", "repeated_vertex", "duplicate_face", "not_manifold")
+
+
+def merge_fraction(levels: int = REFERENCE_LEVELS, fraction: float = MERGE_FRACTION) -> float:
+    """The close-vertex merge distance for a grid of ``levels`` bins per axis, as a fraction of
+    the bounding-box diagonal: ``fraction`` (stated at :data:`REFERENCE_LEVELS`) times
+    ``REFERENCE_LEVELS / levels``, the same number of bins on every grid (about 2.2 bins for a
+    cube-like unit shape at the default)."""
+    if levels < 2:
+        raise ValueError(f"levels must be at least 2, not {levels}")
+    if fraction < 0:
+        raise ValueError(f"the merge distance is a fraction of the bounding-box diagonal, >= 0, not {fraction}")
+    return fraction * REFERENCE_LEVELS / levels
 
 
 def weld_soup(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -76,17 +100,22 @@ def manifold_edge_share(faces: np.ndarray) -> float:
     return float((counts[inverse.reshape(-1)] == 2).mean())
 
 
-def soup_structure(corners: np.ndarray, ended: bool | None = True, merge_fraction: float = MERGE_FRACTION) -> dict:
+def soup_structure(corners: np.ndarray, ended: bool | None = True, levels: int = REFERENCE_LEVELS,
+                   merge: float = MERGE_FRACTION) -> dict:
     """The structural figures of one decoded mesh (see the module docstring).
 
     corners : (F, 3, 3) float, every face's corner positions as decoded (any units).
     ended : whether its sequence ended with END (None: unknown, e.g. a mesh from elsewhere).
+    levels : the grid the corners were decoded on (bins per axis); the merge radius is
+        ``merge`` at 128 levels, the same number of bins on this grid (:func:`merge_fraction`).
+    merge : 0 merges equal positions only.
 
     Returns ``{"faces", "repeated_vertex_faces", "duplicate_faces", "merged_faces",
-    "merged_vertices", "vertices_per_face", "manifold_edge_share", "ended", "valid", "reason"}``;
-    ``merged_*`` count the mesh after the merge, ``reason`` is the first failed check (None when
-    valid).
+    "merged_vertices", "vertices_per_face", "manifold_edge_share", "ended", "valid", "reason",
+    "valid_cleaned"}``; ``merged_*`` count the mesh after the merge, ``reason`` is the first
+    failed check (None when valid), ``valid_cleaned`` the verdict after the authors' cleanup.
     """
+    fraction = merge_fraction(levels, merge)
     c = np.asarray(corners, dtype=np.float64).reshape(-1, 3, 3)
     vertices, faces = weld_soup(c)
     repeated = repeated_vertex_faces(faces)
@@ -96,7 +125,7 @@ def soup_structure(corners: np.ndarray, ended: bool | None = True, merge_fractio
     if len(keep):
         used = np.unique(keep)
         diagonal = float(np.linalg.norm(vertices[used].max(0) - vertices[used].min(0)))
-        v, f = merge_close_vertices(vertices, keep, merge_fraction * diagonal)
+        v, f = merge_close_vertices(vertices, keep, fraction * diagonal)
         f = f[~repeated_vertex_faces(f)]
         f = f[~duplicate_faces(f)]
         share, merged_f, merged_v = manifold_edge_share(f), len(f), len(np.unique(f))
@@ -119,6 +148,8 @@ def soup_structure(corners: np.ndarray, ended: bool | None = True, merge_fractio
         "ended": ended,
         "valid": reason is None,
         "reason": reason,
+        # the authors' cleanup removes the faults of step 3 and the merge's collapsed faces
+        "valid_cleaned": bool(ended is not False and merged_f >= MIN_FACES and share >= MIN_MANIFOLD_EDGE_SHARE),
     }
 
 
@@ -139,6 +170,9 @@ def summarize(records: list[dict]) -> dict:
         "meshes": n,
         "valid": int(sum(r["valid"] for r in records)),
         "valid_share": float(np.mean([r["valid"] for r in records])) if n else 0.0,
+        # None where a record predates the cleaned verdict
+        "valid_share_cleaned": (float(np.mean([r["valid_cleaned"] for r in records])) if n else 0.0)
+        if all("valid_cleaned" in r for r in records) else None,
         "reasons": {reason: int(sum(r["reason"] == reason for r in records)) for reason in REASONS},
         "manifold_edge_share": quantiles("manifold_edge_share"),
         "vertices_per_face": quantiles("vertices_per_face"),

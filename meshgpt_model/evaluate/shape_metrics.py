@@ -501,13 +501,14 @@ def evaluate_sets(gen: PointSet, ref: PointSet, device: str = "cpu", tile_bytes:
     return overall, categories, unmatched
 
 
-def sample_structures(samples: str | Path, items) -> dict[str, dict]:
+def sample_structures(samples: str | Path, items, levels: int = 128) -> dict[str, dict]:
     """Each generated mesh's structure (:func:`meshgpt_data.mesh.structure.soup_structure`), by key.
 
     ``sample`` records it in ``manifest.jsonl`` from the decoded faces, before welding and the
     close-vertex merge drop faces: read from there (any ``manifest.jsonl`` under ``samples``,
     files named relative to its folder). Meshes no manifest describes are checked as read
-    (``ended`` unknown). ``items``: :data:`ShapeItem` of :func:`sample_items`.
+    (``ended`` unknown) on a grid of ``levels`` bins (the reference's: it sets the merge
+    radius). ``items``: :data:`ShapeItem` of :func:`sample_items`.
     """
     from meshgpt_data.mesh.structure import soup_structure
 
@@ -529,15 +530,16 @@ def sample_structures(samples: str | Path, items) -> dict[str, dict]:
             out[key] = recorded[key]
         elif len(item) == 4:
             v, f = np.asarray(item[2], np.float64), np.asarray(item[3], np.int64)
-            out[key] = soup_structure(v[f] if len(f) else np.zeros((0, 3, 3)), ended=None)
+            out[key] = soup_structure(v[f] if len(f) else np.zeros((0, 3, 3)), ended=None, levels=levels)
     return out
 
 
-def reference_structures(items) -> list[dict]:
-    """The structure of every reference mesh (:data:`ShapeItem`), as sequences that ended."""
+def reference_structures(items, levels: int = 128) -> list[dict]:
+    """The structure of every reference mesh (:data:`ShapeItem`, on a grid of ``levels``), as
+    sequences that ended."""
     from meshgpt_data.mesh.structure import soup_structure
 
-    return [soup_structure(np.asarray(v, np.float64)[np.asarray(f, np.int64)], ended=True)
+    return [soup_structure(np.asarray(v, np.float64)[np.asarray(f, np.int64)], ended=True, levels=levels)
             for _, _, v, f in (i for i in items if len(i) == 4)]
 
 
@@ -558,9 +560,11 @@ def evaluate_generation(samples: str | Path, reference: str | Path, split: str |
     # a subfolder named by synset id counts as that category's name
     synsets = {item[0].split("/", 1)[0]: item[1] for item in ref_items if "/" in item[0]}
     gen_items = [(k, synsets.get(c, c), *rest) for k, c, *rest in sample_items(samples, up_axis, default)]
+    from meshgpt_data.formats.tokenized import TokenizedDataset
     from meshgpt_data.mesh.structure import summarize
 
-    structures = sample_structures(samples, gen_items)
+    levels = TokenizedDataset(reference).levels
+    structures = sample_structures(samples, gen_items, levels)
     gen = build_point_set(gen_items, points, normalization, seed, progress, "sampling generated")
     ref = build_point_set(ref_items, points, normalization, seed, progress, "sampling reference")
     valid = np.array([bool(structures.get(k, {}).get("valid")) for k in gen.keys], dtype=bool)
@@ -569,7 +573,7 @@ def evaluate_generation(samples: str | Path, reference: str | Path, split: str |
     structure = {
         # every generated mesh, including those that could not be sampled into points
         "generated": summarize([structures[k] for k in gen.keys if k in structures] + unsampled),
-        "reference": summarize(reference_structures(ref_items)),
+        "reference": summarize(reference_structures(ref_items, levels)),
     }
     overall = {**overall, "valid_share": structure["generated"]["valid_share"], "valid": valid_row,
                "structure": structure}

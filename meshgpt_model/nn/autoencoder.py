@@ -35,6 +35,7 @@ from .decoder import ResNetDecoder
 from .encoder import FACE_GRAPHS, FaceGraphEncoder, batch_face_graph, batch_vertex_face_graph
 from .features import dequantize, face_feature_dim, face_features
 from .quantizer import GRADIENT_ESTIMATORS, VertexResidualQuantizer
+from .vertex_decoding import RULES, vertex_bins
 
 #: Name and version written to ``config.json``; :meth:`MeshAutoencoder.load` refuses others.
 CHECKPOINT_FORMAT = "meshgpt-autoencoder"
@@ -458,7 +459,7 @@ class MeshAutoencoder(nn.Module):
             _, codes, _ = self._quantize(batch, self._encode(batch))  # (N, 3, 2)
         return padded_rows(codes.reshape(codes.shape[0], -1), mask, batch["face_index"]), mask  # (B, F, 6)
 
-    def decode_codes(self, codes: torch.Tensor, face_mask: torch.Tensor) -> dict:
+    def decode_codes(self, codes: torch.Tensor, face_mask: torch.Tensor, rule: str = "corner") -> dict:
         """Decode token stacks (from :meth:`encode` or a transformer) into faces.
 
         Each corner's embedding is the sum of its ``rq_depth`` code embeddings, the three corners
@@ -467,10 +468,15 @@ class MeshAutoencoder(nn.Module):
         Args:
             codes: ``(B, F, D)`` int64, corner-major; entries on padded faces are ignored.
             face_mask: ``(B, F)`` bool, True on real faces.
+            rule: how logits become bins (:mod:`meshgpt_model.nn.vertex_decoding`): ``"corner"``,
+                each corner's argmax; ``"vertex"``, one position per code tuple, distinct
+                within a face.
 
         Returns a dict: ``logits (B, F, 9, levels)`` and ``coordinates (B, F, 9)`` int64, the
-        argmax bins (v0 xyz, v1 xyz, v2 xyz), ``-1`` on padded faces.
+        bins (v0 xyz, v1 xyz, v2 xyz), ``-1`` on padded faces.
         """
+        if rule not in RULES:
+            raise ValueError(f"unknown decoding rule {rule!r}; choose from {RULES}")
         device = self.target_smoothing.device
         codes, face_mask = codes.to(device), face_mask.to(device)
         if codes.ndim != 3 or codes.shape[-1] != self.config.codes_per_face:
@@ -483,6 +489,15 @@ class MeshAutoencoder(nn.Module):
         quantized = self.quantizer.lookup(real)  # (N, 3, 192)
         logits = self._decode(quantized, face_mask)  # (B, F, 9, 128)
         coordinates = logits.argmax(-1).masked_fill(~face_mask[..., None], -1)  # (B, F, 9)
+        if rule == "vertex":
+            log_probs = F.log_softmax(logits.float(), -1).cpu().numpy()
+            rows = codes.cpu().numpy()
+            mask = face_mask.cpu().numpy()
+            for b in range(len(rows)):
+                m = mask[b]
+                f = int(m.sum())
+                bins = vertex_bins(rows[b][m].reshape(f, 3, -1), log_probs[b][m].reshape(f, 3, 3, -1))
+                coordinates[b][torch.from_numpy(m).to(device)] = torch.from_numpy(bins).to(device)
         return {"logits": logits, "coordinates": coordinates}
 
     def compile_targets(self) -> list[nn.Module]:

@@ -14,6 +14,7 @@ from meshgpt_data.formats import spec as fmt
 from meshgpt_data.formats.tokenized import TokenizedDataset
 from meshgpt_data.formats.writer import DatasetDir, write_group
 from meshgpt_data.mesh.geometry import clean_mesh, merge_close_vertices
+from meshgpt_data.mesh.structure import MERGE_FRACTION, merge_fraction
 from meshgpt_data.mesh.quantize import dequantize
 from meshgpt_data.toolkit.export import obj_text
 
@@ -213,9 +214,11 @@ def evaluate_model(model: MeshAutoencoder, dataset: TokenizedDataset, batch_size
 
 
 #: Default of ``merge_distance``: close vertices of a decoded mesh merge within 1 % of its
-#: bounding-box diagonal (the authors' code, MeshLab; about two bins on a unit shape), which
-#: closes the cracks a one-bin miss on a shared vertex leaves (the paper merges close vertices).
-MERGE_DISTANCE = 0.01
+#: bounding-box diagonal at 128 levels (the authors' code, MeshLab; about two bins on a unit
+#: shape) and the same number of bins on other grids
+#: (:func:`meshgpt_data.mesh.structure.merge_fraction`), which closes the cracks a one-bin miss
+#: on a shared vertex leaves (the paper merges close vertices).
+MERGE_DISTANCE = MERGE_FRACTION
 
 
 def soup_to_mesh(
@@ -223,16 +226,19 @@ def soup_to_mesh(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Decoded faces ``(F, 9)`` int bins -> welded mesh: vertices ``(V, 3)`` float (bin centres),
     faces ``(F', 3)``. Equal bins merge, then vertices closer than ``merge_distance`` x the
-    bounding-box diagonal (:func:`meshgpt_data.mesh.geometry.merge_close_vertices`; 0: equal bins
-    only), then degenerate and duplicate faces are dropped."""
+    bounding-box diagonal at 128 levels, as many bins on this grid
+    (:func:`~meshgpt_data.mesh.structure.merge_fraction`,
+    :func:`meshgpt_data.mesh.geometry.merge_close_vertices`; 0: equal bins only), then degenerate
+    and duplicate faces are dropped."""
     if merge_distance < 0:
         raise ValueError(f"merge_distance is a fraction of the bounding-box diagonal, >= 0, not {merge_distance}")
+    fraction = merge_fraction(levels, merge_distance)
     corners = dequantize(coordinates.reshape(-1, 3).astype(np.int64), levels).astype(np.float64)
     faces = np.arange(len(corners)).reshape(-1, 3)
     vertices, faces = clean_mesh(corners, faces, weld_tolerance=0.0, min_area=0.0)
     if merge_distance > 0 and len(vertices):
         diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
-        vertices, faces = merge_close_vertices(vertices, faces, merge_distance * diagonal)
+        vertices, faces = merge_close_vertices(vertices, faces, fraction * diagonal)
         vertices, faces = clean_mesh(vertices, faces, weld_tolerance=0.0, min_area=0.0)
     return vertices, faces
 

@@ -24,6 +24,7 @@ from meshgpt_data.toolkit.signals import noted_signals
 
 from ..nn.autoencoder import MeshAutoencoder
 from ..nn.gpt import GPT, GPTConfig, collate_examples, length_groups, training_example, training_windows
+from ..nn.vertex_decoding import DEFAULT_RULE, RULES
 from .autoencoder_run import MERGE_DISTANCE, check_levels, checkpoint_of, soup_to_mesh
 from .data import MeshTokenDataset, batch_item, collate_meshes, mesh_item
 from .loop import (Evaluator, TrainConfig, Trainer, autocast, compile_model, init_distributed,
@@ -356,10 +357,10 @@ def check_same_autoencoder(source: MeshAutoencoder, target: MeshAutoencoder, sou
         )
 
 
-def decode_tokens(model: MeshGPTRun, tokens: list[int]) -> np.ndarray:
+def decode_tokens(model: MeshGPTRun, tokens: list[int], rule: str = "corner") -> np.ndarray:
     """The decoded faces of one generated sequence (whole faces; END and anything after it
-    dropped): ``(F, 9)`` int64 coordinate bins, the autoencoder's decoding of codes or the
-    coordinates themselves."""
+    dropped): ``(F, 9)`` int64 coordinate bins, the autoencoder's decoding of codes (by
+    ``rule``, :mod:`meshgpt_model.nn.vertex_decoding`) or the coordinates themselves."""
     per_face = model.per_face
     end = model.gpt.config.end_token
     if end in tokens:
@@ -370,16 +371,18 @@ def decode_tokens(model: MeshGPTRun, tokens: list[int]) -> np.ndarray:
     t = torch.tensor(tokens[: n * per_face]).view(1, n, per_face)
     if model.gpt.config.tokens == "codes":
         device = next(model.autoencoder.parameters()).device
-        coords = model.autoencoder.decode_codes(t.to(device), torch.ones(1, n, dtype=torch.bool, device=device))["coordinates"][0].cpu().numpy()
+        mask = torch.ones(1, n, dtype=torch.bool, device=device)
+        coords = model.autoencoder.decode_codes(t.to(device), mask, rule)["coordinates"][0].cpu().numpy()
     else:
         coords = t[0].numpy()
     return np.asarray(coords, dtype=np.int64).reshape(n, 9)
 
 
-def tokens_to_mesh(model: MeshGPTRun, tokens: list[int], merge_distance: float = MERGE_DISTANCE) -> tuple[np.ndarray, np.ndarray]:
+def tokens_to_mesh(model: MeshGPTRun, tokens: list[int], merge_distance: float = MERGE_DISTANCE,
+                   rule: str = "corner") -> tuple[np.ndarray, np.ndarray]:
     """Decode one generated sequence (:func:`decode_tokens`) into a welded mesh, close vertices
     merged (:func:`~meshgpt_model.train.autoencoder_run.soup_to_mesh`)."""
-    coords = decode_tokens(model, tokens)
+    coords = decode_tokens(model, tokens, rule)
     if len(coords) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     return soup_to_mesh(coords, model.levels, merge_distance)
@@ -423,9 +426,13 @@ def sample_meshes(
     prefix: list[int] | None = None, stem: str = "sample", progress: bool = True,
     merge_distance: float = MERGE_DISTANCE, max_faces: int = 0, precision: str = "auto", compile: bool = False,
     length_penalty: float | None = None, prompt_from: str | Path | None = None, prompt_faces: int = 4,
-    progress_every: float = 30.0,
+    progress_every: float = 30.0, decode: str = DEFAULT_RULE,
 ) -> list[dict]:
     """Generate ``num`` meshes, write ``out/<stem>-<i>.obj`` and ``out/manifest.jsonl``.
+
+    ``decode``: how the autoencoder's logits become bins (:mod:`meshgpt_model.nn.vertex_decoding`;
+    coordinate tokens are bins already). The sequences do not depend on it: one seed gives the
+    same tokens under either rule.
 
     ``prompt_from`` (a tokenized dataset, its training splits): the authors' inference, each
     mesh prompted with the first ``prompt_faces`` faces of a training shape drawn at random
@@ -465,6 +472,8 @@ def sample_meshes(
         raise ValueError("give a prefix (a partial mesh) or training prompts, not both")
     if max_faces < 0:
         raise ValueError("max_faces must be >= 0 (0: the model's limit)")
+    if decode not in RULES:
+        raise ValueError(f"unknown decoding rule {decode!r}; choose from {RULES}")
     dev = resolve_device(device)
     # bf16: the GPT's weights themselves (and with them its KV cache) are bf16, half the memory
     # of fp32 weights under autocast (which would also cast them at every step); the decoder
@@ -546,7 +555,7 @@ def sample_meshes(
                 for seq in seqs:
                     seq = list(seq)
                     with amp:
-                        coords = decode_tokens(model, seq)
+                        coords = decode_tokens(model, seq, decode)
                     ended = model.gpt.config.end_token in seq
                     if len(coords):
                         v, f = soup_to_mesh(coords, levels, merge_distance)
@@ -555,11 +564,11 @@ def sample_meshes(
                     path = out / f"{stem}-{done:04d}.obj"
                     _write_atomically(path, obj_text(v, f, f"meshgpt sample {done} from {run}"))
                     rec = {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)), "tokens": len(seq),
-                           "ended": ended, "beam": beam, "temperature": temperature,
+                           "ended": ended, "beam": beam, "temperature": temperature, "decode": decode,
                            "seconds": round(seconds, 4),
                            **({"prompt": {k: prompts[done][k] for k in ("id", "faces")}} if prompts else {}),
                            # the decoded soup's structure (meshgpt_data.mesh.structure), read by `evaluate generation`
-                           "structure": soup_structure(dequantize(coords.reshape(-1, 3), levels).reshape(-1, 3, 3), ended)}
+                           "structure": soup_structure(dequantize(coords.reshape(-1, 3), levels).reshape(-1, 3, 3), ended, levels)}
                     manifest.write(json.dumps(rec) + "\n")
                     manifest.flush()
                     records.append(rec)
