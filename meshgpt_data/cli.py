@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import errno
 import json
+import shutil
 import sys
 import warnings
+from collections import Counter
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Literal, Optional
@@ -14,15 +16,12 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .toolkit.cli_help import App, counted
+from .toolkit.cli_help import App, add_version_option, counted
 from .toolkit.signals import Terminated, sigterm_stops
 
-app = App(
-    name="meshgpt-data",
-    help="Prepare ShapeNet-style mesh collections for MeshGPT: sample data, planar decimation "
-    "with Hausdorff selection, sharded zarr datasets, export.",
-    pretty_exceptions_enable=False,
-)
+app = App(name="meshgpt-data", pretty_exceptions_enable=False, add_completion=True)
+add_version_option(app, "meshgpt-data", "Prepare ShapeNet-style mesh collections for MeshGPT: sample data, planar "
+                   "decimation with Hausdorff selection, sharded zarr datasets, export.")
 err = Console(stderr=True, soft_wrap=True, highlight=False)  # one line per message, whatever the width
 
 
@@ -374,6 +373,11 @@ def tokenize(
     report = summary.to_dict()
     if as_json:
         sys.stdout.write(json.dumps(report) + "\n")
+    if report["models"] == 0:
+        reasons = Counter(r.get("reason", "?") for r in report["rejections"])
+        why = ", ".join(f"{n} {reason}" for reason, n in reasons.most_common()) or "the source holds none"
+        _fail(f"no model kept: {report['rejected']} rejected ({why}); {out} holds an empty dataset", 1)
+    if as_json:
         return
     table = Table(title=f"tokenize → {out}")
     table.add_column("")
@@ -559,6 +563,7 @@ def export(
     out: Annotated[Path, typer.Option(help="Directory for <synset>/<model_id>.<ext> and manifest.jsonl.")],
     variants: Annotated[Literal["selected", "all"], typer.Option(help="selected: one mesh per model; all: every stored variant.")] = "selected",
     format: Annotated[Literal["obj", "ply", "npz"], typer.Option("--format", help="obj or ply (canonical frame, dequantized), or npz (arrays as stored).")] = "obj",
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an earlier export in --out (a non-empty --out is refused without it).")] = False,
 ) -> None:
     """Write the kept meshes as files, with a manifest.jsonl.
 
@@ -567,6 +572,12 @@ def export(
 
     if out.exists() and not out.is_dir():
         _fail(f"--out {out} is a file; export writes a folder (<synset>/<model_id>.{format} and manifest.jsonl)")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            _fail(f"--out {out} is not empty; export into an empty folder, or add --overwrite to replace an earlier export there")
+        if not (out / "manifest.jsonl").is_file():
+            _fail(f"--out {out} holds files that are not an export (no manifest.jsonl); --overwrite deletes only an earlier export")
+        shutil.rmtree(out)
     from .formats.spec import FormatError
 
     _open_or_fail(dataset)

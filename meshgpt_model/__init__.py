@@ -1,1 +1,46 @@
-"""meshgpt models."""
+"""meshgpt models: MeshGPT's autoencoder and GPT, trained on meshgpt-data's datasets.
+
+    from meshgpt_model import MeshTokenDataset, collate_meshes, MeshAutoencoder, AutoencoderConfig
+    data = MeshTokenDataset("data/quickstart/tokenized")          # torch Dataset of meshes
+    model = MeshAutoencoder(AutoencoderConfig.preset("tiny"))
+    out = model(collate_meshes([data[0], data[1]]))                # out["loss"], out["codes"]
+
+    from meshgpt_model import PeerDataset, peer_collate            # meshgpt-pytorch's inputs
+
+The names below load on first use (torch is imported then, not by ``import meshgpt_model``).
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+
+from meshgpt_data import __version__
+
+#: public name -> the module that defines it
+_EXPORTS = {
+    "MeshAutoencoder": "meshgpt_model.nn.autoencoder",
+    "AutoencoderConfig": "meshgpt_model.nn.autoencoder",
+    "GPT": "meshgpt_model.nn.gpt",
+    "GPTConfig": "meshgpt_model.nn.gpt",
+    "MeshTokenDataset": "meshgpt_model.train.data",
+    "collate_meshes": "meshgpt_model.train.data",
+    "MeshGPTRun": "meshgpt_model.train.gpt_run",
+    "sample_meshes": "meshgpt_model.train.gpt_run",
+    "PeerDataset": "meshgpt_model.train.peer",
+    "peer_collate": "meshgpt_model.train.peer",
+    "peer_item": "meshgpt_model.train.peer",
+    "evaluate_generation": "meshgpt_model.evaluate.shape_metrics",
+}
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'meshgpt_model' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

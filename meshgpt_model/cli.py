@@ -15,13 +15,13 @@ from typing import Annotated, Literal, Optional
 
 import typer
 
-from meshgpt_data.toolkit.cli_help import App, counted
+from meshgpt_data.toolkit.cli_help import App, add_version_option, counted
 from meshgpt_data.toolkit.signals import sigterm_stops
 
-app = App(
-    name="meshgpt-model",
-    help="Train and use MeshGPT models on datasets written by meshgpt-data.",
-)
+from .nn.vertex_decoding import DEFAULT_RULE, RULES
+
+app = App(name="meshgpt-model", add_completion=True)
+add_version_option(app, "meshgpt-model", "Train and use MeshGPT models on datasets written by meshgpt-data.")
 
 
 def environment() -> dict:
@@ -38,11 +38,6 @@ def environment() -> dict:
         "devices": [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())] if cuda else [],
         "threads": torch.get_num_threads(),
     }
-
-
-@app.callback()
-def main() -> None:
-    """Train and use MeshGPT models."""
 
 
 train_app = App(help="Train the autoencoder, then the GPT on its codes.")
@@ -155,6 +150,7 @@ def _report(trainer) -> None:
 #: The default sampler of ``sample`` and ``complete``: plain sampling at temperature 0.5, chosen from
 #: measurements of validity, face counts and coverage (docs/micro_benchmark.md, "Samplers").
 DEFAULT_TEMPERATURE = 0.5
+DecodeOpt = Annotated[Literal[RULES], typer.Option(help="How the autoencoder's logits become coordinates: 'corner', each face corner's most likely bins (the paper's); 'vertex', one position per code tuple (its logits summed over every face it is in), the three corners of a face on distinct positions where the logits allow. Coordinate tokens need no decoding.")]
 TemperatureOpt = Annotated[float, typer.Option(min=0.0, help="Sampling temperature (default 0.5; 0: greedy); with --beam, the scale of the beams' Gumbel noise (0: deterministic beam search, the authors' with --prompt-from).")]
 TopKOpt = Annotated[Optional[int], typer.Option(min=1, help="With --beam 0: keep the k likeliest tokens (the authors: 200).")]
 TopPOpt = Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="With --beam 0: nucleus mass (the authors: 0.95).")]
@@ -319,6 +315,24 @@ def _stopped_sampling(e, noun: str) -> None:
     raise typer.Exit(128 + e.signum)
 
 
+SamplesOverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Replace the meshes an earlier run wrote in --out (a non-empty --out is refused without it).")]
+
+
+def _samples_out(out: Path, overwrite: bool) -> None:
+    """Refuse an --out that holds files unless --overwrite, which deletes an earlier run's
+    meshes (a folder with its manifest.jsonl) and nothing else."""
+    import shutil
+
+    if out.exists() and not out.is_dir():
+        _fail(f"--out {out} is a file; meshes are written into a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            _fail(f"--out {out} is not empty; write into an empty folder, or add --overwrite to replace the meshes there")
+        if not (out / "manifest.jsonl").is_file():
+            _fail(f"--out {out} holds files that are not sampled meshes (no manifest.jsonl); --overwrite replaces only those")
+        shutil.rmtree(out)
+
+
 @app.command()
 def sample(
     run: RunArg,
@@ -340,6 +354,8 @@ def sample(
     prompt_faces: Annotated[int, typer.Option(min=1, help="Faces of each prompt, with --prompt-from (the authors: 4).")] = 4,
     progress: ProgressOpt = True,
     progress_every: ProgressEveryOpt = 30.0,
+    decode: DecodeOpt = DEFAULT_RULE,
+    overwrite: SamplesOverwriteOpt = False,
 ) -> None:
     """Generate meshes with a trained GPT run.
 
@@ -350,6 +366,7 @@ def sample(
     manifest.jsonl line are written as soon as the mesh is done, so Ctrl-C keeps them.
     """
     _require(run, "gpt", "sample")
+    _samples_out(out, overwrite)
     from .train.gpt_run import SamplingStopped, sample_meshes
 
     try:
@@ -358,7 +375,7 @@ def sample(
                                     merge_distance=merge_distance, max_faces=max_faces,
                                     precision=precision, compile=compile, length_penalty=length_penalty,
                                     prompt_from=prompt_from, prompt_faces=prompt_faces, progress=progress,
-                                    progress_every=progress_every)
+                                    progress_every=progress_every, decode=decode)
     except SamplingStopped as e:
         _stopped_sampling(e, "mesh")
     except KeyboardInterrupt as e:  # before the first mesh started (loading the model)
@@ -387,6 +404,8 @@ def complete(
     length_penalty: LengthPenaltyOpt = None,
     progress: ProgressOpt = True,
     progress_every: ProgressEveryOpt = 30.0,
+    decode: DecodeOpt = DEFAULT_RULE,
+    overwrite: SamplesOverwriteOpt = False,
 ) -> None:
     """Complete a partial mesh with a trained GPT run.
 
@@ -395,6 +414,7 @@ def complete(
     merged. Each completion is written as soon as it is done.
     """
     _require(run, "gpt", "complete")
+    _samples_out(out, overwrite)
     from .train.gpt_run import SamplingStopped, partial_prefix, sample_meshes
 
     try:
@@ -403,7 +423,7 @@ def complete(
             records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, prefix=prefix,
                                     stem="completion", merge_distance=merge_distance, max_faces=max_faces,
                                     precision=precision, length_penalty=length_penalty, progress=progress,
-                                    progress_every=progress_every)
+                                    progress_every=progress_every, decode=decode)
     except SamplingStopped as e:
         _stopped_sampling(e, "completion")
     except KeyboardInterrupt as e:  # before the first completion started

@@ -18,7 +18,7 @@ run="$1"; data="$2"; out="$3"; weights="${4:-}"; num="${5:-100}"; category="${6:
 cat_args=()
 [ -n "$category" ] && cat_args=(--category "$category")
 
-meshgpt-model sample "$run" --num "$num" --out "$out/samples" --seed 0
+meshgpt-model sample "$run" --num "$num" --out "$out/samples" --seed 0 --overwrite
 meshgpt-model evaluate generation --samples "$out/samples" --reference "$data" --split test \
     "${cat_args[@]}" --json --table "$out/table.md" > "$out/generation.json"
 meshgpt-model evaluate novelty --samples "$out/samples" --train "$data" --split train \

@@ -63,11 +63,11 @@ stage train_autoencoder meshgpt-model train autoencoder --data "$out/tokenized" 
     "${batch_args[@]}" $(resume_flag "$out/ae")
 stage evaluate_autoencoder bash -c "meshgpt-model evaluate autoencoder '$out/ae' --data '$out/tokenized' --split test --device '$device' --json > '$out/ae_test.json' && meshgpt-model evaluate autoencoder '$out/ae' --data '$out/tokenized' --split train --device '$device' --json > '$out/ae_train.json'"
 stage train_gpt_codes train_gpt gpt_codes codes
-stage sample_codes meshgpt-model sample "$out/gpt_codes" --out "$out/samples_codes" --num "$num" --seed 0 \
+stage sample_codes meshgpt-model sample "$out/gpt_codes" --out "$out/samples_codes" --num "$num" --seed 0 --overwrite \
     --device "$device" "${sample_args[@]}"
 stage evaluate_codes evaluate_samples codes
 stage train_gpt_coordinates train_gpt gpt_coordinates coordinates
-stage sample_coordinates meshgpt-model sample "$out/gpt_coordinates" --out "$out/samples_coordinates" --num "$num" \
+stage sample_coordinates meshgpt-model sample "$out/gpt_coordinates" --out "$out/samples_coordinates" --num "$num" --overwrite \
     --seed 0 --device "$device" "${sample_args[@]}"
 stage evaluate_coordinates evaluate_samples coordinates
 stage summary "${PYTHON:-python}" "$here/../bench/mini_meshgpt.py" "$out" --grid-rows "${GRID_ROWS:-8}" --quiet

@@ -13,7 +13,7 @@ meshgpt-data sample "$work/shapenet" --count 3 --seed 0
 meshgpt-data decimate "$work/shapenet" --out "$work/decimated"
 meshgpt-data tokenize "$work/decimated" --out "$work/tokenized"
 meshgpt-data verify "$work/tokenized"
-meshgpt-data export "$work/decimated" --out "$work/export" --variants all
+meshgpt-data export "$work/decimated" --out "$work/export" --variants all --overwrite
 meshgpt-data stats "$work/tokenized" --plot "$work/stats.png"
 meshgpt-data preview "$work/tokenized" --out "$work/preview.png" --count 6
 echo "done: datasets in $work/decimated and $work/tokenized, meshes in $work/export, $work/stats.png, $work/preview.png"

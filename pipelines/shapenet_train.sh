@@ -64,7 +64,7 @@ for cat in "${categories[@]}"; do
     stage "finetune_$cat" launch train gpt --data "$data" --autoencoder "$out/autoencoder" --out "$out/gpt_$cat" \
         --preset paper --categories "$cat" --init-from "$out/gpt_pretrain" --max-steps "$tune_steps" \
         --grad-accum "$accum" --checkpoint-every 1000 --eval-every 2000 $(resume_flag "$out/gpt_$cat")
-    stage "sample_$cat" meshgpt-model sample "$out/gpt_$cat" --out "$out/samples/$cat" --num "$num" --seed 0 "${sample_args[@]}"
+    stage "sample_$cat" meshgpt-model sample "$out/gpt_$cat" --out "$out/samples/$cat" --num "$num" --seed 0 --overwrite "${sample_args[@]}"
     stage "evaluate_$cat" bash -c "meshgpt-model evaluate generation --samples '$out/samples/$cat' --reference '$data' --split test --category '$cat' --json --table '$out/table_$cat.md' > '$out/generation_$cat.json'"
     stage "novelty_$cat" meshgpt-model evaluate novelty --samples "$out/samples/$cat" --train "$data" --split train \
         --category "$cat" --out "$out/novelty/$cat"

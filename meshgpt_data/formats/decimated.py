@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import zarr
 
+from .chunks import check_chunks
 from .spec import (
     FORMAT_NAME,
     SHARD_ARRAYS,
@@ -75,7 +76,9 @@ class Shard:
         self.ids: list[str] = list(self.attrs["model_ids"])
 
     def read(self, name: str) -> np.ndarray:
-        """One array of the shard, read whole (for callers that need only a few)."""
+        """One array of the shard, read whole (for callers that need only a few); a missing or
+        cut-short chunk file raises :class:`FormatError` (:mod:`.chunks`)."""
+        check_chunks(self.path, [name], self.attrs.get("checksums", {}))
         return self._group[name][...]
 
     @cached_property
@@ -90,7 +93,9 @@ class Shard:
 
     def read_arrays(self, verify: bool = False) -> dict[str, np.ndarray]:
         """Every array of the shard, read whole and not kept; ``verify`` checks each against its
-        stored SHA-256 and raises :class:`FormatError` naming the first that differs."""
+        stored SHA-256 and raises :class:`FormatError` naming the first that differs. A missing
+        or cut-short chunk file raises :class:`FormatError` either way (:mod:`.chunks`)."""
+        check_chunks(self.path, [s.name for s in self.specs], self.attrs.get("checksums", {}))
         try:
             arrays = {s.name: self._group[s.name][...] for s in self.specs}
         except Exception as e:

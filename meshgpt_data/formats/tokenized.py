@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .chunks import check_checksums, check_chunks
 from .decimated import Shard
 from .spec import SPLITS, TOKENIZED_FORMAT_NAME, VARIANT_KINDS, read_index
 
@@ -151,7 +152,10 @@ class TokenizedDataset:
     ``split``: "train", "test", "pretrain" (or several); ``category``: names or synset ids;
     ``variant``: "selected" (default: one mesh per model), "augmentation" or "all";
     ``cache_bytes``: the byte budget of the shard cache (shared by the views of :meth:`filter`;
-    a copy sent to another process starts with an empty cache).
+    a copy sent to another process starts with an empty cache). A shard whose chunk files are
+    missing or cut short raises :class:`~meshgpt_data.formats.spec.FormatError` when it is
+    loaded; ``verify`` (default) also checks its arrays against their stored SHA-256 the first
+    time it is loaded in a process, which finds bytes changed in place.
 
     >>> ds = TokenizedDataset("data/tokenized", split="train")    # doctest: +SKIP
     >>> mesh = ds[0]; mesh.vertices.shape, mesh.faces.shape         # doctest: +SKIP
@@ -164,9 +168,14 @@ class TokenizedDataset:
         category=None,
         variant: str = "selected",
         cache_bytes: int = DEFAULT_CACHE_BYTES,
+        verify: bool = True,
     ):
         self.path = Path(path)
         self.cache = ShardCache(cache_bytes)
+        #: Check each shard's checksums once, before its first use (chunk files are checked
+        #: at every load either way: :mod:`meshgpt_data.formats.chunks`).
+        self.verify = verify
+        self._verified: set[int] = set()
         self.index = read_index(self.path, TOKENIZED_FORMAT_NAME)
         self.levels = int(self.index["config"]["levels"])
         #: The spoiled faces tokenize left out (``drop_faces``); augmented draws leave them out too.
@@ -205,6 +214,10 @@ class TokenizedDataset:
 
     # -- filtering ----------------------------------------------------------------------------
     def _selection(self, split, category, variant) -> np.ndarray:
+        words = [f"split={','.join(sorted(_as_set(split)))}" if split is not None else "",
+                 f"category={','.join(sorted(_as_set(category)))}" if category is not None else "",
+                 f"variant={variant}" if variant != "selected" else ""]
+        self._view_text = " ".join(w for w in words if w) or "every model"
         if variant not in ("selected", "augmentation", "all"):
             raise ValueError("variant must be 'selected', 'augmentation' or 'all'")
         keep = np.ones(len(self._mesh_variant), bool)
@@ -230,12 +243,14 @@ class TokenizedDataset:
         """A view with other filters, sharing this dataset's loaded shards."""
         view = object.__new__(TokenizedDataset)
         view.__dict__.update(self.__dict__)
-        view._select = self._selection(split, category, variant)
+        view.__dict__.pop("_view_models_cache", None)
+        view._select = view._selection(split, category, variant)
         return view
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state["cache"] = ShardCache(self.cache.budget)  # no arrays through pickle
+        state["_verified"] = set()  # each process checks what it reads
         return state
 
     # -- access -------------------------------------------------------------------------------
@@ -244,8 +259,15 @@ class TokenizedDataset:
 
     def _read_shard(self, s: int) -> dict[str, np.ndarray]:
         shard = self._shards[s]
-        mapped = mapped_arrays(shard.path, [spec.name for spec in shard.specs])
-        return mapped if mapped is not None else shard.read_arrays()
+        names = [spec.name for spec in shard.specs]
+        checksums = shard.attrs.get("checksums", {})
+        check_chunks(shard.path, names, checksums)  # a missing chunk would read as zeros
+        mapped = mapped_arrays(shard.path, names)
+        arrays = mapped if mapped is not None else shard.read_arrays()
+        if self.verify and s not in self._verified:
+            check_checksums(shard.path, arrays, checksums)
+            self._verified.add(s)
+        return arrays
 
     def mesh(self, g: int) -> TokenizedMesh:
         """The mesh at global mesh index ``g`` (ignoring the filters)."""
@@ -274,9 +296,7 @@ class TokenizedDataset:
     def __getitem__(self, key: int | str) -> TokenizedMesh:
         """By position in this view, or by model id (that model's selected variant)."""
         if isinstance(key, str):
-            if key not in self._row:
-                raise KeyError(f"no model {key!r} in {self.path}")
-            return self.mesh(int(self._model_first[self._row[key]]))
+            return self.mesh(int(self._model_first[self._model_row(key)]))
         if key < 0:
             key += len(self._select)
         return self.mesh(int(self._select[key]))
@@ -317,12 +337,38 @@ class TokenizedDataset:
         # sort by group, random within a group
         return np.lexsort((rng.random(len(shard_of)), group)).astype(np.int64)
 
+    def _view_models(self) -> np.ndarray:
+        """(models,) bool: the models this view selects a mesh of."""
+        cached = self.__dict__.get("_view_models_cache")
+        if cached is None or cached[0] is not self._select:
+            mask = np.zeros(len(self.model_ids), bool)
+            mask[self._mesh_model[self._select]] = True
+            cached = (self._select, mask)
+            self.__dict__["_view_models_cache"] = cached
+        return cached[1]
+
+    def _model_row(self, model_id: str) -> int:
+        """The row of a model of this view; KeyError naming the view when it is not in it."""
+        m = self._row.get(model_id)
+        if m is None:
+            raise KeyError(f"no model {model_id!r} in {self.path}")
+        if not self._view_models()[m]:
+            raise KeyError(f"model {model_id!r} is in {self.path} but not in this view "
+                           f"({self.describe_view()}): it is in the {SPLITS[self.model_split[m]]} split")
+        return m
+
+    def describe_view(self) -> str:
+        """The filters of this view in words (``split=train``, ...)."""
+        return getattr(self, "_view_text", "every model")
+
     def __contains__(self, model_id: str) -> bool:
-        return model_id in self._row
+        """Whether the model is in this view (its split and categories)."""
+        m = self._row.get(model_id)
+        return m is not None and bool(self._view_models()[m])
 
     def variants(self, key: int | str) -> list[TokenizedMesh]:
         """Every stored mesh of a model (by id, or of the item at a position), selected first."""
-        m = self._row[key] if isinstance(key, str) else int(self._mesh_model[self._select[key]])
+        m = self._model_row(key) if isinstance(key, str) else int(self._mesh_model[self._select[key]])
         first = int(self._model_first[m])
         return [self.mesh(g) for g in range(first, first + int(self._model_count[m]))]
 

@@ -96,7 +96,8 @@ class Group(TyperGroup):
 
 class App(typer.Typer):
     """``typer.Typer`` with plain help (no rich boxes), :class:`Group` and :class:`Command`,
-    no shell-completion options, and ``no_args_is_help``."""
+    and ``no_args_is_help``; shell completion (``--install-completion``) where
+    ``add_completion=True`` is given (the two top-level CLIs)."""
 
     def __init__(self, **kwargs):
         kwargs.setdefault("cls", Group)
@@ -130,3 +131,28 @@ def plural(word: str, n: int) -> str:
 def counted(n: int, word: str) -> str:
     """``"1 mesh"``, ``"3 meshes"``, ``"1,024 faces"``."""
     return f"{n:,} {plural(word, n)}"
+
+
+def package_version() -> str:
+    """The installed version of this project (``meshgpt``), or ``unknown`` from a bare checkout."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("meshgpt")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def add_version_option(app: typer.Typer, name: str, help: str) -> None:
+    """The top-level callback of ``app``: its ``help`` and ``--version`` (prints ``NAME VERSION``
+    and exits)."""
+
+    def show(value: bool) -> None:
+        if value:
+            typer.echo(f"{name} {package_version()}")
+            raise typer.Exit()
+
+    @app.callback(help=help)
+    def main(version: bool = typer.Option(False, "--version", callback=show, is_eager=True,
+                                          help="Print the version and exit.")) -> None:
+        pass

@@ -32,14 +32,16 @@ def _shards(path: Path, index: dict) -> list[Shard]:
 def mesh_table(path: str | Path) -> dict[str, np.ndarray]:
     """Per kept model, its selected mesh: ``id``, ``category`` (str arrays), ``faces``,
     ``vertices``, ``source_faces`` (int), ``angle``, ``hausdorff`` (float), and for tokenized
-    datasets ``split`` (str); plus ``all_faces``, the face count of every stored mesh."""
+    datasets ``split`` (str); plus ``all_faces``, the face count of every stored mesh. A shard
+    with a missing, cut-short or changed chunk raises
+    :class:`~meshgpt_data.formats.spec.FormatError`."""
     path = Path(path)
     index = fmt.read_index(path)
     tokenized = index["format"] == fmt.TOKENIZED_FORMAT_NAME
     prefix, per_model = ("mesh", "model_mesh_offsets") if tokenized else ("variant", "model_variant_offsets")
     cols: dict[str, list] = {k: [] for k in ("id", "category", "faces", "vertices", "source_faces", "angle", "hausdorff", "split", "all_faces")}
     for shard in _shards(path, index):
-        a = shard.arrays
+        a = shard.load(verify=True)  # checked against the stored checksums: nothing damaged is counted
         first = a[per_model][:-1]
         vo = a[f"{prefix}_vertex_offsets"]
         fo = a[f"{prefix}_face_offsets"]

@@ -9,6 +9,7 @@ import numpy as np
 import zarr
 
 from ..formats import spec as fmt
+from ..formats.chunks import chunk_problems
 from .info import MESH_FORMATS
 
 
@@ -74,6 +75,10 @@ def verify(path: str | Path, deep: bool = True) -> VerifyReport:
             fmt.check_version(attrs, where, report.format)
         except Exception as e:
             problems.append(f"{where}: cannot open the shard ({type(e).__name__}: {e})")
+            continue
+        faults = chunk_problems(path / entry["path"], [spec.name for spec in specs], attrs.get("checksums", {}))
+        if faults:  # one line per missing or cut-short chunk; the arrays would read as fill values
+            problems.extend(f"{where}: {fault}" for fault in faults)
             continue
         a = {}
         for spec in specs:

@@ -1,0 +1,86 @@
+"""The datasets as a library and the CLIs' contract with a user: split views that stay closed,
+no silent empty or merged outputs, the public names, the version and shell completion."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from meshgpt_data.cli import app as data_app
+from meshgpt_data.formats.tokenized import TokenizedDataset
+
+runner = CliRunner()
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_a_split_view_does_not_hand_out_models_of_another_split(tokenized):
+    ds = TokenizedDataset(tokenized)
+    train, test = ds.filter(split="train"), TokenizedDataset(tokenized, split="test")
+    test_id = next(m.id for m in ds if m.split == "test")
+    train_id = next(m.id for m in ds if m.split == "train")
+    assert test_id in ds and test_id in test and test_id not in train and train_id in train
+    assert test[test_id].id == test_id and train[train_id].split == "train"
+    with pytest.raises(KeyError, match=r"not in this view \(split=train\).*test split"):
+        train[test_id]
+    with pytest.raises(KeyError, match="not in this view"):
+        train.variants(test_id)
+    with pytest.raises(KeyError, match="no model"):
+        train["nosuch/model"]
+    assert "nosuch/model" not in ds
+
+
+def test_tokenize_that_keeps_no_model_fails_with_the_rejection_counts(decimated, tmp_path):
+    r = runner.invoke(data_app, ["tokenize", str(decimated), "--out", str(tmp_path / "t"), "--max-faces", "1",
+                                 "--no-progress"])
+    assert r.exit_code == 1, r.output
+    assert "no model kept" in r.output and "rejected" in r.output, r.output
+
+
+def test_export_refuses_a_folder_that_holds_files_unless_told(tokenized, tmp_path):
+    out = tmp_path / "export"
+    assert runner.invoke(data_app, ["export", str(tokenized), "--out", str(out)]).exit_code == 0
+    first = sorted(p.name for p in out.rglob("*"))
+    r = runner.invoke(data_app, ["export", str(tokenized), "--out", str(out)])
+    assert r.exit_code == 2 and "not empty" in r.output and "--overwrite" in r.output
+    (out / "stray.obj").write_text("v 0 0 0\n")
+    r = runner.invoke(data_app, ["export", str(tokenized), "--out", str(out), "--overwrite"])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in out.rglob("*")) == first  # replaced, not merged
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep me")
+    r = runner.invoke(data_app, ["export", str(tokenized), "--out", str(other), "--overwrite"])
+    assert r.exit_code == 2 and "not an export" in r.output and (other / "notes.txt").read_text() == "keep me"
+
+
+def test_the_packages_export_their_public_names_lazily_and_know_their_version():
+    code = ("import sys, meshgpt_data, meshgpt_model; light = 'torch' not in sys.modules and 'zarr' not in sys.modules; "
+            "from meshgpt_data import TokenizedDataset, DecimatedDataset, FormatError, verify; "
+            "from meshgpt_model import MeshTokenDataset, PeerDataset, MeshAutoencoder, GPT; "
+            "import json; print(json.dumps([light, meshgpt_data.__version__, meshgpt_model.__version__, "
+            "sorted(meshgpt_data.__all__), TokenizedDataset.__module__]))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    light, v1, v2, names, module = json.loads(r.stdout)
+    assert light and v1 == v2 != "unknown" and "TokenizedDataset" in names
+    assert module == "meshgpt_data.formats.tokenized"
+    for package in ("meshgpt_data", "meshgpt_model"):
+        assert (ROOT / package / "py.typed").is_file()
+    import meshgpt_data
+
+    with pytest.raises(AttributeError, match="no attribute"):
+        meshgpt_data.NoSuchName  # noqa: B018
+
+
+@pytest.mark.parametrize("cli", ["meshgpt-data", "meshgpt-model"])
+def test_both_clis_print_their_version_and_offer_shell_completion(cli):
+    exe = Path(sys.executable).parent / cli
+    r = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
+    import meshgpt_data
+
+    assert r.returncode == 0 and r.stdout.strip() == f"{cli} {meshgpt_data.__version__}"
+    r = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=60)
+    assert "--install-completion" in r.stdout and "--version" in r.stdout
