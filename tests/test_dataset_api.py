@@ -84,3 +84,33 @@ def test_both_clis_print_their_version_and_offer_shell_completion(cli):
     assert r.returncode == 0 and r.stdout.strip() == f"{cli} {meshgpt_data.__version__}"
     r = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=60)
     assert "--install-completion" in r.stdout and "--version" in r.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_core_install_without_blender_or_torch_reads_verifies_and_exports(tokenized, tmp_path):
+    """`pip install meshgpt` (no extras): numpy, zarr, typer, rich. The dataset tools work; a
+    command that needs an extra says which."""
+    venv = tmp_path / "core"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
+    r = subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "-e", str(ROOT), "-c",
+                        str(ROOT / "constraints" / "lock.txt")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    listed = subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "list", "--format", "json"], capture_output=True,
+                            text=True, check=True).stdout
+    names = {p["name"].lower() for p in json.loads(listed)}
+    assert {"numpy", "zarr", "typer"} <= names and not names & {"bpy", "torch", "pymeshlab", "trimesh"}
+    exe = venv / "bin" / "meshgpt-data"
+    assert "PASS" in subprocess.run([str(exe), "verify", str(tokenized)], capture_output=True, text=True, check=True).stdout
+    info = json.loads(subprocess.run([str(exe), "info", str(tokenized), "--json"], capture_output=True, text=True,
+                                     check=True).stdout)
+    subprocess.run([str(exe), "export", str(tokenized), "--out", str(tmp_path / "obj")], capture_output=True, check=True)
+    assert len(list((tmp_path / "obj").rglob("*.obj"))) == info["models"]
+    code = ("from meshgpt_data import TokenizedDataset; import sys; ds = TokenizedDataset(sys.argv[1]); "
+            "print(len(ds), sum(len(m.faces) for m in ds))")
+    out = subprocess.run([str(venv / "bin" / "python"), "-c", code, str(tokenized)], capture_output=True, text=True,
+                         check=True).stdout.split()
+    ds = TokenizedDataset(tokenized)
+    assert [int(x) for x in out] == [len(ds), sum(len(m.faces) for m in ds)]
+    r = subprocess.run([str(exe), "sample", str(tmp_path / "tree"), "--count", "1"], capture_output=True, text=True)
+    assert r.returncode == 1 and "meshgpt[decimate]" in r.stderr and "Traceback" not in r.stderr

@@ -110,6 +110,30 @@ class App(typer.Typer):
         kwargs.setdefault("cls", Command)
         return super().command(*args, **kwargs)
 
+    def __call__(self, *args, **kwargs):
+        """Run the CLI; a command whose optional dependency is not installed ends with one line
+        naming the extra that brings it (exit 1), not a traceback."""
+        try:
+            return super().__call__(*args, **kwargs)
+        except ModuleNotFoundError as e:
+            extra = EXTRAS.get((e.name or "").split(".")[0])
+            if extra is None:
+                raise
+            import sys
+
+            print(f"error: this command needs {e.name}, which the install left out: "
+                  f"pip install 'meshgpt[{extra}]' (the README's install has every extra)", file=sys.stderr)
+            raise SystemExit(1) from None
+
+
+#: Optional imports -> the extra of pyproject.toml that installs them.
+EXTRAS = {
+    **dict.fromkeys(("bpy", "pymeshlab", "trimesh", "pebble", "PIL", "matplotlib", "scipy", "mapbox_earcut"), "decimate"),
+    **dict.fromkeys(("torch", "torch_geometric", "safetensors", "vector_quantize_pytorch"), "model"),
+    "flask": "web",
+    "ray": "ray",
+}
+
 
 _IRREGULAR = {"vertex": "vertices", "index": "indices"}
 
