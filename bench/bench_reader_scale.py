@@ -11,7 +11,14 @@ decimate default), then reads it, each case in a fresh process (so each peak RSS
   ``--cache-mb``: the order a plain ``RandomSampler`` gives;
 * ``block``: the random order of :meth:`TokenizedDataset.block_order` (a few shards at a time),
   same cache: one full pass over all meshes, then more passes until ``--seconds``;
-* ``unbounded``: uniform random with a cache that holds everything (the old behaviour).
+* ``unbounded``: uniform random with a cache that holds everything (the old behaviour);
+* ``loader-sampler`` and ``loader-shuffle``: a torch ``DataLoader`` over
+  ``MeshTokenDataset(variant="all")`` (batches of 8 padded by ``collate_meshes``, no worker
+  processes), ordered by ``BlockShuffleSampler`` (what ``MeshTokenDataset.loader(shuffle=True)``
+  gives) or by ``shuffle=True`` (torch's ``RandomSampler``), same cache.
+
+``--no-verify`` opens the datasets with ``verify=False``: the shards' checksums are then not
+checked at their first load (the default checks them once per shard and process).
 
 Each reports meshes per wall-clock second and per CPU second of the process (the two differ on
 a busy machine), every access building a ``TokenizedMesh`` (five array slices) and copying its
@@ -113,16 +120,41 @@ def write_dataset(root: Path, models: int, variants: int, faces: int, shard_mode
 FIELDS = ("vertices", "faces", "adjacency", "float_vertices", "float_faces")
 
 
-def _case(path: str, case: str, cache_mb: int, seconds: float) -> dict:
+def _loader_case(ds, case: str, seconds: float) -> tuple[int, int]:
+    """Meshes through a DataLoader in ``seconds`` (whole passes or until the time is up)."""
+    from torch.utils.data import DataLoader
+
+    from meshgpt_model.train.data import BlockShuffleSampler, MeshTokenDataset, collate_meshes
+
+    data = MeshTokenDataset(ds, variant="all")
+    done, passes, start = 0, 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        if case == "loader-sampler":
+            sampler = BlockShuffleSampler(data, seed=0)
+            sampler.set_epoch(passes)
+            loader = DataLoader(data, batch_size=8, sampler=sampler, collate_fn=collate_meshes)
+        else:
+            loader = DataLoader(data, batch_size=8, shuffle=True, collate_fn=collate_meshes)
+        for batch in loader:
+            done += len(batch["index"])
+            if time.perf_counter() - start >= seconds:
+                break
+        passes += 1
+    return done, passes
+
+
+def _case(path: str, case: str, cache_mb: int, seconds: float, verify: bool = True) -> dict:
     from meshgpt_data.formats.tokenized import TokenizedDataset
 
     budget = (1 << 50) if case == "unbounded" else cache_mb << 20
     t = time.perf_counter()
-    ds = TokenizedDataset(path, variant="all", cache_bytes=budget)
+    ds = TokenizedDataset(path, variant="all", cache_bytes=budget, verify=verify)
     open_s = time.perf_counter() - t
     rng = np.random.default_rng(0)
     done, passes, start, cpu = 0, 0, time.perf_counter(), time.process_time()
-    while time.perf_counter() - start < seconds:
+    if case.startswith("loader-"):
+        done, passes = _loader_case(ds, case, seconds)
+    while not case.startswith("loader-") and time.perf_counter() - start < seconds:
         if case == "block":
             order = ds.block_order(seed=passes)
             passes += 1
@@ -134,8 +166,8 @@ def _case(path: str, case: str, cache_mb: int, seconds: float) -> dict:
                 getattr(mesh, name).copy()
         done += len(order)
     elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
-    return {"case": case, "cache_mb": None if case == "unbounded" else cache_mb, "open_s": round(open_s, 3),
-            "accesses": done, "passes": passes if case == "block" else None,
+    return {"case": case, "verify": verify, "cache_mb": None if case == "unbounded" else cache_mb,
+            "open_s": round(open_s, 3), "accesses": done, "passes": passes if case in ("block", "loader-sampler") else None,
             "meshes_per_s": round(done / elapsed), "meshes_per_cpu_s": round(done / cpu),
             "shard_reads": ds.cache.loads, "cache_hits": ds.cache.hits,
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)}
@@ -149,10 +181,11 @@ def main() -> None:
     parser.add_argument("--shard-models", type=int, default=256)
     parser.add_argument("--cache-mb", type=int, default=256)
     parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--cases", default="block,random,unbounded")
+    parser.add_argument("--cases", default="block,random,unbounded,loader-sampler,loader-shuffle")
     parser.add_argument("--compression", default="none", help="none (memory-mapped), lz4 or zstd")
     parser.add_argument("--keep", type=Path, help="Write (or reuse) the dataset here.")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--no-verify", dest="verify", action="store_false", help="skip the checksums at first load")
     args = parser.parse_args()
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory() as tmp:
@@ -167,7 +200,7 @@ def main() -> None:
         report.update(path=str(path), compression=args.compression, faces=args.faces, shard_models=args.shard_models, cases=[])
         for case in args.cases.split(","):
             with ctx.Pool(1, maxtasksperchild=1) as pool:
-                report["cases"].append(pool.apply(_case, (str(path), case, args.cache_mb, args.seconds)))
+                report["cases"].append(pool.apply(_case, (str(path), case, args.cache_mb, args.seconds, args.verify)))
     if args.json:
         print(json.dumps(report))
     else:

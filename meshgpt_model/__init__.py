@@ -24,6 +24,7 @@ _EXPORTS = {
     "GPTConfig": "meshgpt_model.nn.gpt",
     "MeshTokenDataset": "meshgpt_model.train.data",
     "collate_meshes": "meshgpt_model.train.data",
+    "BlockShuffleSampler": "meshgpt_model.train.data",
     "MeshGPTRun": "meshgpt_model.train.gpt_run",
     "sample_meshes": "meshgpt_model.train.gpt_run",
     "PeerDataset": "meshgpt_model.train.peer",

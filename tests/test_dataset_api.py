@@ -114,3 +114,22 @@ def test_a_core_install_without_blender_or_torch_reads_verifies_and_exports(toke
     assert [int(x) for x in out] == [len(ds), sum(len(m.faces) for m in ds)]
     r = subprocess.run([str(exe), "sample", str(tmp_path / "tree"), "--count", "1"], capture_output=True, text=True)
     assert r.returncode == 1 and "meshgpt[decimate]" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_shuffling_sampler_is_seeded_per_epoch_and_the_same_for_any_worker_count(tokenized):
+    pytest.importorskip("torch")
+    from meshgpt_model import BlockShuffleSampler, MeshTokenDataset
+
+    data = MeshTokenDataset(tokenized, split="train")
+    sampler = BlockShuffleSampler(data, seed=3)
+    first = list(sampler)
+    assert sorted(first) == list(range(len(data))) and first == list(BlockShuffleSampler(data, seed=3))
+    sampler.set_epoch(1)
+    assert sorted(sampler) == list(range(len(data))) and list(sampler) != first
+    orders = []
+    for workers in (0, 2):
+        loader = data.loader(batch_size=2, shuffle=True, num_workers=workers, seed=3)
+        orders.append([int(i) for batch in loader for i in batch["index"]])
+    assert orders[0] == orders[1] == first  # the order is the sampler's, whatever the workers
+    plain = data.loader(batch_size=4, shuffle=False)
+    assert [int(i) for batch in plain for i in batch["index"]] == list(range(len(data)))

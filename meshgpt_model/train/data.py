@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from meshgpt_data.formats.tokenized import TokenizedDataset
 from meshgpt_data.mesh.augment import augmented_tokens
@@ -80,6 +80,14 @@ class MeshTokenDataset(Dataset):
     def __len__(self) -> int:
         return len(self.data)
 
+    def loader(self, batch_size: int, shuffle: bool = True, num_workers: int = 0, seed: int = 0, **kwargs) -> DataLoader:
+        """A DataLoader of padded batches (:func:`collate_meshes`); ``shuffle`` takes the order
+        from :class:`BlockShuffleSampler` (call ``loader.sampler.set_epoch(e)`` each epoch),
+        otherwise the stored order. ``kwargs`` go to ``DataLoader``."""
+        sampler = BlockShuffleSampler(self, seed) if shuffle else None
+        return DataLoader(self, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
+                          collate_fn=collate_meshes, **kwargs)
+
     def __getitem__(self, i: int) -> dict:
         if self.augment_draws:
             draw = self.epoch % self.augment_draws if self.augment else 0
@@ -99,6 +107,29 @@ class MeshTokenDataset(Dataset):
         start, stop = self.data.model_mesh_range(i)
         mesh = self.data.mesh(int(rng.integers(start, stop)))
         return augmented_tokens(mesh.float_vertices, mesh.float_faces, rng, self.data.levels, self.data.drop_faces)
+
+
+class BlockShuffleSampler(Sampler[int]):
+    """A shuffled order of a :class:`MeshTokenDataset` that the reader's shard cache can serve:
+    shards in a random order, a few at a time (as many as half the cache holds), the items of
+    those shards in a random order (:meth:`TokenizedDataset.block_order`). Seeded by ``(seed,
+    epoch)``; :meth:`set_epoch` moves to the next epoch's order. The order is made in the main
+    process, so it is the same for every ``num_workers``. A plain ``RandomSampler`` reads a shard
+    for most items once the data outgrows the cache (docs/benchmarks.md)."""
+
+    def __init__(self, dataset: "MeshTokenDataset", seed: int = 0):
+        self.dataset = dataset
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __iter__(self):
+        return iter(self.dataset.epoch_order(self.seed, self.epoch).tolist())
 
 
 def batch_item(batch: dict, b: int) -> dict:
