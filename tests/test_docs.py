@@ -4,6 +4,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from meshgpt_data.formats.spec import (
     FORMAT_NAME,
@@ -91,6 +92,17 @@ def test_tokenized_reading_snippet_runs(tokenized, capsys):
     assert np.array_equal(scope["adjacency"], mesh.adjacency) and scope["split"] == mesh.split
     assert scope["sequence"].shape == (9 * len(mesh.faces),)
     assert scope["model_id"] in capsys.readouterr().out
+
+
+def test_api_snippet_runs(tokenized):
+    pytest.importorskip("torch")
+    snippet = re.search(r"### Reading with the package.*?```python\n(.*?)```", DOC, re.S).group(1)
+    assert len(snippet.strip().splitlines()) <= 11  # the API in ten lines (and an import)
+    scope = {"TOKENIZED": str(tokenized)}
+    exec(compile(snippet, "datasets.md", "exec"), scope)
+    assert scope["batch"]["faces"].shape[0] == min(8, len(scope["data"]))
+    assert str(scope["peer_item"]["vertices"].dtype) == "torch.float32"
+    assert scope["mesh"].split == "train"
 
 
 def test_readme_has_the_three_commands():
