@@ -2,6 +2,7 @@
 no silent empty or merged outputs, the public names, the version and shell completion."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -114,6 +115,26 @@ def test_a_core_install_without_blender_or_torch_reads_verifies_and_exports(toke
     assert [int(x) for x in out] == [len(ds), sum(len(m.faces) for m in ds)]
     r = subprocess.run([str(exe), "sample", str(tmp_path / "tree"), "--count", "1"], capture_output=True, text=True)
     assert r.returncode == 1 and "meshgpt[decimate]" in r.stderr and "Traceback" not in r.stderr
+    # datasets.md's Hugging Face recipe, in the same environment with `pip install datasets` (which
+    # takes numpy 2: the reader runs on it too), checked against the reader row by row
+    r = subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "datasets"], capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = (ROOT / "datasets.md").read_text()
+    snippet = re.search(r"### Into Hugging Face.*?```python\n(.*?)```", doc, re.S).group(1)
+    check = (snippet + "\nimport json, numpy, pyarrow.parquet as pq\n"
+             "table = pq.read_table(PARQUET).to_pylist()\n"
+             "train = list(TokenizedDataset(TOKENIZED, split='train'))\n"
+             "same = [r['id'] == m.id and numpy.array_equal(numpy.array(r['faces']), m.faces) and "
+             "numpy.array_equal(numpy.array(r['vertices']), m.vertices) for r, m in zip(table, train)]\n"
+             "print(json.dumps([len(table), len(train), all(same), numpy.__version__]))\n")
+    script = tmp_path / "recipe.py"
+    script.write_text(f"TOKENIZED = {str(tokenized)!r}\nCACHE = {str(tmp_path / 'hf')!r}\n"
+                      f"PARQUET = {str(tmp_path / 'train.parquet')!r}\n" + check)
+    r = subprocess.run([str(venv / "bin" / "python"), str(script)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows, models, same, numpy_version = json.loads(r.stdout.strip().splitlines()[-1])
+    assert rows == models == len(TokenizedDataset(tokenized, split="train")) > 0 and same, (rows, models, numpy_version)
 
 
 def test_the_shuffling_sampler_is_seeded_per_epoch_and_the_same_for_any_worker_count(tokenized):
