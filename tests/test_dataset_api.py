@@ -102,7 +102,8 @@ def test_a_core_install_without_blender_or_torch_reads_verifies_and_exports(toke
     names = {p["name"].lower() for p in json.loads(listed)}
     assert {"numpy", "zarr", "typer"} <= names and not names & {"bpy", "torch", "pymeshlab", "trimesh"}
     exe = venv / "bin" / "meshgpt-data"
-    assert "PASS" in subprocess.run([str(exe), "verify", str(tokenized)], capture_output=True, text=True, check=True).stdout
+    verified = subprocess.run([str(exe), "verify", str(tokenized)], capture_output=True, text=True, check=True)
+    assert "PASS" in verified.stdout + verified.stderr
     info = json.loads(subprocess.run([str(exe), "info", str(tokenized), "--json"], capture_output=True, text=True,
                                      check=True).stdout)
     subprocess.run([str(exe), "export", str(tokenized), "--out", str(tmp_path / "obj")], capture_output=True, check=True)
