@@ -150,7 +150,7 @@ def _report(trainer) -> None:
 #: The default sampler of ``sample`` and ``complete``: plain sampling at temperature 0.5, chosen from
 #: measurements of validity, face counts and coverage (docs/micro_benchmark.md, "Samplers").
 DEFAULT_TEMPERATURE = 0.5
-DecodeOpt = Annotated[Literal[RULES], typer.Option(help="How the autoencoder's logits become coordinates: 'corner', each face corner's most likely bins (the paper's); 'vertex', one position per code tuple (its logits summed over every face it is in), the three corners of a face on distinct positions where the logits allow. Coordinate tokens need no decoding.")]
+DecodeOpt = Annotated[Literal[RULES], typer.Option(help="How the autoencoder's logits become coordinates: 'vertex' (default), one position per code tuple (its logits summed over every face it is in), the three corners of a face on distinct positions where the logits allow; 'corner', each face corner's most likely bins (the paper's and the authors' decoding). Coordinate tokens need no decoding.")]
 TemperatureOpt = Annotated[float, typer.Option(min=0.0, help="Sampling temperature (default 0.5; 0: greedy); with --beam, the scale of the beams' Gumbel noise (0: deterministic beam search, the authors' with --prompt-from).")]
 TopKOpt = Annotated[Optional[int], typer.Option(min=1, help="With --beam 0: keep the k likeliest tokens (the authors: 200).")]
 TopPOpt = Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="With --beam 0: nucleus mass (the authors: 0.95).")]

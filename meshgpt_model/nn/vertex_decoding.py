@@ -26,7 +26,7 @@ import numpy as np
 
 RULES = ("corner", "vertex")
 #: The rule ``sample`` and ``complete`` use unless told.
-DEFAULT_RULE = "corner"
+DEFAULT_RULE = "vertex"
 
 
 def corner_bins(log_probs: np.ndarray) -> np.ndarray:
