@@ -68,26 +68,12 @@ def _items(path: Path) -> tuple[list[dict], np.ndarray, int]:
 
 
 def _lucidrains():
-    """meshgpt_pytorch, imported; its unused text conditioning needs torchvision through
-    open_clip, which a CPU venv lacks: a stand-in module lets the package import."""
-    try:
-        import meshgpt_pytorch
-    except ModuleNotFoundError as e:
-        if e.name != "torchvision":
-            raise
-        import types
+    """meshgpt_pytorch, imported as bench/compare_lucidrains.py imports it (its unused text
+    conditioning given a stand-in where torchvision is missing)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from compare_lucidrains import _lucidrains as imported
 
-        for name in [m for m in sys.modules if m.startswith(("meshgpt_pytorch", "classifier_free_guidance_pytorch"))]:
-            del sys.modules[name]
-        sys.modules["open_clip"] = types.ModuleType("open_clip")
-        import meshgpt_pytorch
-    try:
-        from loguru import logger
-
-        logger.remove()
-    except ImportError:
-        pass
-    return meshgpt_pytorch
+    return imported()
 
 
 def step(args) -> None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import errno
 import json
-import shutil
 import sys
 import warnings
 from collections import Counter
@@ -16,7 +15,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .toolkit.cli_help import App, add_version_option, counted
+from .toolkit.cli_help import App, add_version_option, counted, replaceable_output
 from .toolkit.signals import Terminated, sigterm_stops
 
 app = App(name="meshgpt-data", pretty_exceptions_enable=False, add_completion=True)
@@ -572,12 +571,9 @@ def export(
 
     if out.exists() and not out.is_dir():
         _fail(f"--out {out} is a file; export writes a folder (<synset>/<model_id>.{format} and manifest.jsonl)")
-    if out.is_dir() and any(out.iterdir()):
-        if not overwrite:
-            _fail(f"--out {out} is not empty; export into an empty folder, or add --overwrite to replace an earlier export there")
-        if not (out / "manifest.jsonl").is_file():
-            _fail(f"--out {out} holds files that are not an export (no manifest.jsonl); --overwrite deletes only an earlier export")
-        shutil.rmtree(out)
+    refused = replaceable_output(out, overwrite, "exported meshes")
+    if refused:
+        _fail(refused)
     from .formats.spec import FormatError
 
     _open_or_fail(dataset)

@@ -12,9 +12,7 @@ The names below load on first use (torch is imported then, not by ``import meshg
 
 from __future__ import annotations
 
-from importlib import import_module
-
-from meshgpt_data import __version__
+from meshgpt_data import __version__, lazy_exports
 
 #: public name -> the module that defines it
 _EXPORTS = {
@@ -33,15 +31,4 @@ _EXPORTS = {
     "evaluate_generation": "meshgpt_model.evaluate.shape_metrics",
 }
 __all__ = ["__version__", *_EXPORTS]
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'meshgpt_model' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

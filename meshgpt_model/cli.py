@@ -15,7 +15,7 @@ from typing import Annotated, Literal, Optional
 
 import typer
 
-from meshgpt_data.toolkit.cli_help import App, add_version_option, counted
+from meshgpt_data.toolkit.cli_help import App, add_version_option, counted, replaceable_output
 from meshgpt_data.toolkit.signals import sigterm_stops
 
 from .nn.vertex_decoding import DEFAULT_RULE, RULES
@@ -319,18 +319,10 @@ SamplesOverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Replace 
 
 
 def _samples_out(out: Path, overwrite: bool) -> None:
-    """Refuse an --out that holds files unless --overwrite, which deletes an earlier run's
-    meshes (a folder with its manifest.jsonl) and nothing else."""
-    import shutil
-
-    if out.exists() and not out.is_dir():
-        _fail(f"--out {out} is a file; meshes are written into a folder")
-    if out.is_dir() and any(out.iterdir()):
-        if not overwrite:
-            _fail(f"--out {out} is not empty; write into an empty folder, or add --overwrite to replace the meshes there")
-        if not (out / "manifest.jsonl").is_file():
-            _fail(f"--out {out} holds files that are not sampled meshes (no manifest.jsonl); --overwrite replaces only those")
-        shutil.rmtree(out)
+    """Refuse an --out that holds files unless --overwrite replaces an earlier run's meshes."""
+    refused = replaceable_output(out, overwrite, "sampled meshes")
+    if refused:
+        _fail(refused)
 
 
 @app.command()

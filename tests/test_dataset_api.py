@@ -54,7 +54,7 @@ def test_export_refuses_a_folder_that_holds_files_unless_told(tokenized, tmp_pat
     other.mkdir()
     (other / "notes.txt").write_text("keep me")
     r = runner.invoke(data_app, ["export", str(tokenized), "--out", str(other), "--overwrite"])
-    assert r.exit_code == 2 and "not an export" in r.output and (other / "notes.txt").read_text() == "keep me"
+    assert r.exit_code == 2 and "not exported meshes" in r.output and (other / "notes.txt").read_text() == "keep me"
 
 
 def test_the_packages_export_their_public_names_lazily_and_know_their_version():

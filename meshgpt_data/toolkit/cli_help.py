@@ -180,3 +180,23 @@ def add_version_option(app: typer.Typer, name: str, help: str) -> None:
     def main(version: bool = typer.Option(False, "--version", callback=show, is_eager=True,
                                           help="Print the version and exit.")) -> None:
         pass
+
+
+def replaceable_output(out, overwrite: bool, what: str, marker: str = "manifest.jsonl") -> str | None:
+    """The rule of commands that write a folder of files (export, sample, complete): an empty or
+    new ``out`` is fine; a non-empty one needs ``overwrite`` and must hold an earlier output of
+    the same kind (``marker`` in it), which is then deleted. Returns the reason to refuse, or
+    None when ``out`` is ready."""
+    import shutil
+    from pathlib import Path
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        return f"--out {out} is a file; {what} are written into a folder"
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            return f"--out {out} is not empty; write into an empty folder, or add --overwrite to replace the {what} there"
+        if not (out / marker).is_file():
+            return f"--out {out} holds files that are not {what} (no {marker}); --overwrite replaces only those"
+        shutil.rmtree(out)
+    return None
