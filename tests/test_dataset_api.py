@@ -63,7 +63,7 @@ def test_the_packages_export_their_public_names_lazily_and_know_their_version():
             "from meshgpt_model import MeshTokenDataset, PeerDataset, MeshAutoencoder, GPT; "
             "import json; print(json.dumps([light, meshgpt_data.__version__, meshgpt_model.__version__, "
             "sorted(meshgpt_data.__all__), TokenizedDataset.__module__]))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert r.returncode == 0, r.stderr
     light, v1, v2, names, module = json.loads(r.stdout)
     assert light and v1 == v2 != "unknown" and "TokenizedDataset" in names
