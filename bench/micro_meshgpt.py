@@ -106,7 +106,9 @@ def table(summary: dict) -> str:
               f"levels per axis; {m['codes'].get('samples', '?')} unconditional samples per method vs the whole test "
               "split. COV, MMD (x 10^3), 1-NNA (%) over valid samples, Chamfer on 2048 points (longest side 1). Valid: "
               "ended with END, >= 4 faces, no face repeating a vertex, no duplicate face, >= 80 % of edge uses on "
-              "two-face edges after the 1 % close-vertex merge. Near-copies: valid samples closer to a training shape "
+              "two-face edges after the close-vertex merge (1 % of the diagonal at 128 levels, as many bins here); valid "
+              "after cleanup: the same after the authors' merge and removal of faces that repeat a vertex and duplicate "
+              "faces. Near-copies: valid samples closer to a training shape "
               f"than the training set's median nearest-neighbour distance ({bs.fmt(split.get('train_median_nearest_chamfer'), '{:.5f}')}; "
               f"{bs.fmt(split.get('test_near_train_share'), '{:.0%}')} of the test shapes are that close)."]
     by_faces = [f"{label}: " + ", ".join(f"{k} faces {v[0]}/{v[1]}" for k, v in m[name]["valid_by_faces"].items())

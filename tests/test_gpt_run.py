@@ -230,7 +230,7 @@ def test_beam_samples_with_one_seed_differ_and_repeat(gpt, tmp_path, monkeypatch
 
     seen = []
     decode = gpt_run.decode_tokens
-    monkeypatch.setattr(gpt_run, "decode_tokens", lambda model, tokens: (seen.append(tuple(tokens)), decode(model, tokens))[1])
+    monkeypatch.setattr(gpt_run, "decode_tokens", lambda model, tokens, *rule: (seen.append(tuple(tokens)), decode(model, tokens, *rule))[1])
     args = ["sample", str(gpt), "--num", "3", "--beam", "3", "--seed", "0", "--max-faces", "6", "--device", "cpu"]
     runs = []
     for name in ("a", "b"):
@@ -344,7 +344,7 @@ def test_sample_prompted_with_training_shapes_keeps_each_prompt(gpt, tokenized, 
 
     seen = []
     decode = gpt_run.decode_tokens
-    monkeypatch.setattr(gpt_run, "decode_tokens", lambda model, tokens: (seen.append(list(tokens)), decode(model, tokens))[1])
+    monkeypatch.setattr(gpt_run, "decode_tokens", lambda model, tokens, *rule: (seen.append(list(tokens)), decode(model, tokens, *rule))[1])
     args = ["sample", str(gpt), "--num", "3", "--beam", "0", "--seed", "2", "--max-faces", "6", "--device", "cpu",
             "--prompt-from", str(tokenized), "--prompt-faces", "2"]
     r = runner.invoke(app, [*args, "--out", str(tmp_path / "a")])
