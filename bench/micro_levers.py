@@ -46,7 +46,7 @@ def _runs(out: Path) -> tuple[Path, Path]:
 def rows(base: Path, outs: list[Path]) -> list[dict]:
     summary = bs.read_json(base / "summary.json") or {}
     threshold = (summary.get("split") or {}).get("train_median_nearest_chamfer")
-    table = [{"lever": "benchmark run (as sampled then)", "run": str(base), "decode": "corner",
+    table = [{"lever": "benchmark run (as sampled then)", "run": str(base), "decode": _decode_of(base / "samples_codes"),
               "ae_steps": _steps(base / "ae"), "gpt_steps": _steps(base / "gpt_codes"),
               "ae_test_triangle_accuracy": (bs.read_json(base / "ae_test.json") or {}).get("triangle_accuracy"),
               "gpt_test_token_accuracy": _last(base / "gpt_codes", "test_token_accuracy"),
@@ -61,6 +61,14 @@ def rows(base: Path, outs: list[Path]) -> list[dict]:
                           "gpt_test_token_accuracy": _last(gpt, "test_token_accuracy"),
                           **_figures(bs.method(out, f"codes_{rule}", threshold))})
     return table
+
+
+def _decode_of(samples: Path) -> str:
+    """The decoding rule a samples folder was written with (its manifest; ``corner`` before the
+    manifest recorded it)."""
+    manifest = samples / "manifest.jsonl"
+    first = manifest.read_text().splitlines()[:1] if manifest.is_file() else []
+    return json.loads(first[0]).get("decode", "corner") if first else "corner"
 
 
 def _figures(m: dict) -> dict:
