@@ -15,14 +15,13 @@ from typing import Any
 import numpy as np
 import zarr
 
-from .chunks import check_chunks
+from .chunks import check_checksums, check_chunks
 from .spec import (
     FORMAT_NAME,
     SHARD_ARRAYS,
     TOKENIZED_ARRAYS,
     TOKENIZED_FORMAT_NAME,
     FormatError,
-    array_checksum,
     check_model_names,
     check_version,
     read_index,
@@ -101,13 +100,7 @@ class Shard:
         except Exception as e:
             raise FormatError(f"shard {self.path} is unreadable: {type(e).__name__}: {e}") from e
         if verify:
-            stored = self.attrs.get("checksums", {})
-            for name, data in arrays.items():
-                if array_checksum(data) != stored.get(name):
-                    raise FormatError(
-                        f"shard {self.path} is damaged: array {name} does not match its stored "
-                        "checksum"
-                    )
+            check_checksums(self.path, arrays, self.attrs.get("checksums", {}))
         return arrays
 
     def records(self) -> list:
