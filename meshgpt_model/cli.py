@@ -151,6 +151,8 @@ def _report(trainer) -> None:
 #: measurements of validity, face counts and coverage (docs/micro_benchmark.md, "Samplers").
 DEFAULT_TEMPERATURE = 0.5
 DecodeOpt = Annotated[Literal[RULES], typer.Option(help="How the autoencoder's logits become coordinates: 'vertex' (default), one position per code tuple (its logits summed over every face it is in), the three corners of a face on distinct positions where the logits allow; 'corner', each face corner's most likely bins (the paper's and the authors' decoding). Coordinate tokens need no decoding.")]
+DistinctFacesOpt = Annotated[bool, typer.Option("--distinct-faces/--allow-repeated-faces", help="--distinct-faces (default): a face never repeats an earlier face's vertex tokens (in any corner order; the rule removes that choice and renormalises). --allow-repeated-faces samples the model's distribution as it is.")]
+NearRepeatsOpt = Annotated[Optional[int], typer.Option(min=0, help="With --distinct-faces: a face also repeats an earlier one when it differs from it only in the last N tokens of its third vertex (default: 1 for learned tokens, whose finest residual code then decodes onto the earlier vertex; 0 for coordinates).")]
 TemperatureOpt = Annotated[float, typer.Option(min=0.0, help="Sampling temperature (default 0.5; 0: greedy); with --beam, the scale of the beams' Gumbel noise (0: deterministic beam search, the authors' with --prompt-from).")]
 TopKOpt = Annotated[Optional[int], typer.Option(min=1, help="With --beam 0: keep the k likeliest tokens (the authors: 200).")]
 TopPOpt = Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="With --beam 0: nucleus mass (the authors: 0.95).")]
@@ -347,6 +349,8 @@ def sample(
     progress: ProgressOpt = True,
     progress_every: ProgressEveryOpt = 30.0,
     decode: DecodeOpt = DEFAULT_RULE,
+    distinct_faces: DistinctFacesOpt = True,
+    near_repeats: NearRepeatsOpt = None,
     overwrite: SamplesOverwriteOpt = False,
 ) -> None:
     """Generate meshes with a trained GPT run.
@@ -367,7 +371,8 @@ def sample(
                                     merge_distance=merge_distance, max_faces=max_faces,
                                     precision=precision, compile=compile, length_penalty=length_penalty,
                                     prompt_from=prompt_from, prompt_faces=prompt_faces, progress=progress,
-                                    progress_every=progress_every, decode=decode)
+                                    progress_every=progress_every, decode=decode,
+                                    distinct_faces=distinct_faces, near_repeats=near_repeats)
     except SamplingStopped as e:
         _stopped_sampling(e, "mesh")
     except KeyboardInterrupt as e:  # before the first mesh started (loading the model)
@@ -397,6 +402,8 @@ def complete(
     progress: ProgressOpt = True,
     progress_every: ProgressEveryOpt = 30.0,
     decode: DecodeOpt = DEFAULT_RULE,
+    distinct_faces: DistinctFacesOpt = True,
+    near_repeats: NearRepeatsOpt = None,
     overwrite: SamplesOverwriteOpt = False,
 ) -> None:
     """Complete a partial mesh with a trained GPT run.
@@ -415,7 +422,8 @@ def complete(
             records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, prefix=prefix,
                                     stem="completion", merge_distance=merge_distance, max_faces=max_faces,
                                     precision=precision, length_penalty=length_penalty, progress=progress,
-                                    progress_every=progress_every, decode=decode)
+                                    progress_every=progress_every, decode=decode,
+                                    distinct_faces=distinct_faces, near_repeats=near_repeats)
     except SamplingStopped as e:
         _stopped_sampling(e, "completion")
     except KeyboardInterrupt as e:  # before the first completion started

@@ -57,6 +57,7 @@ import torch.nn.functional as F
 from safetensors.torch import save_model
 from torch import nn
 
+from .face_rules import ban_repeated_faces
 from .weights import load_state
 
 #: Name and version written to ``config.json``; :meth:`GPT.load` refuses others.
@@ -993,6 +994,8 @@ class GPT(nn.Module):
         prefix: Sequence[int] | Sequence[Sequence[int]] | None = None,
         use_cache: bool = True,
         generator: torch.Generator | None = None,
+        distinct_faces: bool = False,
+        near: int = 0,
     ) -> list[list[int]]:
         """Sample ``batch_size`` sequences, all advancing together.
 
@@ -1006,6 +1009,10 @@ class GPT(nn.Module):
             use_cache: KV cache (one new column per step) or a full forward per step; both give
                 the same sequences.
             generator: a ``torch.Generator`` on the model's device, for reproducible sampling.
+            distinct_faces: never complete a face that repeats an earlier one
+                (:mod:`meshgpt_model.nn.face_rules`; ``near``: its
+                :func:`~meshgpt_model.nn.face_rules.repeated_face_tokens` option); the sequences
+                agree with the unconstrained ones up to the first token the rule removes.
 
         Returns one list of ints per sample: the prefix, then the sampled tokens, ending with
         END (``config.end_token``) when the model stopped. :func:`sequence_faces` turns one into
@@ -1041,6 +1048,10 @@ class GPT(nn.Module):
             finished = torch.zeros(batch_size, dtype=torch.bool, device=device)
             for step in range(steps):
                 logits = self.constrain_logits(logits, next_pos)
+                if distinct_faces:
+                    closing = ((next_pos % c.tokens_per_face >= c.tokens_per_face - 1 - near) & ~finished).nonzero()
+                    if len(closing):
+                        logits = ban_repeated_faces(logits, out, c.tokens_per_face, closing[:, 0].tolist(), near)
                 token = self._choose(logits, temperature, top_k, top_p, generator)  # (B,)
                 token = token.masked_fill(finished, c.end_token)
                 for b, (t, done) in enumerate(zip(token.tolist(), finished.tolist())):
@@ -1072,6 +1083,8 @@ class GPT(nn.Module):
         temperature: float = 0.0,
         generator: torch.Generator | None = None,
         length_penalty: float | None = None,
+        distinct_faces: bool = False,
+        near: int = 0,
     ) -> list[tuple[list[int], float]]:
         """Beam search over the constrained distribution (the paper's "beam sampling").
 
@@ -1097,7 +1110,8 @@ class GPT(nn.Module):
         plus ``temperature`` x Gumbel noise accumulated along the beam (drawn from
         ``generator``), so each call with a fresh generator state explores another part of the
         distribution (the authors instead prompt each beam search with a few faces of a training
-        shape: pass them as ``prefix``). ``temperature`` 0 is deterministic.
+        shape: pass them as ``prefix``). ``temperature`` 0 is deterministic. ``distinct_faces``,
+        ``near``: as in :meth:`generate`, per beam.
 
         Returns up to ``num_return`` ``(tokens, log_prob)``, best first: tokens as
         :meth:`generate` returns them (prefix, codes, END), log_prob of the tokens after the
@@ -1135,7 +1149,10 @@ class GPT(nn.Module):
             for step in range(steps):
                 length = step + 1  # tokens after the prefix once this step's token is added
                 pos = torch.full((len(alive),), p0 + step, dtype=torch.long, device=device)
-                logp = self.constrain_logits(logits, pos).float().log_softmax(-1)  # (A, V)
+                constrained = self.constrain_logits(logits, pos)
+                if distinct_faces and (p0 + step) % c.tokens_per_face >= c.tokens_per_face - 1 - near:
+                    constrained = ban_repeated_faces(constrained, alive, c.tokens_per_face, near=near)
+                logp = constrained.float().log_softmax(-1)  # (A, V)
                 candidates = (scores[:, None] + logp).reshape(-1)  # (A * V,)
                 selection = (noisy[:, None] + logp).reshape(-1)  # (A * V,)
                 if temperature > 0:

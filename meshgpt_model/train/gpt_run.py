@@ -426,13 +426,17 @@ def sample_meshes(
     prefix: list[int] | None = None, stem: str = "sample", progress: bool = True,
     merge_distance: float = MERGE_DISTANCE, max_faces: int = 0, precision: str = "auto", compile: bool = False,
     length_penalty: float | None = None, prompt_from: str | Path | None = None, prompt_faces: int = 4,
-    progress_every: float = 30.0, decode: str = DEFAULT_RULE,
+    progress_every: float = 30.0, decode: str = DEFAULT_RULE, distinct_faces: bool = True,
+    near_repeats: int | None = None,
 ) -> list[dict]:
     """Generate ``num`` meshes, write ``out/<stem>-<i>.obj`` and ``out/manifest.jsonl``.
 
     ``decode``: how the autoencoder's logits become bins (:mod:`meshgpt_model.nn.vertex_decoding`;
     coordinate tokens are bins already). The sequences do not depend on it: one seed gives the
-    same tokens under either rule.
+    same tokens under either rule. ``distinct_faces``: no face repeats an earlier one
+    (:mod:`meshgpt_model.nn.face_rules`; False samples the model's distribution as it is);
+    ``near_repeats`` (None: :func:`default_near_repeats`): a face that differs from an earlier
+    one only in the last N tokens of its third vertex repeats it too.
 
     ``prompt_from`` (a tokenized dataset, its training splits): the authors' inference, each
     mesh prompted with the first ``prompt_faces`` faces of a training shape drawn at random
@@ -482,6 +486,13 @@ def sample_meshes(
     model = MeshGPTRun.load(run, dev, gpt_dtype=torch.bfloat16 if bf16 else None)
     if compile:
         compile_model(model, dev, model.gpt.sampling_compile_targets())
+    if not distinct_faces and near_repeats:
+        raise ValueError("--near-repeats widens --distinct-faces; it does nothing with --allow-repeated-faces")
+    near = default_near_repeats(model.gpt.config) if near_repeats is None else near_repeats
+    if distinct_faces and not 0 <= near < model.per_face // 3:
+        raise ValueError(f"--near-repeats must lie in 0..{model.per_face // 3 - 1} (a vertex is {model.per_face // 3} tokens), not {near}")
+    if not distinct_faces:
+        near = 0
     amp = autocast(dev, "bf16" if bf16 else "fp32")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -544,10 +555,12 @@ def sample_meshes(
                 with amp:
                     if beam:
                         seqs = [model.gpt.beam_search(beam, max_new, prefix=prefixes[done], temperature=temperature,
-                                                      generator=generator, length_penalty=length_penalty)[0][0]]
+                                                      generator=generator, length_penalty=length_penalty,
+                                                      distinct_faces=distinct_faces, near=near)[0][0]]
                     else:
                         seqs = model.gpt.generate(n, max_new, temperature=temperature, top_k=top_k, top_p=top_p,
-                                                  prefix=prefixes[done : done + n], generator=generator)
+                                                  prefix=prefixes[done : done + n], generator=generator,
+                                                  distinct_faces=distinct_faces, near=near)
                 spent = time.perf_counter() - t
                 steps = max(1, counter.calls - state["calls0"] - 1)
                 state["rate"] = steps / spent if spent > 0 else None
@@ -565,6 +578,7 @@ def sample_meshes(
                     _write_atomically(path, obj_text(v, f, f"meshgpt sample {done} from {run}"))
                     rec = {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)), "tokens": len(seq),
                            "ended": ended, "beam": beam, "temperature": temperature, "decode": decode,
+                           "distinct_faces": distinct_faces, "near_repeats": near,
                            "seconds": round(seconds, 4),
                            **({"prompt": {k: prompts[done][k] for k in ("id", "faces")}} if prompts else {}),
                            # the decoded soup's structure (meshgpt_data.mesh.structure), read by `evaluate generation`
@@ -583,6 +597,16 @@ def sample_meshes(
         manifest.close()
         counter.close()
     return records
+
+
+def default_near_repeats(config: GPTConfig) -> int:
+    """The ``near_repeats`` of :func:`sample_meshes` unless told: 1 for learned tokens of at least
+    two residual levels per vertex (a face whose third vertex differs from an earlier face's only
+    in its finest code decodes onto that face: measured on the micro benchmark, 0 of its 974
+    training meshes hold such a pair and 18 of 105 samples did), 0 for coordinates (a vertex
+    differing in its z bin alone is a different vertex)."""
+    per_vertex = config.tokens_per_face // 3
+    return 1 if config.tokens == "codes" and per_vertex >= 2 else 0
 
 
 def training_prompts(model: MeshGPTRun, data: str | Path, num: int, faces: int, seed: int = 0,
