@@ -313,9 +313,11 @@ def fmt(x, f="{:.2f}") -> str:
     return "–" if x is None else f.format(x)
 
 
-def table_rows(rows: list[tuple[str, dict]], ae_accuracy: float | None) -> list[str]:
+def table_rows(rows: list[tuple[str, dict]], ae_accuracy: float | None,
+               accuracies: dict[str, float | None] | None = None) -> list[str]:
     """Markdown rows: COV, MMD, 1-NNA over valid samples, then valid, edge-manifold share, faces,
-    copies, the autoencoder's held-out triangle accuracy; and the same metrics over all samples."""
+    copies, the autoencoder's held-out triangle accuracy (``ae_accuracy`` on the MeshGPT row,
+    ``accuracies[label]`` on others); and the same metrics over all samples."""
     lines = ["| Method | COV ↑ | MMD ↓ | 1-NNA | valid | valid after cleanup | edge uses on 2-face edges (median) | "
              "faces (median) | near-copies | AE test tri. acc. | COV / MMD / 1-NNA over all samples |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
@@ -324,7 +326,8 @@ def table_rows(rows: list[tuple[str, dict]], ae_accuracy: float | None) -> list[
             lines.append(f"| {label} | {m.get('error', 'not run')} | | | | | | | | | |")
             continue
         a = m["all"]
-        acc = fmt(ae_accuracy, "{:.1%}") if label.startswith("MeshGPT") else ""
+        acc = (fmt(ae_accuracy, "{:.1%}") if label.startswith("MeshGPT")
+               else fmt(accuracies[label], "{:.1%}") if accuracies and label in accuracies else "")
         lines.append(f"| {label} | {fmt(m['cov'])} | {fmt(m['mmd'])} | {fmt(m['one_nna'])} | "
                      f"{fmt(m['valid_share'], '{:.0%}')} | {fmt(m.get('valid_share_cleaned'), '{:.0%}')} | "
                      f"{fmt(m['manifold_edge_share_median'])} | "

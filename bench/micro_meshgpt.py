@@ -26,6 +26,8 @@ import benchmark_summary as bs
 
 METHODS = {"codes": "MeshGPT (learned tokens)", "coordinates": "w/o Learned Tokens (coordinates)",
            "held_out": "control: held-out shapes (a fresh draw)", "soup": "control: random triangle soups"}
+#: The peer row (PEER=1): meshgpt-pytorch trained on the same shards, after the hour.
+PEER_LABEL = "meshgpt-pytorch (lucidrains), same shards and minutes"
 SAMPLE_TARGETS = {"valid_share": (">=", 0.90), "cov": (">=", 40.0), "one_nna": ("<=", 80.0), "copy_share": ("<", 0.25)}
 SECONDS_TARGET = 3600
 
@@ -82,6 +84,9 @@ def summarise(out: Path, grid_rows: int = 8) -> dict:
                                          "met": bs.check(summary["test_near_train_share"], "<=", 0.25)},
                "seconds": {"value": summary["seconds"], "target": f"<= {SECONDS_TARGET}",
                            "met": bs.check(summary["seconds"], "<=", SECONDS_TARGET)}}
+    peer = peer_summary(out, threshold, keys)
+    if peer:
+        summary["peer"] = peer
     summary["targets"] = targets
     summary["controls"] = {
         "held_out_meets_every_sample_target": all(t["met"] for t in bs.sample_targets(methods["held_out"], SAMPLE_TARGETS).values()),
@@ -92,9 +97,35 @@ def summarise(out: Path, grid_rows: int = 8) -> dict:
     return bs.write_outputs(out, summary, table(summary), grid_rows)
 
 
+def peer_summary(out: Path, threshold: float | None, keys: tuple[str, ...]) -> dict | None:
+    """The peer row's figures (PEER=1): its samples scored as ours, its autoencoder's held-out
+    triangle accuracy, steps and seconds from OUT/peer/report.json; None when it did not run."""
+    report = bs.read_json(out / "peer" / "report.json")
+    if report is None and not (out / "generation_peer.json").is_file():
+        return None
+    figures = bs.method(out, "peer", threshold)
+    stages = bs.stages(out)
+    peer = {"method": figures, **{k: figures.get(k) for k in keys},
+            "seconds": sum(v for k, v in stages.items() if k.startswith(("peer_", "evaluate_peer")))}
+    if report:
+        ae, tr = report.get("autoencoder", {}), report.get("transformer", {})
+        peer.update({"ae_test_triangle_accuracy": ae.get("test_triangle_accuracy"),
+                     "ae_train_triangle_accuracy": ae.get("train_triangle_accuracy"),
+                     "training_steps": {"autoencoder": ae.get("steps"), "transformer": tr.get("steps")},
+                     "parameters": {"autoencoder": ae.get("parameters"), "transformer": tr.get("parameters")},
+                     "training_seconds": {"autoencoder": ae.get("seconds"), "transformer": tr.get("seconds")},
+                     "sampling": report.get("sampling"), "meshgpt_pytorch": report.get("meshgpt_pytorch")})
+    return peer
+
+
 def table(summary: dict) -> str:
     m = summary["methods"]
-    lines = bs.table_rows([(label, m[name]) for name, label in METHODS.items()], summary["ae_test_triangle_accuracy"])
+    rows = [(label, m[name]) for name, label in METHODS.items()]
+    peer = summary.get("peer")
+    if peer:
+        rows.insert(2, (PEER_LABEL, peer["method"]))
+    lines = bs.table_rows(rows, summary["ae_test_triangle_accuracy"],
+                          {PEER_LABEL: peer.get("ae_test_triangle_accuracy")} if peer else None)
     p = bs.PAPER
     lines += [f"| *paper, ShapeNet chairs: MeshGPT* | *{p['codes']['cov']}* | *{p['codes']['mmd']}* | "
               f"*{p['codes']['one_nna']}* | | | | | | *98.49 %* | |",
@@ -116,6 +147,18 @@ def table(summary: dict) -> str:
                 if m[name].get("valid_by_faces")]
     if by_faces:
         lines += ["", "Valid samples by decoded face count (valid/samples): " + "; ".join(by_faces) + "."]
+    steps = summary.get("training_steps", {})
+    if steps:
+        lines += ["", "Optimizer steps: autoencoder " + bs.fmt(steps.get("ae"), "{:,}") + ", learned-token GPT "
+                  + bs.fmt(steps.get("gpt_codes"), "{:,}") + ", coordinates GPT " + bs.fmt(steps.get("gpt_coordinates"), "{:,}") + "."]
+    if peer:
+        ps = peer.get("training_steps") or {}
+        lines += ["", f"{PEER_LABEL} (PEER=1, after the hour, one core, {bs.fmt(peer.get('seconds'), '{:,}')} s): "
+                  f"meshgpt-pytorch {peer.get('meshgpt_pytorch') or '?'} at the micro presets' widths, depths and "
+                  "codebook size, its own defaults otherwise (2 residual LFQ levels per vertex, its hierarchical "
+                  "transformer, its sampling: temperature 1, top-k of the likeliest tenth, per-corner decoding); "
+                  f"autoencoder {bs.fmt(ps.get('autoencoder'), '{:,}')} steps, transformer "
+                  f"{bs.fmt(ps.get('transformer'), '{:,}')} steps (bench/peer_meshgpt_pytorch.py)."]
     return "\n".join(lines) + "\n"
 
 

@@ -12,6 +12,10 @@
 #        must miss them), scored by the same commands
 #   -> OUT/table.md, OUT/grid.png, OUT/summary.json (one JSON line, printed at the end;
 #   bench/micro_meshgpt.py).
+#   With PEER=1, after the two lanes (its time apart from the hour): meshgpt-pytorch
+#   (lucidrains) trained on the same shards, its autoencoder for AE_MINUTES and then its
+#   transformer for GPT_MINUTES on one core, sampled as many times, written and scored by the
+#   same commands (bench/peer_meshgpt_pytorch.py; OUT/peer/report.json, summary.json "peer").
 #
 #   bash pipelines/micro_meshgpt.sh OUT
 #
@@ -24,7 +28,10 @@
 # (empty: as many as the test split), SAMPLE_ARGS (extra `sample` options; empty: the CLI's
 # defaults), TRAIN_ARGS (extra options of every `train` command, e.g. "--warmup-steps 2" for a
 # budget of seconds), DEVICE (cpu), BATCH_SIZE (empty: the micro presets'), GRID_ROWS (8),
-# PYTHON (python).
+# PYTHON (python); PEER (1: the peer lane above), PEER_ONLY (1: the data and the peer lane only,
+# for a seed whose own lanes ran elsewhere), PEER_PYTHON (.peer/bin/python: the peer's own
+# environment, `bash bench/peer_venv.sh .peer`), PEER_AE_MINUTES and PEER_GPT_MINUTES (the
+# lanes' AE_MINUTES and GPT_MINUTES).
 # Each finished stage leaves OUT/.done/<stage> holding its seconds; a rerun skips finished stages,
 # and an interrupted training stage continues from its checkpoint (--resume) with a fresh budget.
 # OUT/.done/.wall holds each invocation's wall-clock seconds.
@@ -133,14 +140,36 @@ lane_b() {
     stage evaluate_soup evaluate_samples soup
 }
 
-export OMP_NUM_THREADS=1  # one core per lane
-lane_a & lane_a_pid=$!
-lane_b & lane_b_pid=$!
-failed=0
-wait "$lane_a_pid" || failed=1
-wait "$lane_b_pid" || failed=1
-unset OMP_NUM_THREADS
-if [ "$failed" = 1 ]; then echo "[micro] a lane failed; rerun the same command to resume" >&2; exit 1; fi
+peer_python="${PEER_PYTHON:-$here/../.peer/bin/python}"
+peer_script="$here/../bench/peer_meshgpt_pytorch.py"
+
+lane_peer() {  # meshgpt-pytorch on the same shards, one core, after the hour
+    if [ ! -x "$peer_python" ]; then
+        echo "[micro] PEER=1 needs the peer's environment at $peer_python: bash bench/peer_venv.sh .peer" >&2
+        return 1
+    fi
+    mkdir -p "$out/peer"
+    stage peer_export bash -c "'$python' '$peer_script' export '$out/tokenized' --split train --out '$out/peer/train.npz' && '$python' '$peer_script' export '$out/tokenized' --split test --out '$out/peer/test.npz'"
+    stage peer_train bash -c "OMP_NUM_THREADS=1 '$peer_python' '$peer_script' train '$out/peer/train.npz' --test '$out/peer/test.npz' --out '$out/peer' --ae-minutes '${PEER_AE_MINUTES:-$ae_minutes}' --gpt-minutes '${PEER_GPT_MINUTES:-$gpt_minutes}' --num '$num' --seed '$seed' --threads 1 > '$out/peer/train.log' 2>&1 || { tail -5 '$out/peer/train.log' >&2; exit 1; }"
+    stage peer_samples "$python" "$peer_script" write-samples "$out/peer/samples.npz" --out "$out/samples_peer"
+    stage evaluate_peer evaluate_samples peer
+}
+
+if [ "${PEER_ONLY:-0}" != 1 ]; then
+    export OMP_NUM_THREADS=1  # one core per lane
+    lane_a & lane_a_pid=$!
+    lane_b & lane_b_pid=$!
+    failed=0
+    wait "$lane_a_pid" || failed=1
+    wait "$lane_b_pid" || failed=1
+    unset OMP_NUM_THREADS
+    if [ "$failed" = 1 ]; then echo "[micro] a lane failed; rerun the same command to resume" >&2; exit 1; fi
+fi
+echo $(( $(date +%s) - MICRO_STARTED )) >> "$out/.done/.wall"  # the hour's wall clock, the peer apart
+unset MICRO_STARTED
+if [ "${PEER:-0}" = 1 ] || [ "${PEER_ONLY:-0}" = 1 ]; then
+    lane_peer || { echo "[micro] the peer lane failed; rerun the same command to resume" >&2; exit 1; }
+    rm -f "$out/.done/summary"  # the summary gains the peer row
+fi
 stage summary "$python" "$here/../bench/micro_meshgpt.py" "$out" --grid-rows "${GRID_ROWS:-8}" --quiet
-echo $(( $(date +%s) - MICRO_STARTED )) >> "$out/.done/.wall"
 cat "$out/summary.json"

@@ -77,3 +77,24 @@ def test_micro_pipeline_runs_resumes_and_summarises(tmp_path):
                         capture_output=True, text=True, timeout=600)
     assert r2.returncode == 0, r2.stderr[-3000:]
     assert r2.stderr.count("done before") == len(summary["stages_seconds"]) + 1  # + the summary itself
+    # PEER=1 on the finished run: only the peer lane runs (meshgpt-pytorch on the same shards), the
+    # summary gains its row, and the hour's wall clock leaves the peer's time out
+    from test_peer import peer_python
+
+    python = peer_python()
+    if python is None:
+        return
+    peer_env = {**env, "PEER": "1", "PEER_PYTHON": str(python), "PEER_AE_MINUTES": "0.05", "PEER_GPT_MINUTES": "0.05"}
+    r3 = subprocess.run(["bash", str(ROOT / "pipelines" / "micro_meshgpt.sh"), str(out)], env=peer_env,
+                        capture_output=True, text=True, timeout=900)
+    assert r3.returncode == 0, r3.stderr[-3000:]
+    with_peer = json.loads(r3.stdout.strip().splitlines()[-1])
+    peer = with_peer["peer"]
+    assert peer["samples"] == 2 and peer["valid_share"] <= peer["valid_share_cleaned"] <= 1.0
+    assert peer["training_steps"]["autoencoder"] >= 1 and peer["training_steps"]["transformer"] >= 1
+    assert 0.0 <= peer["ae_test_triangle_accuracy"] <= 1.0 and peer["seconds"] > 0
+    assert with_peer["seconds"] - summary["seconds"] < 60  # the reruns' few seconds, not the peer's
+    assert with_peer["valid_share"] == summary["valid_share"]  # our rows untouched
+    manifest = [json.loads(x) for x in (out / "samples_peer" / "manifest.jsonl").read_text().splitlines()]
+    assert len(manifest) == 2 and all(m["decode"] == "meshgpt-pytorch" for m in manifest)
+    assert "meshgpt-pytorch (lucidrains)" in (out / "table.md").read_text()

@@ -95,3 +95,21 @@ def test_meshgpt_pytorch_trains_one_step_on_our_shards(tokenized, tmp_path):
     for name in ("autoencoder", "transformer"):
         step = report[name]
         assert step["finite"] and step["parameters"] > 0 and step["parameters_moved"] == step["parameters"], step
+
+
+def test_peer_samples_are_written_and_checked_as_ours(tmp_path):
+    from meshgpt_model.train.peer import write_peer_samples
+
+    # a closed tetrahedron on a 32-level grid, and the same faces never ended
+    v = np.array([[0, 0, 0], [31, 0, 0], [0, 31, 0], [0, 0, 31]])
+    faces = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    soup = v[faces].reshape(-1, 9)
+    assert write_peer_samples([soup, soup, soup[:0]], [True, False, True], 32, tmp_path / "s") == 3
+    recs = [json.loads(x) for x in (tmp_path / "s" / "manifest.jsonl").read_text().splitlines()]
+    assert [r["structure"]["valid"] for r in recs] == [True, False, False]
+    assert recs[1]["structure"]["reason"] == "not_ended" and recs[2]["faces"] == 0
+    assert (tmp_path / "s" / "sample-0000.obj").read_text().count("\nf ") == 4
+    with pytest.raises(ValueError, match="outside 0..31"):
+        write_peer_samples([soup + 1], [True], 32, tmp_path / "bad")
+    with pytest.raises(ValueError, match="ended flags"):
+        write_peer_samples([soup], [], 32, tmp_path / "bad")
