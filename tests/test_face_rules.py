@@ -160,3 +160,25 @@ def test_sample_records_the_rule_and_without_it_samples_as_before(tmp_path, toke
     r = runner.invoke(app, ["sample", str(gpt), "--out", str(tmp_path / "bad2"), "--near-repeats", "1",
                             "--allow-repeated-faces", "--device", "cpu"])
     assert r.exit_code != 0 and "does nothing" in r.output
+
+
+def test_the_repeat_analysis_counts_pairs_by_shared_levels_and_by_position():
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from micro_repeats import near_pairs, position_repeats
+
+    a = [[1, 1, 1], [2, 2, 2], [3, 3, 3]]
+    b = [[2, 2, 2], [1, 1, 1], [3, 3, 9]]  # two shared tuples, the third differs in its finest code
+    c = [[1, 1, 1], [2, 2, 2], [4, 3, 3]]  # the third differs in its coarsest code
+    codes = np.array([a, b, c])
+    assert [near_pairs(codes, d) for d in range(3)] == [3, 1, 1]  # (a, b) at every depth; (a, c), (b, c) at 0 only
+    # b decodes onto a's three positions: one pair, one corner differing in the finest level only
+    bins = np.array([[0, 0, 0, 5, 5, 5, 9, 9, 9], [5, 5, 5, 0, 0, 0, 9, 9, 9], [0, 0, 0, 5, 5, 5, 7, 7, 7]])
+    r = position_repeats(codes, bins)
+    assert r["gaps"] == [1] and r["counts"]["pairs"] == 1
+    assert r["counts"]["corners_same_tuple"] == 2 and r["counts"]["corners_differing_in_levels_001"] == 1
+    assert r["counts"]["pairs_same_tuples"] == 0
