@@ -26,6 +26,13 @@ import torch
 CORNER_ORDERS = tuple(itertools.permutations(range(3)))
 
 
+def ruled_positions(positions, tokens_per_face: int, near: int = 0):
+    """Whether the token at each position (an int, or a tensor of them) is one the rule can ban:
+    the third corner's last ``near + 1`` tokens (:func:`repeated_face_tokens` bans nothing
+    elsewhere, and skipping the other positions keeps sampling from reading the sequence there)."""
+    return positions % tokens_per_face >= tokens_per_face - 1 - near
+
+
 def repeated_face_tokens(sequence: Sequence[int], tokens_per_face: int, near: int = 0) -> list[int]:
     """The tokens that, appended to ``sequence``, would make its open face repeat an earlier face
     (the same corners, in any order).

@@ -57,7 +57,7 @@ import torch.nn.functional as F
 from safetensors.torch import save_model
 from torch import nn
 
-from .face_rules import ban_repeated_faces
+from .face_rules import ban_repeated_faces, ruled_positions
 from .weights import load_state
 
 #: Name and version written to ``config.json``; :meth:`GPT.load` refuses others.
@@ -1049,7 +1049,7 @@ class GPT(nn.Module):
             for step in range(steps):
                 logits = self.constrain_logits(logits, next_pos)
                 if distinct_faces:
-                    closing = ((next_pos % c.tokens_per_face >= c.tokens_per_face - 1 - near) & ~finished).nonzero()
+                    closing = (ruled_positions(next_pos, c.tokens_per_face, near) & ~finished).nonzero()
                     if len(closing):
                         logits = ban_repeated_faces(logits, out, c.tokens_per_face, closing[:, 0].tolist(), near)
                 token = self._choose(logits, temperature, top_k, top_p, generator)  # (B,)
@@ -1150,7 +1150,7 @@ class GPT(nn.Module):
                 length = step + 1  # tokens after the prefix once this step's token is added
                 pos = torch.full((len(alive),), p0 + step, dtype=torch.long, device=device)
                 constrained = self.constrain_logits(logits, pos)
-                if distinct_faces and (p0 + step) % c.tokens_per_face >= c.tokens_per_face - 1 - near:
+                if distinct_faces and ruled_positions(p0 + step, c.tokens_per_face, near):
                     constrained = ban_repeated_faces(constrained, alive, c.tokens_per_face, near=near)
                 logp = constrained.float().log_softmax(-1)  # (A, V)
                 candidates = (scores[:, None] + logp).reshape(-1)  # (A * V,)

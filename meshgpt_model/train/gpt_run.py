@@ -419,6 +419,22 @@ def _write_atomically(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def write_soup(path: Path, coords: np.ndarray, levels: int, ended: bool | None, merge_distance: float,
+               comment: str) -> dict:
+    """One decoded mesh written as `sample` writes it: ``coords (F, 9)`` bins welded
+    (:func:`~meshgpt_model.train.autoencoder_run.soup_to_mesh`) into the OBJ at ``path``
+    (atomically). Returns its manifest fields: ``file``, ``faces``, ``vertices`` and the soup's
+    ``structure`` (:func:`meshgpt_data.mesh.structure.soup_structure`, read by `evaluate
+    generation`)."""
+    if len(coords):
+        v, f = soup_to_mesh(coords, levels, merge_distance)
+    else:
+        v, f = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    _write_atomically(path, obj_text(v, f, comment))
+    return {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)),
+            "structure": soup_structure(dequantize(coords.reshape(-1, 3), levels).reshape(-1, 3, 3), ended, levels)}
+
+
 @torch.no_grad()
 def sample_meshes(
     run: str | Path, out: str | Path, num: int = 4, temperature: float = 1.0, top_k: int | None = None,
@@ -486,13 +502,15 @@ def sample_meshes(
     model = MeshGPTRun.load(run, dev, gpt_dtype=torch.bfloat16 if bf16 else None)
     if compile:
         compile_model(model, dev, model.gpt.sampling_compile_targets())
-    if not distinct_faces and near_repeats:
-        raise ValueError("--near-repeats widens --distinct-faces; it does nothing with --allow-repeated-faces")
-    near = default_near_repeats(model.gpt.config) if near_repeats is None else near_repeats
-    if distinct_faces and not 0 <= near < model.per_face // 3:
-        raise ValueError(f"--near-repeats must lie in 0..{model.per_face // 3 - 1} (a vertex is {model.per_face // 3} tokens), not {near}")
     if not distinct_faces:
+        if near_repeats:
+            raise ValueError("--near-repeats widens --distinct-faces; it does nothing with --allow-repeated-faces")
         near = 0
+    else:
+        near = default_near_repeats(model.gpt.config) if near_repeats is None else near_repeats
+        if not 0 <= near < model.per_face // 3:
+            raise ValueError(f"--near-repeats must lie in 0..{model.per_face // 3 - 1} "
+                             f"(a vertex is {model.per_face // 3} tokens), not {near}")
     amp = autocast(dev, "bf16" if bf16 else "fp32")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -570,19 +588,15 @@ def sample_meshes(
                     with amp:
                         coords = decode_tokens(model, seq, decode)
                     ended = model.gpt.config.end_token in seq
-                    if len(coords):
-                        v, f = soup_to_mesh(coords, levels, merge_distance)
-                    else:
-                        v, f = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
                     path = out / f"{stem}-{done:04d}.obj"
-                    _write_atomically(path, obj_text(v, f, f"meshgpt sample {done} from {run}"))
-                    rec = {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)), "tokens": len(seq),
+                    written = write_soup(path, coords, levels, ended, merge_distance, f"meshgpt sample {done} from {run}")
+                    structure = written.pop("structure")
+                    rec = {**written, "tokens": len(seq),
                            "ended": ended, "beam": beam, "temperature": temperature, "decode": decode,
                            "distinct_faces": distinct_faces, "near_repeats": near,
                            "seconds": round(seconds, 4),
                            **({"prompt": {k: prompts[done][k] for k in ("id", "faces")}} if prompts else {}),
-                           # the decoded soup's structure (meshgpt_data.mesh.structure), read by `evaluate generation`
-                           "structure": soup_structure(dequantize(coords.reshape(-1, 3), levels).reshape(-1, 3, 3), ended, levels)}
+                           "structure": structure}
                     manifest.write(json.dumps(rec) + "\n")
                     manifest.flush()
                     records.append(rec)

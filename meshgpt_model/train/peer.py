@@ -116,18 +116,14 @@ def write_peer_samples(soups: list[np.ndarray], ended: list[bool], levels: int, 
                        stem: str = "sample", seconds: list[float] | None = None,
                        merge_distance: float | None = None) -> int:
     """Write meshes meshgpt-pytorch sampled as ``meshgpt-model sample`` writes ours, so the same
-    ``evaluate`` commands score them: ``out/<stem>-NNNN.obj`` (close vertices merged by
-    :func:`~meshgpt_model.train.autoencoder_run.soup_to_mesh`) and ``out/manifest.jsonl`` with
+    ``evaluate`` commands score them: ``out/<stem>-NNNN.obj`` (:func:`~meshgpt_model.train.gpt_run.write_soup`) and ``out/manifest.jsonl`` with
     each mesh's structure record. ``soups``: per mesh its faces' coordinate bins ``(F, 9)``
     (the peer's decoded positions, discretized by the peer); ``ended``: whether it emitted its end
     token. Returns the number of meshes written."""
     import json
 
-    from meshgpt_data.mesh.quantize import dequantize
-    from meshgpt_data.mesh.structure import soup_structure
-    from meshgpt_data.toolkit.export import obj_text
-
-    from .autoencoder_run import MERGE_DISTANCE, soup_to_mesh
+    from .autoencoder_run import MERGE_DISTANCE
+    from .gpt_run import write_soup
 
     if len(soups) != len(ended):
         raise ValueError(f"{len(soups)} meshes but {len(ended)} ended flags")
@@ -139,14 +135,9 @@ def write_peer_samples(soups: list[np.ndarray], ended: list[bool], levels: int, 
             coords = np.asarray(soup, dtype=np.int64).reshape(-1, 9)
             if len(coords) and (coords.min() < 0 or coords.max() >= levels):
                 raise ValueError(f"mesh {i}: bins outside 0..{levels - 1}")
-            if len(coords):
-                v, f = soup_to_mesh(coords, levels, merge)
-            else:
-                v, f = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-            path = out / f"{stem}-{i:04d}.obj"
-            path.write_text(obj_text(v, f, f"meshgpt-pytorch sample {i}"))
-            rec = {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)), "ended": bool(done),
-                   "decode": "meshgpt-pytorch", **({"seconds": round(float(seconds[i]), 4)} if seconds else {}),
-                   "structure": soup_structure(dequantize(coords.reshape(-1, 3), levels).reshape(-1, 3, 3), bool(done), levels)}
+            written = write_soup(out / f"{stem}-{i:04d}.obj", coords, levels, bool(done), merge, f"meshgpt-pytorch sample {i}")
+            structure = written.pop("structure")
+            rec = {**written, "ended": bool(done), "decode": "meshgpt-pytorch",
+                   **({"seconds": round(float(seconds[i]), 4)} if seconds else {}), "structure": structure}
             manifest.write(json.dumps(rec) + "\n")
     return len(soups)
