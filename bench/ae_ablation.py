@@ -62,7 +62,7 @@ def main() -> None:
 
     from meshgpt_model.nn import quantizer
     from meshgpt_model.train.autoencoder_run import train_autoencoder
-    from meshgpt_model.train.loop import train_config
+    from meshgpt_model.train.config import train_config
 
     if args.threads:
         torch.set_num_threads(args.threads)

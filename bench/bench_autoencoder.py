@@ -19,16 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-
-def sample_tokenized(tmp: Path) -> Path:
-    from meshgpt_data.decimate.stage import decimate_tree
-    from meshgpt_data.tokenize.stage import tokenize_dataset
-    from meshgpt_data.toolkit.sample import write_sample_tree
-
-    write_sample_tree(tmp / "src", count=3)
-    decimate_tree(tmp / "src", tmp / "dec")
-    tokenize_dataset(tmp / "dec", tmp / "tok")
-    return tmp / "tok"
+from common import sample_tokenized, timed_steps
 
 
 def batch_of(data: Path, n: int, device):
@@ -86,20 +77,8 @@ def throughput(args, data: Path) -> list[dict]:
         autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats()
-        times = []
-        for i in range(args.steps + 1):  # the first step (k-means init, allocations) is not timed
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            t = time.perf_counter()
-            with autocast:
-                loss = model(batch)["loss"]
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            if i:
-                times.append(time.perf_counter() - t)
+        # the first step (k-means init, allocations) is not timed
+        _, times, _ = timed_steps(model, lambda m: m(batch)["loss"], opt, device, args.steps, warmup=1, autocast=autocast)
         per_step = float(np.median(times))
         results.append({
             "benchmark": "throughput", "preset": preset, "device": str(device), "parameters": model.num_parameters(),

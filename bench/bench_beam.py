@@ -17,11 +17,12 @@ import time
 
 import torch
 
-from meshgpt_model.nn.gpt import GPTConfig, KVCache
+from meshgpt_model.nn.caches import KVCache
+from meshgpt_model.nn.gpt import GPTConfig
 
 
 def old_reorder(cache: KVCache, index: torch.Tensor) -> None:
-    """The code before issue 13: every preallocated column of every layer copied."""
+    """The earlier reorder: every preallocated column of every layer copied."""
     for buffers in (cache.keys, cache.values):
         for i, x in enumerate(buffers):
             if x is not None:

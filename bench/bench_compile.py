@@ -1,5 +1,5 @@
 """CPU (or CUDA) speed-up of ``--compile``: training steps of the tiny (or given) presets, eager vs
-``nn.Module.compile`` of the parts :func:`meshgpt_model.train.loop.compile_model` compiles.
+``nn.Module.compile`` of the parts :func:`meshgpt_model.train.device.compile_model` compiles.
 
     python bench/bench_compile.py [--device cpu] [--gpt-preset tiny] [--ae-preset tiny] [--steps 8] [--warmup 3]
 
@@ -13,32 +13,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from common import timed_steps  # noqa: E402  (also puts the repository on sys.path)
 
 
 def timed(model, loss_fn, device, warmup: int, steps: int) -> tuple[float, float]:
-    from meshgpt_model.train.loop import TrainConfig, build_optimizer
+    from meshgpt_model.train.config import TrainConfig
+    from meshgpt_model.train.optim import build_optimizer
 
     opt = build_optimizer(model, TrainConfig(lr=1e-4), device)
-    times = []
-    for _ in range(warmup + steps):
-        t = time.perf_counter()
-        loss = loss_fn(model)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t)
-    return sum(times[:warmup]), float(np.median(times[warmup:]))
+    first, times, _ = timed_steps(model, loss_fn, opt, device, steps, warmup=warmup)
+    return sum(first), float(np.median(times))
 
 
 def main() -> None:
@@ -52,12 +40,12 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--models", default="gpt,autoencoder")
     args = p.parse_args()
-    from gpu_check import synthetic_meshes
+    from common import synthetic_meshes
 
     from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
     from meshgpt_model.nn.gpt import GPT, GPTConfig
     from meshgpt_model.train.data import collate_meshes
-    from meshgpt_model.train.loop import compile_model
+    from meshgpt_model.train.device import compile_model
 
     device = torch.device(args.device)
     for name in args.models.split(","):

@@ -16,6 +16,8 @@ import time
 
 import torch
 
+from common import timed_steps
+
 from meshgpt_model.nn.gpt import GPT, GPTConfig
 
 
@@ -29,20 +31,7 @@ def bench(preset: str, args) -> dict:
     tokens = torch.randint(0, config.vocab_size - 1, (args.batch, t), device=device)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
-    times = []
-    for i in range(args.steps + 1):
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        s = time.perf_counter()
-        with autocast:
-            _, loss = model(tokens, tokens)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        if i:
-            times.append(time.perf_counter() - s)
+    _, times, _ = timed_steps(model, lambda m: m(tokens, tokens)[1], opt, device, args.steps, warmup=1, autocast=autocast)
     train_rate = args.batch * t / min(times)
     model.eval()
     rates = {}

@@ -28,7 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def measure(data: Path, workers: int, batches: int, batch_size: int) -> dict:
     from meshgpt_model.train.data import MeshTokenDataset, collate_meshes
-    from meshgpt_model.train.loop import TrainConfig, Trainer
+    from meshgpt_model.train.config import TrainConfig
+    from meshgpt_model.train.loop import Trainer
 
     dataset = MeshTokenDataset(data, augment=True, seed=0)
     cfg = TrainConfig(batch_size=batch_size, grad_accum=1, device="cpu", num_workers=workers)

@@ -1,4 +1,4 @@
-"""Does the training-mode quantizer hand the decoder the vectors it selected? (issue 13, bug 1)
+"""Does the training-mode quantizer hand the decoder the vectors it selected?
 
     python bench/bench_quantizer_fidelity.py [--codes 2048] [--vectors 2000] [--dim 192] [--steps 40]
 

@@ -4,7 +4,7 @@ stored tokens and with online augmentation + re-discretization (the training loa
     python bench/bench_reader.py [TOKENIZED] [--seconds 3] [--json]
 
 Without TOKENIZED it builds one from the bundled sample tree (sample -> decimate -> tokenize).
-Goals (issue 3): >= 50k meshes/s stored, >= 3k meshes/s augmented, per core.
+Goals: >= 50k meshes/s stored, >= 3k meshes/s augmented, per core.
 """
 
 from __future__ import annotations
@@ -17,16 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from common import sample_tokenized
+
 
 def build(tmp: Path) -> Path:
-    from meshgpt_data.decimate.stage import decimate_tree
-    from meshgpt_data.tokenize.stage import tokenize_dataset
-    from meshgpt_data.toolkit.sample import write_sample_tree
-
-    write_sample_tree(tmp / "src", count=3)
-    decimate_tree(tmp / "src", tmp / "dec")
-    tokenize_dataset(tmp / "dec", tmp / "tok")
-    return tmp / "tok"
+    return sample_tokenized(tmp)
 
 
 def rate(fn, n_items: int, seconds: float) -> tuple[float, int]:

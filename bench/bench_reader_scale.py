@@ -24,7 +24,7 @@ Each reports meshes per wall-clock second and per CPU second of the process (the
 a busy machine), every access building a ``TokenizedMesh`` (five array slices) and copying its
 five arrays (so every stored byte is read, memory-mapped or not); shard reads,
 cache hits and the process's peak RSS (``ru_maxrss``), including Python, numpy and zarr.
-Goal (issue 12): peak RSS < 1 GB per process at >= 50k meshes/s stored access.
+Goal: peak RSS < 1 GB per process at >= 50k meshes/s stored access.
 """
 
 from __future__ import annotations

@@ -255,7 +255,7 @@ def sample_targets(m: dict, targets: dict) -> dict:
 def write_soups(out: Path, folder: Path, seed: int = 0, source: str = "codes") -> int:
     """The negative control: one triangle soup per sample of ``source``, with that sample's
     decoded face count (at least 4), every corner uniform in the unit box. Returns the count."""
-    from meshgpt_data.toolkit.export import obj_text
+    from meshgpt_data.mesh.reading import obj_text
 
     manifest = out / f"samples_{source}" / "manifest.jsonl"
     counts = []

@@ -286,7 +286,8 @@ def gpt_run(args) -> None:
     import torch
 
     if args.impl == "ours":
-        from meshgpt_model.nn.gpt import GPT, collate_examples, training_example
+        from meshgpt_model.nn.gpt import GPT
+        from meshgpt_model.nn.sequences import collate_examples, training_example
     else:
         _lucidrains()
     if args.weights != "fp32" and (args.impl != "ours" or args.mode != "sample"):

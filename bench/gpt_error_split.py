@@ -17,7 +17,7 @@ import json
 def main() -> None:
     import torch
 
-    from meshgpt_model.nn.gpt import training_example
+    from meshgpt_model.nn.sequences import training_example
     from meshgpt_model.train.data import MeshTokenDataset, collate_meshes
     from meshgpt_model.train.gpt_run import MeshGPTRun
 

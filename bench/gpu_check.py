@@ -1,4 +1,4 @@
-"""The prepared device check (issue 15): everything the CUDA path needs measured, in one run.
+"""The prepared device check: everything the CUDA path needs measured, in one run.
 
     python bench/gpu_check.py [--quick] [--device auto] [--out check.json]
 
@@ -47,8 +47,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/ helpers
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/ helpers, when imported from elsewhere
+from common import synthetic_meshes, timed_steps  # noqa: E402  (also puts the repository on sys.path)
 
 
 def _sync(device: torch.device) -> None:
@@ -87,55 +87,21 @@ def env(device: torch.device) -> dict:
     return out
 
 
-def synthetic_meshes(n: int, seed: int = 0, small: bool = False) -> list[dict]:
-    """``n`` tori of 200-800 faces (``small``: 32-128) as dataset items (quantized, z-y-x ordered, face adjacency),
-    built with numpy alone: no Blender or dataset files needed on the device machine."""
-    from meshgpt_data.mesh.quantize import face_adjacency, quantize_mesh
-
-    from meshgpt_model.train.data import mesh_item
-
-    rng = np.random.default_rng(seed)
-    items = []
-    for i in range(n):
-        lo, hi = (4, 9) if small else (10, 21)
-        nu, nv = int(rng.integers(lo, hi)), int(rng.integers(lo, hi))  # faces = 2 nu nv <= 800
-        u, v = np.meshgrid(np.arange(nu) * 2 * np.pi / nu, np.arange(nv) * 2 * np.pi / nv, indexing="ij")
-        r = rng.uniform(0.15, 0.3)
-        xyz = np.stack([(0.5 + r * np.cos(v)) * np.cos(u), (0.5 + r * np.cos(v)) * np.sin(u), r * np.sin(v)], -1).reshape(-1, 3)
-        a = np.arange(nu * nv).reshape(nu, nv)
-        b, c, d = np.roll(a, -1, 0), np.roll(a, -1, 1), np.roll(np.roll(a, -1, 0), -1, 1)
-        faces = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
-        qv, qf = quantize_mesh(xyz, faces)
-        items.append(mesh_item(qv, qf, face_adjacency(qf), i))
-    return items
-
-
 def _train_steps(model, loss_fn, device, precision, steps, lr=1e-4):
     """``steps`` AdamW steps (the first untimed) -> (seconds per timed step list, last loss)."""
-    from meshgpt_model.train.loop import autocast, build_optimizer, TrainConfig
+    from meshgpt_model.train.config import TrainConfig
+    from meshgpt_model.train.device import autocast
+    from meshgpt_model.train.optim import build_optimizer
 
     opt = build_optimizer(model, TrainConfig(lr=lr), device)
-    amp = autocast(device, precision)
-    times, loss = [], float("nan")
-    for i in range(steps + 1):
-        _sync(device)
-        t = time.perf_counter()
-        with amp:
-            loss_t = loss_fn(model)
-        opt.zero_grad(set_to_none=True)
-        loss_t.backward()
-        opt.step()
-        _sync(device)
-        if i:
-            times.append(time.perf_counter() - t)
-        loss = float(loss_t.detach())
+    _, times, loss = timed_steps(model, loss_fn, opt, device, steps, warmup=1, autocast=autocast(device, precision))
     return times, loss
 
 
 def autoencoder(device: torch.device, quick: bool) -> dict:
     from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
     from meshgpt_model.train.data import collate_meshes
-    from meshgpt_model.train.loop import enable_tf32
+    from meshgpt_model.train.device import enable_tf32
 
     preset = "tiny" if quick else "paper"
     batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in collate_meshes(synthetic_meshes(8, small=quick)).items()}
@@ -160,7 +126,7 @@ def gpt(device: torch.device, quick: bool, budget_s: float, compile: bool = True
     """Training steps of the paper GPT (``fine_layers`` > 0: the hierarchical GPT on the same
     sizes, its trunk over faces), as ``train gpt`` runs them (``logits=False``)."""
     from meshgpt_model.nn.gpt import GPT, GPTConfig
-    from meshgpt_model.train.loop import compile_unavailable, enable_tf32, peak_flops, resolve_precision
+    from meshgpt_model.train.device import compile_unavailable, enable_tf32, peak_flops, resolve_precision
 
     preset = "tiny" if quick else "paper"
     config = GPTConfig.preset(preset).with_fine_layers(fine_layers)
@@ -221,7 +187,7 @@ def syncs(device: torch.device, quick: bool, work: Path) -> dict:
     from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
     from meshgpt_model.nn.gpt import GPTConfig
     from meshgpt_model.train.gpt_run import MeshGPTRun
-    from meshgpt_model.train.loop import train_config
+    from meshgpt_model.train.config import train_config
     from meshgpt_model.train.syncs import trainer_syncs
 
     preset = "tiny" if quick else "paper"
@@ -250,7 +216,7 @@ def sampling(device: torch.device, quick: bool) -> dict:
     (``batch_1``, ``batch_32``), then bf16 weights (``GPT.load(dtype=bf16)``, what ``sample``
     does under bf16, the CUDA default: ``bf16_weights``)."""
     from meshgpt_model.nn.gpt import GPT, GPTConfig
-    from meshgpt_model.train.loop import autocast, resolve_precision
+    from meshgpt_model.train.device import autocast, resolve_precision
 
     preset = "tiny" if quick else "paper"
     config = GPTConfig.preset(preset)
@@ -352,7 +318,8 @@ def resume(device: torch.device, work: Path) -> dict:
 
     from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
     from meshgpt_model.train.data import collate_meshes
-    from meshgpt_model.train.loop import Trainer, train_config
+    from meshgpt_model.train.config import train_config
+    from meshgpt_model.train.loop import Trainer
 
     items = synthetic_meshes(6, seed=1, small=True)
     config = AutoencoderConfig.preset("tiny")
@@ -383,7 +350,7 @@ def main() -> None:
     parser.add_argument("--skip-compile", action="store_true", help="Leave out the compiled GPT (compiling takes about a minute on 2 CPU cores).")
     parser.add_argument("--only", default="", help="Comma-separated sections to run (default: all).")
     args = parser.parse_args()
-    from meshgpt_model.train.loop import resolve_device
+    from meshgpt_model.train.device import resolve_device
 
     device = resolve_device(args.device)
     if device.type == "cpu":

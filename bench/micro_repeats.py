@@ -83,7 +83,8 @@ def main() -> None:
     from meshgpt_data.mesh.quantize import dequantize
     from meshgpt_data.mesh.structure import soup_structure
     from meshgpt_model.train.data import MeshTokenDataset, collate_meshes
-    from meshgpt_model.train.gpt_run import MeshGPTRun, decode_tokens
+    from meshgpt_model.inference.sample import decode_tokens
+    from meshgpt_model.train.gpt_run import MeshGPTRun
 
     model = MeshGPTRun.load(args.run, torch.device("cpu"))
     if model.gpt.config.tokens != "codes":

@@ -39,8 +39,9 @@ def main() -> None:
     from meshgpt_data.formats.tokenized import TokenizedDataset
     from meshgpt_data.mesh.quantize import dequantize
     from meshgpt_model.nn.autoencoder import AutoencoderConfig, MeshAutoencoder
-    from meshgpt_model.nn.gpt import GPT, GPTConfig, collate_examples, training_example
-    from meshgpt_model.train.autoencoder_run import soup_to_mesh
+    from meshgpt_model.nn.gpt import GPT, GPTConfig
+    from meshgpt_model.nn.sequences import collate_examples, training_example
+    from meshgpt_data.mesh.structure import soup_to_mesh
     from meshgpt_model.train.data import collate_meshes, mesh_item
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -61,18 +61,31 @@ def export(args) -> None:
     print(json.dumps({"meshes": n, "levels": int(data.levels), "out": str(args.out)}))
 
 
-#: The peer at the micro benchmark's size: the widths, depths and codebook of our ``micro``
-#: autoencoder and GPT presets (meshgpt_model/nn/autoencoder.py, meshgpt_model/nn/gpt.py); every
-#: other choice is meshgpt-pytorch's default (2 quantizers per vertex, residual LFQ, gateloop
-#: layers, its hierarchical coarse/fine transformer, its embeddings of area, normal and angle).
-MICRO_AUTOENCODER = {"dim_codebook": 32, "codebook_size": 1024, "encoder_dims_through_depth": (192, 192, 96),
-                     "decoder_dims_through_depth": (128, 128, 128, 128)}
-MICRO_TRANSFORMER = {"dim": 128, "attn_depth": 4, "attn_heads": 4, "attn_dim_head": 32}
-#: meshgpt-pytorch's trainers' defaults (MeshAutoencoderTrainer, MeshTransformerTrainer), with
-#: our micro presets' batch sizes and warm-up (its 1,000 warm-up steps are a large share of a
-#: budget of minutes).
-MICRO_TRAINING = {"autoencoder": {"lr": 1e-4, "weight_decay": 0.0, "max_grad_norm": None, "batch_size": 32},
-                  "transformer": {"lr": 2e-4, "weight_decay": 0.0, "max_grad_norm": 0.5, "batch_size": 8}}
+def micro_sizes() -> tuple[dict, dict, dict]:
+    """The peer at the micro benchmark's size: the widths, depths, codebook and batch sizes of
+    our ``micro`` presets (:mod:`meshgpt_model.presets`, plain values, read without torch), as
+    meshgpt-pytorch's ``MeshAutoencoder`` and ``MeshTransformer`` arguments, and the training
+    settings; every other choice is meshgpt-pytorch's default (2 quantizers per vertex, residual
+    LFQ, gateloop layers, its hierarchical coarse/fine transformer, its embeddings of area,
+    normal and angle) and its trainers' learning rates, weight decay and clipping
+    (``MeshAutoencoderTrainer``, ``MeshTransformerTrainer``)."""
+    sys.path.insert(0, str(ROOT))
+    from meshgpt_model import presets
+
+    ae, gpt = presets.fields("autoencoder", "micro"), presets.fields("gpt", "micro")
+    autoencoder = {"dim_codebook": ae["code_dim"], "codebook_size": ae["codebook_size"],
+                   "encoder_dims_through_depth": tuple(ae["encoder_widths"]),
+                   "decoder_dims_through_depth": tuple(ae["decoder_widths"])}
+    transformer = {"dim": gpt["n_embd"], "attn_depth": gpt["n_layer"], "attn_heads": gpt["n_head"],
+                   "attn_dim_head": gpt["n_embd"] // gpt["n_head"]}
+    training = {"autoencoder": {"lr": 1e-4, "weight_decay": 0.0, "max_grad_norm": None,
+                                "batch_size": presets.train_fields("autoencoder", "micro")["batch_size"]},
+                "transformer": {"lr": 2e-4, "weight_decay": 0.0, "max_grad_norm": 0.5,
+                                "batch_size": presets.train_fields("gpt", "micro")["batch_size"]}}
+    return autoencoder, transformer, training
+
+
+#: Warm-up steps of both (its 1,000 are a large share of a budget of minutes).
 WARMUP_STEPS = 100
 
 
@@ -247,6 +260,7 @@ def train(args) -> None:
 
     torch.set_num_threads(args.threads)
     mp = _lucidrains()
+    micro_autoencoder, micro_transformer, micro_training = micro_sizes()
     items, _, levels = _items(args.items)
     test, _, _ = _items(args.test) if args.test else ([], None, levels)
     max_faces = max(len(i["faces"]) for i in items + test)
@@ -255,16 +269,16 @@ def train(args) -> None:
     torch.manual_seed(args.seed)
     report = {"meshgpt_pytorch": _version(), "torch": torch.__version__, "threads": args.threads, "levels": levels,
               "train_meshes": len(items), "test_meshes": len(test), "seed": args.seed,
-              "autoencoder_config": MICRO_AUTOENCODER, "transformer_config": MICRO_TRANSFORMER}
-    ae = mp.MeshAutoencoder(num_discrete_coors=levels, **MICRO_AUTOENCODER)
-    report["autoencoder"] = _fit(ae, items, args.ae_minutes, MICRO_TRAINING["autoencoder"], rng, "autoencoder")
+              "autoencoder_config": micro_autoencoder, "transformer_config": micro_transformer}
+    ae = mp.MeshAutoencoder(num_discrete_coors=levels, **micro_autoencoder)
+    report["autoencoder"] = _fit(ae, items, args.ae_minutes, micro_training["autoencoder"], rng, "autoencoder")
     torch.save(ae.state_dict(), args.out / "autoencoder.pt")
     if test:
         report["autoencoder"]["test_triangle_accuracy"] = _triangle_accuracy(ae, test, levels)
     report["autoencoder"]["train_triangle_accuracy"] = _triangle_accuracy(ae, items[: max(16, len(test))], levels)
     tokens_per_face = 3 * ae.num_quantizers
-    transformer = mp.MeshTransformer(ae, max_seq_len=tokens_per_face * (max_faces + 1), **MICRO_TRANSFORMER)
-    report["transformer"] = _fit(transformer, items, args.gpt_minutes, MICRO_TRAINING["transformer"], rng, "transformer")
+    transformer = mp.MeshTransformer(ae, max_seq_len=tokens_per_face * (max_faces + 1), **micro_transformer)
+    report["transformer"] = _fit(transformer, items, args.gpt_minutes, micro_training["transformer"], rng, "transformer")
     torch.save(transformer.state_dict(), args.out / "transformer.pt")
     t = time.perf_counter()
     samples = _sample(transformer, args.num, args.batch_size, levels, max_faces, args.seed)
@@ -278,7 +292,7 @@ def train(args) -> None:
 def write_samples(args) -> None:
     """The peer's samples as `meshgpt-model sample` writes ours (this project's environment)."""
     sys.path.insert(0, str(ROOT))
-    from meshgpt_model.train.peer import write_peer_samples
+    from meshgpt_model.inference.peer import write_peer_samples
 
     z = np.load(args.samples)
     off = z["offsets"]

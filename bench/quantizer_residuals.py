@@ -1,5 +1,5 @@
 """How much of the encoder's vertex features a trained autoencoder's quantizer leaves unquantized,
-level by level, over a split (README "Choosing the tiny preset", second round):
+level by level, over a split (docs/tiny_preset.md, second round):
 
     python bench/quantizer_residuals.py RUN --data runs/mini/tokenized [--split train]
 

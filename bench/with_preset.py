@@ -5,30 +5,28 @@ without a CLI option for every field:
         train autoencoder --data DATA --out RUN --preset micro --time-limit 10
 
 The JSON maps a model (``autoencoder``, ``gpt``, ``train_autoencoder``, ``train_gpt``) to the
-fields of preset NAME to replace (``dataclasses.replace``); everything after ``--`` is the CLI's.
+fields of preset NAME to replace (in :mod:`meshgpt_model.presets`); everything after ``--`` is the CLI's.
 A GPT trained on such an autoencoder reads its vocabulary from the autoencoder's saved config,
 so sampling and evaluation need no patch.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 
 
 def patch(changes: dict, preset: str) -> None:
-    from meshgpt_model.nn import autoencoder, gpt
-    from meshgpt_model.train import loop
+    from meshgpt_model import presets
 
     for model, fields in changes.items():
         if model == "autoencoder":
-            autoencoder.PRESETS[preset] = dataclasses.replace(autoencoder.PRESETS[preset], **fields)
+            presets.AUTOENCODER[preset] = {**presets.AUTOENCODER[preset], **fields}
         elif model == "gpt":
-            gpt.PRESETS[preset] = dataclasses.replace(gpt.PRESETS[preset], **fields)
+            presets.GPT[preset] = {**presets.GPT[preset], **fields}
         elif model in ("train_autoencoder", "train_gpt"):
             key = (model.split("_", 1)[1], preset)
-            loop.TRAIN_PRESETS[key] = {**loop.TRAIN_PRESETS[key], **fields}
+            presets.TRAIN[key] = {**presets.TRAIN[key], **fields}
         else:
             raise SystemExit(f"unknown model {model!r}: autoencoder, gpt, train_autoencoder or train_gpt")
 

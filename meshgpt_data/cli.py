@@ -15,8 +15,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .toolkit.cli_help import App, add_version_option, counted, replaceable_output
-from .toolkit.signals import Terminated, sigterm_stops
+from .formats.spec import MAX_FACES
+from .console.app import App, add_version_option, counted, replaceable_output
+from .console.signals import Terminated, sigterm_stops
 
 app = App(name="meshgpt-data", pretty_exceptions_enable=False, add_completion=True)
 add_version_option(app, "meshgpt-data", "Prepare ShapeNet-style mesh collections for MeshGPT: sample data, planar "
@@ -188,7 +189,7 @@ def decimate(
     ] = None,
     limit: Annotated[int, typer.Option(min=0, help="Process only N models, spread over the categories (0: all).")] = 0,
     delta: Annotated[float, typer.Option(help="Hausdorff threshold, canonical units (longest side 1).")] = 0.01,
-    max_faces: Annotated[int, typer.Option(min=1, help="Keep a model only if its selected variant has at most this many faces.")] = 800,
+    max_faces: Annotated[int, typer.Option(min=1, help="Keep a model only if its selected variant has at most this many faces.")] = MAX_FACES,
     angles: Annotated[str, typer.Option(help="Dissolve angles in degrees: a range '1-60', a list '1,5,10', or both.")] = "1-60",
     up_axis: Annotated[Literal["x", "y", "z"], typer.Option(help="Vertical axis of the source files (ShapeNet: y); it becomes z.")] = "y",
     delimit: Annotated[str, typer.Option(metavar="<none|normal|...>", help="Blender dissolve delimit: none (default, the Decimate modifier's) or normal, which stops at edges of inconsistent winding; also material, seam, sharp, uv, comma-separated.")] = "none",
@@ -223,7 +224,7 @@ def decimate(
     from .decimate.config import DecimateConfig
     from .decimate.discovery import DiscoveryError
     from .decimate.stage import DecimateError, decimate_tree
-    from .toolkit.progress import make_progress
+    from .console.progress import make_progress
 
     try:
         config = DecimateConfig(
@@ -283,7 +284,7 @@ def _decimate_plan(src, out, config, workers, retry, sample, as_json, progress, 
     """``decimate --plan``: what a run would do, and what it would cost; writes nothing."""
     from .decimate.discovery import DiscoveryError
     from .decimate.stage import DecimateError, plan_tree
-    from .toolkit.progress import LineProgress, duration, plan_text
+    from .console.progress import LineProgress, duration, plan_text
 
     hook = LineProgress(err, log_every, "plan") if progress else None
     try:
@@ -331,7 +332,7 @@ def tokenize(
     src: Annotated[Path, typer.Argument(exists=True, file_okay=False, metavar="SRC", help="A dataset written by decimate.")] = Path("data/decimated"),
     out: Annotated[Path, typer.Option(help="Tokenized dataset directory to write (or resume).")] = Path("data/tokenized"),
     levels: Annotated[int, typer.Option(min=2, max=65536, help="Discretization levels per axis (128 = 7 bits).")] = 128,
-    max_faces: Annotated[int, typer.Option(min=1, help="Reject meshes with more faces after discretization.")] = 800,
+    max_faces: Annotated[int, typer.Option(min=1, help="Reject meshes with more faces after discretization.")] = MAX_FACES,
     test_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="Test share of the fine-tuning categories (paper: 0.1).")] = 0.1,
     split_seed: Annotated[int, typer.Option(help="Seed of the id hash that assigns splits.")] = 0,
     finetune_category: Annotated[
@@ -351,7 +352,7 @@ def tokenize(
     flips."""
     from .formats.spec import FormatError
     from .tokenize.stage import FINETUNE_SYNSETS, TokenizeConfig, TokenizeError, tokenize_dataset
-    from .toolkit.progress import make_progress
+    from .console.progress import make_progress
 
     drop = () if drop_faces.strip().lower() in ("", "none") else tuple(
         w.strip().lower().replace("-", "_") for w in drop_faces.split(",") if w.strip()

@@ -15,10 +15,15 @@ from typing import Annotated, Literal, Optional
 
 import typer
 
-from meshgpt_data.toolkit.cli_help import App, add_version_option, counted, replaceable_output
-from meshgpt_data.toolkit.signals import sigterm_stops
+from meshgpt_data.console.app import App, add_version_option, counted, replaceable_output
+from meshgpt_data.console.signals import sigterm_stops
 
+from . import presets
 from .nn.vertex_decoding import DEFAULT_RULE, RULES
+
+#: The ``--preset`` choices (:mod:`meshgpt_model.presets`).
+AUTOENCODER_PRESETS = presets.names("autoencoder")
+GPT_PRESETS = presets.names("gpt")
 
 app = App(name="meshgpt-model", add_completion=True)
 add_version_option(app, "meshgpt-model", "Train and use MeshGPT models on datasets written by meshgpt-data.")
@@ -99,7 +104,7 @@ MergeOpt = Annotated[float, typer.Option(min=0.0, metavar="FRACTION", help="Merg
 
 
 def _train_config(model: str, preset: str, **options):
-    from .train.loop import train_config
+    from .train.config import train_config
 
     try:
         return train_config(model, preset, **options)
@@ -130,7 +135,7 @@ def _run_length(max_steps, epochs, time_limit, eval_every) -> dict:
 
 def _report(trainer) -> None:
     """Final figures on stderr; exit 128 + signal number after a SIGINT / SIGTERM."""
-    from .train.progress import duration
+    from meshgpt_data.console.progress import duration
 
     if not trainer.dist.main:
         return
@@ -161,11 +166,19 @@ BeamOpt = Annotated[int, typer.Option(min=0, help="0 (default): plain sampling. 
 LengthPenaltyOpt = Annotated[Optional[float], typer.Option(min=0.0, help="Beam search: rank finished beams by log-probability / length^a (0: likeliest, favours short meshes; 1: mean per token). Default: the authors' rule (a beam ends when END is the step's best candidate).")]
 
 
+#: The options both train commands share (the run's directory, seed and log), beside the
+#: optimiser and run-length options above.
+RunOutOpt = Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, train_config.json.")]
+SeedOpt = Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")]
+CheckpointEveryOpt = Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")]
+LogEveryOpt = Annotated[int, typer.Option(min=1, help="Steps between metrics.csv rows.")]
+
+
 @train_app.command("autoencoder")
 def train_autoencoder_cmd(
     data: DataOpt,
-    out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, train_config.json.")],
-    preset: Annotated[Literal["tiny", "micro", "paper"], typer.Option(help="tiny: learns on a CPU in minutes; micro: the micro benchmark's (1,024 codes); paper: the paper's sizes.")] = "tiny",
+    out: RunOutOpt,
+    preset: Annotated[Literal[AUTOENCODER_PRESETS], typer.Option(help="tiny: learns on a CPU in minutes; micro: the micro benchmark's (1,024 codes); paper: the paper's sizes.")] = "tiny",
     max_steps: MaxStepsOpt = None,
     epochs: EpochsOpt = None,
     time_limit: TimeLimitOpt = None,
@@ -184,10 +197,10 @@ def train_autoencoder_cmd(
     precision: PrecisionOpt = "auto",
     compile: CompileOpt = False,
     workers: WorkersOpt = 0,
-    seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
+    seed: SeedOpt = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation: scale, shift, decimation variants.")] = True,
-    checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
-    log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics.csv rows.")] = 10,
+    checkpoint_every: CheckpointEveryOpt = 500,
+    log_every: LogEveryOpt = 10,
     eval_every: EvalEveryOpt = 0,
     evaluate: EvaluateOpt = True,
     resume: ResumeOpt = False,
@@ -228,9 +241,9 @@ def train_autoencoder_cmd(
 @train_app.command("gpt")
 def train_gpt_cmd(
     data: DataOpt,
-    out: Annotated[Path, typer.Option(help="Run directory: checkpoint/, metrics.csv, train_config.json.")],
+    out: RunOutOpt,
     autoencoder: Annotated[Optional[Path], typer.Option(exists=True, file_okay=False, help="A trained autoencoder run (frozen; its codes are the tokens). Not needed with --tokens coordinates.")] = None,
-    preset: Annotated[Literal["tiny", "micro", "paper", "paper-800"], typer.Option(help="tiny: a CPU; micro: the micro benchmark's (at most 96 faces); paper: 24 layers, 16 heads, 768 wide, context 4608 (at most 767 faces); paper-800: context 4802 (800 faces).")] = "tiny",
+    preset: Annotated[Literal[GPT_PRESETS], typer.Option(help="tiny: a CPU; micro: the micro benchmark's (at most 96 faces); paper: 24 layers, 16 heads, 768 wide, context 4608 (at most 767 faces); paper-800: context 4802 (800 faces).")] = "tiny",
     tokens: Annotated[Literal["codes", "coordinates"], typer.Option(help="codes (the paper) or coordinates (the naive baseline of 9 tokens per face).")] = "codes",
     category: Annotated[Optional[list[str]], typer.Option("--categories", metavar="NAME", help="Only these categories, for fine-tuning (repeatable).")] = None,
     init_from: Annotated[Optional[Path], typer.Option(exists=True, file_okay=False, help="Start from this GPT run's weights (pretrain, then fine-tune).")] = None,
@@ -248,14 +261,14 @@ def train_gpt_cmd(
     precision: PrecisionOpt = "auto",
     compile: CompileOpt = False,
     workers: WorkersOpt = 0,
-    seed: Annotated[int, typer.Option(help="Seed of weights, data order and augmentation.")] = 0,
+    seed: SeedOpt = 0,
     augment: Annotated[bool, typer.Option(help="Online augmentation before encoding.")] = True,
     augment_draws: Annotated[int, typer.Option(min=0, help="Cycle this many augmentations per mesh and encode each once (later epochs read cached codes); 0: a fresh augmentation every epoch.")] = 0,
     fine_layers: Annotated[Optional[int], typer.Option(min=0, help="0: the paper's flat GPT. N > 0: hierarchical (not the paper's): the preset's layers run over one token per face, N more over each face's tokens. Default: the preset's (flat for every preset).")] = None,
     code_inputs: Annotated[Optional[Literal["codebook", "learned", "both"]], typer.Option(help="What the GPT reads for a code: codebook (its frozen embedding, projected: the paper's), learned (a learned row per code: the paper's w/o Encoder Features ablation) or both, summed. Default: the preset's (micro: both; the others: codebook).")] = None,
     activation_checkpointing: Annotated[bool, typer.Option(help="Recompute each transformer block's activations in the backward pass instead of keeping them: less memory for the paper-size GPT for one more forward pass of each block per step; the same updates.")] = False,
-    checkpoint_every: Annotated[int, typer.Option(min=1, help="Steps between checkpoints.")] = 500,
-    log_every: Annotated[int, typer.Option(min=1, help="Steps between metrics.csv rows.")] = 10,
+    checkpoint_every: CheckpointEveryOpt = 500,
+    log_every: LogEveryOpt = 10,
     eval_every: EvalEveryOpt = 0,
     evaluate: EvaluateOpt = True,
     resume: ResumeOpt = False,
@@ -363,16 +376,17 @@ def sample(
     """
     _require(run, "gpt", "sample")
     _samples_out(out, overwrite)
-    from .train.gpt_run import SamplingStopped, sample_meshes
+    from .inference.sample import SampleOptions, SamplingStopped, sample_meshes
 
+    options = SampleOptions(num=num, temperature=temperature, top_k=top_k, top_p=top_p, beam=beam, seed=seed,
+                            device=device, batch_size=batch_size, merge_distance=merge_distance, max_faces=max_faces,
+                            precision=precision, compile=compile, length_penalty=length_penalty,
+                            prompt_from=prompt_from, prompt_faces=prompt_faces, progress=progress,
+                            progress_every=progress_every, decode=decode, distinct_faces=distinct_faces,
+                            near_repeats=near_repeats)
     try:
         with sigterm_stops():
-            records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, batch_size,
-                                    merge_distance=merge_distance, max_faces=max_faces,
-                                    precision=precision, compile=compile, length_penalty=length_penalty,
-                                    prompt_from=prompt_from, prompt_faces=prompt_faces, progress=progress,
-                                    progress_every=progress_every, decode=decode,
-                                    distinct_faces=distinct_faces, near_repeats=near_repeats)
+            records = sample_meshes(run, out, options)
     except SamplingStopped as e:
         _stopped_sampling(e, "mesh")
     except KeyboardInterrupt as e:  # before the first mesh started (loading the model)
@@ -414,16 +428,18 @@ def complete(
     """
     _require(run, "gpt", "complete")
     _samples_out(out, overwrite)
-    from .train.gpt_run import SamplingStopped, partial_prefix, sample_meshes
+    from .inference.prompts import partial_prefix
+    from .inference.sample import SampleOptions, SamplingStopped, sample_meshes
 
+    options = SampleOptions(num=num, temperature=temperature, top_k=top_k, top_p=top_p, beam=beam, seed=seed,
+                            device=device, stem="completion", merge_distance=merge_distance, max_faces=max_faces,
+                            precision=precision, length_penalty=length_penalty, progress=progress,
+                            progress_every=progress_every, decode=decode, distinct_faces=distinct_faces,
+                            near_repeats=near_repeats)
     try:
         with sigterm_stops():
             prefix = partial_prefix(run, partial, up_axis=up_axis, device=device)
-            records = sample_meshes(run, out, num, temperature, top_k, top_p, beam, seed, device, prefix=prefix,
-                                    stem="completion", merge_distance=merge_distance, max_faces=max_faces,
-                                    precision=precision, length_penalty=length_penalty, progress=progress,
-                                    progress_every=progress_every, decode=decode,
-                                    distinct_faces=distinct_faces, near_repeats=near_repeats)
+            records = sample_meshes(run, out, options, prefix=prefix)
     except SamplingStopped as e:
         _stopped_sampling(e, "completion")
     except KeyboardInterrupt as e:  # before the first completion started

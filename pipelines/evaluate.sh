@@ -12,7 +12,7 @@
 # renders/{generated,reference}/ and fid.json. Rerunning re-samples but resumes the renders.
 #
 # The paper's scale (1000+ samples per category) wants a GPU for sampling and the Chamfer pass
-# (see README, "Benchmarks"); rendering is CPU Cycles (about 0.8 s per view at 256 px on 2 cores).
+# (docs/benchmarks.md); rendering is CPU Cycles (about 0.8 s per view at 256 px on 2 cores).
 set -euo pipefail
 run="$1"; data="$2"; out="$3"; weights="${4:-}"; num="${5:-100}"; category="${6:-}"
 cat_args=()

@@ -20,7 +20,7 @@
 # Expected cost (a PROJECTION, not a measurement: no GPU run of this recipe has been made here):
 # the paper reports the autoencoder at ~2 days on 2 A100 (~96 A100-hours) and the GPT at ~5 days
 # on 4 A100 (~480 A100-hours). From throughputs measured in this repository on a 2-core CPU
-# (README "Benchmarks": paper autoencoder 466 faces/s, paper GPT 102 tokens/s) the same work takes
+# (docs/benchmarks.md: paper autoencoder 466 faces/s, paper GPT 102 tokens/s) the same work takes
 # ~1,000x longer on that CPU; measure the GPU you have with
 #   python bench/bench_autoencoder.py throughput --presets paper --device cuda
 #   python bench/bench_gpt.py --device cuda

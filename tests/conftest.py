@@ -2,6 +2,7 @@
 
 import bpy  # noqa: F401  (must precede any pymeshlab import in this process)
 import shutil
+import sys
 from pathlib import Path
 
 import pymeshlab
@@ -22,6 +23,11 @@ def pytest_collection_modifyitems(config, items):
 
 
 PYMESHLAB_MESHES = Path(pymeshlab.__file__).parent / "tests" / "sample_meshes"
+
+# The helper modules beside this file (faults.py, train_helpers.py) import by name from the
+# test folders below it (tests/data, tests/model, ...), as this module does.
+if str(Path(__file__).parent) not in sys.path:
+    sys.path.insert(0, str(Path(__file__).parent))
 #: Real meshes shipped in pymeshlab's wheel, small enough for a test run (cube, bone, cow).
 REAL_MESHES = ["cube.obj", "bone.ply", "cow.obj"]
 
@@ -43,7 +49,7 @@ def small_config() -> DecimateConfig:
     """Paper settings, except for shards of three models (a run writes several) and a sweep of
     12 of the 60 angles (the mini benchmark's, ``pipelines/mini_meshgpt.sh``): the plumbing tests
     that decimate the sample tree again and again take 2.5x less time; the full sweep is
-    tested on the real meshes (tests/test_process.py)."""
+    tested on the real meshes (tests/data/test_process.py)."""
     return DecimateConfig(shard_size=3, timeout=120, angles=SMALL_SWEEP)
 
 
@@ -111,7 +117,7 @@ def tokenized(decimated, tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def one_thread():
     """Tiny models gain nothing from intra-op threads; on a busy machine waiting OpenMP threads
-    make sampling many times slower (see tests/test_gpt.py). Modules opt in with
+    make sampling many times slower (see tests/model/test_gpt.py). Modules opt in with
     ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
     import torch
 

@@ -85,9 +85,7 @@ import contextlib
 import json
 import math
 import os
-import sys
 import tempfile
-import time
 from collections.abc import Callable, Iterable
 from pathlib import Path, PurePosixPath
 from types import TracebackType
@@ -98,6 +96,7 @@ import numpy as np
 from mathutils import Vector
 from PIL import Image
 
+from ..console.progress import task_progress
 from ..mesh.geometry import (
     GeometryError,
     remove_unreferenced_vertices,
@@ -111,6 +110,7 @@ from .grid import (
     _render_quietly,
     _stdout_to_stderr,
     configure_output,
+    deterministic_cycles,
     render_engine,
 )
 
@@ -372,22 +372,11 @@ class ViewRenderer:
         shading.show_object_outline = False
 
     def _setup_cycles(self, material) -> None:
-        cycles = self.scene.cycles
-        cycles.device = "CPU"
-        cycles.samples = self.samples
-        cycles.use_adaptive_sampling = False
-        cycles.use_denoising = False
-        cycles.seed = CYCLES_SEED
-        cycles.use_animated_seed = False
-        # a metal needs glossy bounces only: one to see the world, more for self-reflection
-        cycles.max_bounces = 4
-        cycles.glossy_bounces = 3
-        cycles.diffuse_bounces = 0
-        cycles.transmission_bounces = 0
-        cycles.volume_bounces = 0
-        cycles.transparent_max_bounces = 0
-        cycles.sample_clamp_indirect = 4.0  # rare bright self-reflection paths: no fireflies
-        cycles.pixel_filter_type = "BLACKMAN_HARRIS"
+        # a metal needs glossy bounces only: one to see the world, more for self-reflection; the
+        # indirect clamp keeps rare bright self-reflection paths from leaving fireflies
+        deterministic_cycles(self.scene, self.samples, CYCLES_SEED, max_bounces=4, glossy_bounces=3, diffuse_bounces=0,
+                             transmission_bounces=0, volume_bounces=0, transparent_max_bounces=0,
+                             sample_clamp_indirect=4.0)
 
         material.use_nodes = True
         bsdf = material.node_tree.nodes["Principled BSDF"]
@@ -642,82 +631,9 @@ def _write_json(path: Path, data: Any) -> None:
     _write_atomic(path, lambda f: f.write(text.encode("utf-8")))
 
 
-class _Progress:
-    """A rich progress bar on stderr on a terminal; elsewhere (a log) a line when rendering starts,
-    one every :attr:`EVERY` seconds as meshes finish, and one at the end; or nothing."""
-
-    #: Seconds between progress lines without a terminal.
-    EVERY = 30.0
-
-    def __init__(self, enabled: bool, total: int | None):
-        self.bar = None
-        self.lines = None
-        if not enabled:
-            return
-        from rich.console import Console
-
-        if not Console(stderr=True).is_terminal:
-            self.lines = {"total": total, "done": 0, "counts": {}, "started": time.monotonic(), "last": 0.0}
-            return
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        self.bar = Progress(
-            TextColumn("[bold]render"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn(
-                "rendered [green]{task.fields[rendered]}[/] skipped {task.fields[skipped]} "
-                "failed [red]{task.fields[failed]}[/]"
-            ),
-            TimeElapsedColumn(),
-            TextColumn("eta"),
-            TimeRemainingColumn(),
-            console=Console(stderr=True),
-            transient=False,
-        )
-        self.task = self.bar.add_task("render", total=total, rendered=0, skipped=0, failed=0)
-
-    def __enter__(self) -> Self:
-        if self.bar is not None:
-            self.bar.start()
-        if self.lines is not None:
-            self._line()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self.bar is not None:
-            self.bar.stop()
-        if self.lines is not None and exc[0] is None:
-            self._line()
-
-    def _line(self) -> None:
-        state = self.lines
-        elapsed = time.monotonic() - state["started"]
-        total, done = state["total"], state["done"]
-        text = f"render: {done:,}" + (f"/{total:,} meshes" if total else " meshes")
-        if total and 0 < done < total:
-            left = elapsed * (total - done) / done
-            text += f", eta {int(left // 60)}m{int(left % 60):02d}s"
-        text += "".join(f", {k} {v:,}" for k, v in state["counts"].items())
-        sys.stderr.write(text + f" [{int(elapsed // 60)}m{int(elapsed % 60):02d}s]\n")
-        sys.stderr.flush()
-        state["last"] = time.monotonic()
-
-    def update(self, counts: dict[str, int]) -> None:
-        if self.bar is not None:
-            self.bar.update(self.task, advance=1, **counts)
-        if self.lines is not None:
-            self.lines["done"] += 1
-            self.lines["counts"] = dict(counts)
-            if time.monotonic() - self.lines["last"] >= self.EVERY:
-                self._line()
+#: The render bar's counts of rendered, skipped (already there) and failed meshes.
+RENDER_COUNTS = ("rendered [green]{task.fields[rendered]}[/] skipped {task.fields[skipped]} "
+                 "failed [red]{task.fields[failed]}[/]")
 
 
 def _load(item: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -809,8 +725,9 @@ def render_folder(
         _write_json(manifest_path, {"settings": settings, "counts": None, "complete": False})
         with (
             open(out / FAILURES_NAME, "w", encoding="utf-8") as failures,
-            _Progress(progress, total) as bar,
+            task_progress(progress, description="render", fields=RENDER_COUNTS) as bar,
         ):
+            task = bar.add_task("render", total=total, **counts)
 
             def fail(name: str, reason: str, detail: str) -> None:
                 line = {"name": name, "reason": reason, "detail": detail}
@@ -828,13 +745,13 @@ def render_folder(
                         raise ValueError(f"mesh name {name!r} is reserved")
                 except ValueError as e:
                     fail(str(raw), "bad_name", str(e))
-                    bar.update(counts)
+                    bar.update(task, advance=1, **counts)
                     continue
                 seen.add(name)
                 paths = _view_paths(out / name)
                 if not overwrite and all(p.is_file() for p in paths):
                     counts["skipped"] += 1
-                    bar.update(counts)
+                    bar.update(task, advance=1, **counts)
                     continue
                 images, failed = _try_render(renderer, item)
                 if failed is not None:
@@ -843,13 +760,13 @@ def render_folder(
                     for path in paths:
                         path.unlink(missing_ok=True)
                     fail(name, *failed)
-                    bar.update(counts)
+                    bar.update(task, advance=1, **counts)
                     continue
                 paths[0].parent.mkdir(parents=True, exist_ok=True)
                 for path, image in zip(paths, images):
                     _write_png(path, image)
                 counts["rendered"] += 1
-                bar.update(counts)
+                bar.update(task, advance=1, **counts)
     counts = {"total": sum(counts.values()), **counts}
     manifest = {"settings": settings, "counts": counts, "complete": True}
     _write_json(manifest_path, manifest)

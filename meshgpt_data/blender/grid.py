@@ -175,6 +175,22 @@ def _probe_workbench(timeout: float = 180.0) -> bool:
         return done.returncode == 0 and os.path.exists(target)
 
 
+def deterministic_cycles(scene, samples: int, seed: int, **bounces) -> None:
+    """Set ``scene`` to render with Cycles on the CPU the same way every time: ``samples`` per
+    pixel, no adaptive sampling, no denoiser, a fixed ``seed`` (not animated), the Blackman-Harris
+    pixel filter, and the bounce limits given (``max_bounces=2, glossy_bounces=0, ...``)."""
+    cycles = scene.cycles
+    cycles.device = "CPU"
+    cycles.samples = samples
+    cycles.use_adaptive_sampling = False
+    cycles.use_denoising = False
+    cycles.seed = seed
+    cycles.use_animated_seed = False
+    cycles.pixel_filter_type = "BLACKMAN_HARRIS"
+    for name, value in bounces.items():
+        setattr(cycles, name, value)
+
+
 def render_engine(engine: str = "auto") -> str:
     """The Blender engine identifier that rendering uses: ``BLENDER_WORKBENCH`` or ``CYCLES``.
 
@@ -467,18 +483,8 @@ class _Scene:
             shading.show_backface_culling = False
             shading.show_xray = False
         else:
-            cycles = scene.cycles
-            cycles.device = "CPU"
-            cycles.samples = CYCLES_SAMPLES
-            cycles.use_adaptive_sampling = False
-            cycles.use_denoising = False
-            cycles.seed = 0
-            cycles.max_bounces = 2
-            cycles.diffuse_bounces = 1
-            cycles.glossy_bounces = 0
-            cycles.transmission_bounces = 0
-            cycles.transparent_max_bounces = 0
-            cycles.pixel_filter_type = "BLACKMAN_HARRIS"
+            deterministic_cycles(scene, CYCLES_SAMPLES, 0, max_bounces=2, diffuse_bounces=1, glossy_bounces=0,
+                                 transmission_bounces=0, transparent_max_bounces=0)
             world = self._keep(bpy.data.worlds, bpy.data.worlds.new("meshgpt_world"))
             world.use_nodes = True
             background = world.node_tree.nodes["Background"]

@@ -6,6 +6,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..formats.spec import MAX_FACES
+
 DEFAULT_ANGLES: tuple[float, ...] = tuple(float(a) for a in range(1, 61))
 #: Settings that limit a run's resources, not what a model becomes: not part of a dataset's
 #: identity (the index's ``config`` leaves them out), recorded per model instead, so that a
@@ -37,7 +39,7 @@ class DecimateConfig:
     #: 0.01 is what one public re-implementation used, a little above one 7-bit step (1/128).
     delta: float = 0.01
     #: A model is kept only if its selected variant has at most this many faces (paper: 800).
-    max_faces: int = 800
+    max_faces: int = MAX_FACES
     #: The selection rule, one of :data:`SELECTION_RULES` (default: the paper's).
     selection: str = "paper"
     #: Vertical axis of the source files; it is rotated onto z (ShapeNet is Y-up).
@@ -70,7 +72,7 @@ class DecimateConfig:
     timeout: float = 300.0
     #: Source files with more faces than this are rejected (``too_large``) before Blender sees
     #: them; 0 = no limit. A 2M-face OBJ costs minutes and GBs per angle; a 200k-face one can
-    #: outlast the 300 s timeout (measured: README, benchmarks).
+    #: outlast the 300 s timeout (docs/benchmarks.md).
     max_source_faces: int = 100_000
     #: Address-space cap of each worker process in bytes (RLIMIT_AS), so that a runaway
     #: allocation becomes ``crashed`` instead of calling the OOM killer; 0 = no cap.

@@ -30,7 +30,7 @@ def token_help(address: str | None) -> str:
         f"the Ray cluster at {address!r} refused this driver's authentication: copy the token that "
         "`ray get-auth-token` prints on the head node into ~/.ray/auth_token here, or point "
         "RAY_AUTH_TOKEN_PATH at a file holding it (or set RAY_AUTH_TOKEN); if the cluster runs "
-        "with RAY_AUTH_MODE=disabled, set RAY_AUTH_MODE=disabled here too (README: Ray clusters)"
+        "with RAY_AUTH_MODE=disabled, set RAY_AUTH_MODE=disabled here too (docs/data_pipeline.md, Ray clusters)"
     )
 
 

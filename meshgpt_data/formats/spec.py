@@ -49,6 +49,10 @@ READABLE_VERSIONS: dict[str, tuple[int, ...]] = {
     TOKENIZED_FORMAT_NAME: (TOKENIZED_FORMAT_VERSION,),
     CODES_FORMAT_NAME: (CODES_FORMAT_VERSION,),
 }
+#: The paper's face limit: a model is kept when its selected variant has at most this many faces
+#: (``decimate --max-faces``, ``tokenize --max-faces``; the GPT's face positions).
+MAX_FACES = 800
+
 INDEX_FILE = "index.json"
 SHARDS_DIR = "shards"
 STAGING_DIR = "staging"

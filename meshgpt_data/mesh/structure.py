@@ -34,7 +34,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import merge_close_vertices
+from .geometry import clean_mesh, merge_close_vertices
+from .quantize import dequantize
 
 #: Fewest faces of a valid mesh.
 MIN_FACES = 4
@@ -69,6 +70,28 @@ def weld_soup(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     vertices, inverse = np.unique(c, axis=0, return_inverse=True)
     return vertices, inverse.reshape(-1, 3).astype(np.int64)
+
+
+def soup_to_mesh(
+    coordinates: np.ndarray, levels: int, merge_distance: float = MERGE_FRACTION
+) -> tuple[np.ndarray, np.ndarray]:
+    """Decoded faces ``(F, 9)`` int bins -> welded mesh: vertices ``(V, 3)`` float (bin centres),
+    faces ``(F', 3)``. Equal bins merge, then vertices closer than ``merge_distance`` x the
+    bounding-box diagonal at 128 levels, as many bins on this grid
+    (:func:`merge_fraction`,
+    :func:`~meshgpt_data.mesh.geometry.merge_close_vertices`; 0: equal bins only), then degenerate
+    and duplicate faces are dropped."""
+    if merge_distance < 0:
+        raise ValueError(f"merge_distance is a fraction of the bounding-box diagonal, >= 0, not {merge_distance}")
+    fraction = merge_fraction(levels, merge_distance)
+    corners = dequantize(coordinates.reshape(-1, 3).astype(np.int64), levels).astype(np.float64)
+    faces = np.arange(len(corners)).reshape(-1, 3)
+    vertices, faces = clean_mesh(corners, faces, weld_tolerance=0.0, min_area=0.0)
+    if merge_distance > 0 and len(vertices):
+        diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+        vertices, faces = merge_close_vertices(vertices, faces, fraction * diagonal)
+        vertices, faces = clean_mesh(vertices, faces, weld_tolerance=0.0, min_area=0.0)
+    return vertices, faces
 
 
 def repeated_vertex_faces(faces: np.ndarray) -> np.ndarray:

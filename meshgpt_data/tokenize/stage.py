@@ -59,7 +59,7 @@ class TokenizeConfig:
     levels: int = DEFAULT_LEVELS
     #: A mesh with more faces after discretization is not stored (its model is rejected if it is
     #: the selected variant).
-    max_faces: int = 800
+    max_faces: int = fmt.MAX_FACES
     #: Fraction of each fine-tuning category in the test split (paper: 9:1).
     test_fraction: float = 0.1
     #: Seed of the split hash.

@@ -13,17 +13,7 @@ from ..formats.decimated import DecimatedDataset
 from ..formats.spec import TOKENIZED_FORMAT_NAME, FormatError, id_problem, read_index
 from ..formats.tokenized import TokenizedDataset
 from ..mesh.quantize import dequantize
-
-
-def obj_text(vertices: np.ndarray, faces: np.ndarray, header: str = "") -> str:
-    """Wavefront OBJ text of a triangle mesh.
-
-    vertices : (V, 3) float; faces : (F, 3) int, 0-based (written 1-based).
-    """
-    lines = [f"# {line}" for line in header.splitlines()]
-    lines += [f"v {x:.7g} {y:.7g} {z:.7g}" for x, y, z in np.asarray(vertices, dtype=np.float64)]
-    lines += [f"f {a} {b} {c}" for a, b, c in np.asarray(faces, dtype=np.int64) + 1]
-    return "\n".join(lines) + "\n"
+from ..mesh.reading import obj_text
 
 
 @dataclass

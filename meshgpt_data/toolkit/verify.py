@@ -115,7 +115,7 @@ def verify(path: str | Path, deep: bool = True) -> VerifyReport:
             ok &= _check_offsets("mesh_float_face_offsets", a["mesh_float_face_offsets"], len(a["float_faces"]), problems, where)
         if not ok:
             continue
-        max_faces = config.get("max_faces", 800)
+        max_faces = config.get("max_faces", fmt.MAX_FACES)
         face_counts = np.diff(a[f"{prefix}_face_offsets"])
         if (face_counts > max_faces).any() or (face_counts == 0).any():
             problems.append(f"{where}: a mesh has 0 or more than {max_faces} faces")

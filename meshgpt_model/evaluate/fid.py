@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..train.loop import resolve_device
+from ..train.device import resolve_device
 
 #: Side of the square input the network was trained on; every image is resized to it.
 INPUT_SIZE = 299
@@ -516,7 +516,7 @@ def image_features(paths: Sequence[str | Path], model: InceptionV3Features, batc
     np.ndarray
         ``(N, 2048)`` float64, row ``i`` for ``paths[i]``.
     """
-    from ..train.progress import task_progress
+    from meshgpt_data.console.progress import task_progress
 
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, not {batch_size}")

@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..train.loop import resolve_device
+from ..train.device import resolve_device
 
 #: Points per shape (paper appendix).
 NUM_POINTS = 2048
@@ -742,7 +742,7 @@ def _write_strips(records, shapes, train_shapes, folder: Path, size: int, progre
 
 
 def _progress(enabled: bool):
-    """A bar on a terminal, a line every 30 s in a log (:func:`~meshgpt_model.train.progress.task_progress`)."""
-    from ..train.progress import task_progress
+    """A bar on a terminal, a line every 30 s in a log (:func:`~meshgpt_data.console.progress.task_progress`)."""
+    from meshgpt_data.console.progress import task_progress
 
     return task_progress(enabled)

@@ -1,5 +1,6 @@
-"""The networks: face features, graph encoder, residual vertex quantizer, decoder, autoencoder, GPT.
+"""The networks: face features, graph encoder, residual vertex quantizer, decoder, autoencoder;
+the GPT (model, sequences, generation, caches, losses, the hierarchical layout); checkpoints.
 
-torch modules only: imports nothing else of meshgpt_model and nothing of meshgpt_data.
+torch modules only: of meshgpt_model they import only the presets, of meshgpt_data only the
+format's constants (the face limit).
 """
-

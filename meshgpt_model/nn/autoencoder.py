@@ -22,15 +22,16 @@ checks).
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_model, save_model
+from safetensors.torch import load_model
 from torch import nn
 
+from .. import presets
+from .checkpoints import WEIGHTS_FILE, checkpoint_meta, read_model_config, save_model_dir
 from .decoder import ResNetDecoder
 from .encoder import FACE_GRAPHS, FaceGraphEncoder, batch_face_graph, batch_vertex_face_graph
 from .features import dequantize, face_feature_dim, face_features
@@ -40,8 +41,6 @@ from .vertex_decoding import RULES, vertex_bins
 #: Name and version written to ``config.json``; :meth:`MeshAutoencoder.load` refuses others.
 CHECKPOINT_FORMAT = "meshgpt-autoencoder"
 CHECKPOINT_VERSION = 1
-WEIGHTS_FILE = "model.safetensors"
-CONFIG_FILE = "config.json"
 
 
 @dataclass(frozen=True)
@@ -130,14 +129,10 @@ class AutoencoderConfig:
 
     @classmethod
     def preset(cls, name: str) -> AutoencoderConfig:
-        """``"paper"``: the sizes above. ``"tiny"``: under a million parameters that train on a
-        CPU in minutes (the mini benchmark, tests, smoke runs): same structure, 4,096 codes of 32,
-        3 RQ levels per vertex (D = 9), nearest-code selection in training (``sample_temperature``
-        0) and the rotation trick (see :data:`PRESETS`). ``"micro"``: ``tiny`` with 1,024 codes
-        (the micro benchmark)."""
-        if name not in PRESETS:
-            raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
-        return PRESETS[name]
+        """The config of preset ``name`` (:data:`meshgpt_model.presets.AUTOENCODER`): ``"paper"``,
+        the sizes above; ``"tiny"``, under a million parameters that train on a CPU in minutes;
+        ``"micro"``, the micro benchmark's."""
+        return cls(**presets.fields("autoencoder", name))
 
     def to_dict(self) -> dict:
         out = {}
@@ -153,36 +148,6 @@ class AutoencoderConfig:
         if unknown:
             raise ValueError(f"unknown AutoencoderConfig fields: {sorted(unknown)}")
         return cls(**d)
-
-
-PRESETS = {
-    "paper": AutoencoderConfig(),
-    # CPU-sized, chosen by held-out measurements on the mini benchmark (README "The mini
-    # benchmark"; issue 14): the first encoder layer and the decoder must be wide enough to carry
-    # 9 coordinates of 7 bits each (a 32-wide first layer and a 64-wide decoder learned 3x slower),
-    # 4,096 codes give 4096^2 = 16.8M code pairs per vertex for the 2.1M grid positions (256 codes:
-    # 65,536 pairs, about 40 positions per axis), and codes are taken nearest-first in training
-    # (Gumbel sampling at 0.1 draws among near-equal codes of a dense 32-wide codebook); three
-    # RQ levels per vertex (D = 9: two levels left 10 % of the vertex features' energy unquantized)
-    # and the rotation trick: 36.4 % held-out coordinates at step 1,000 against 30.0 % with the
-    # paper's two levels and straight-through (README "Choosing the tiny preset").
-    "tiny": AutoencoderConfig(
-        encoder_widths=(192, 192, 96),
-        code_dim=32,
-        codebook_size=4096,
-        kmeans_init_vectors=16384,
-        rq_depth=3,
-        sample_temperature=0.0,
-        gradient_estimator="rotation",
-        decoder_widths=(128, 128, 128, 128),
-        decoder_blocks=(1, 1, 1, 1),
-    ),
-}
-# The micro benchmark's (pipelines/micro_meshgpt.sh): the tiny model with 1,024 codes. On its
-# low-poly data at 32 levels, one thread, batch 32, 6 minutes: 1,024 codes took 0.36 s a step and
-# reached 87.8 % held-out triangle accuracy (docs/micro_benchmark.md), 4,096 codes 0.64 s a step
-# (the nearest-code search and the EMA update scale with the codebook).
-PRESETS["micro"] = dataclasses.replace(PRESETS["tiny"], codebook_size=1024, kmeans_init_vectors=8192)
 
 
 def smoothing_matrix(levels: int, kernel: tuple[float, ...]) -> torch.Tensor:
@@ -517,32 +482,15 @@ class MeshAutoencoder(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
     def save(self, directory: str | Path) -> Path:
-        """Write ``model.safetensors`` and ``config.json`` into ``directory`` (created if needed).
-
-        The codebook is shared by all RQ levels; safetensors' ``save_model`` stores the shared
-        tensor once. Returns the directory.
-        """
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        save_model(self, str(directory / WEIGHTS_FILE), metadata={"format": CHECKPOINT_FORMAT})
-        meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": self.config.to_dict()}
-        (directory / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
-        return directory
+        """Write ``model.safetensors`` and ``config.json`` into ``directory`` (created if needed;
+        :mod:`~meshgpt_model.nn.checkpoints`). The codebook is shared by all RQ levels and stored
+        once. Returns the directory."""
+        return save_model_dir(self, directory, checkpoint_meta(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, self.config.to_dict()))
 
     @classmethod
     def load(cls, directory: str | Path, device: str | torch.device = "cpu") -> MeshAutoencoder:
         """Rebuild a model from :meth:`save`'s directory, in eval mode, on ``device``."""
-        directory = Path(directory)
-        meta = json.loads((directory / CONFIG_FILE).read_text())
-        if meta.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(
-                f"{directory} is not a {CHECKPOINT_FORMAT} checkpoint (format {meta.get('format')!r})"
-            )
-        if meta.get("version") != CHECKPOINT_VERSION:
-            raise ValueError(
-                f"{directory} has checkpoint version {meta.get('version')!r}; "
-                f"this code reads version {CHECKPOINT_VERSION}"
-            )
-        model = cls(AutoencoderConfig.from_dict(meta["config"])).to(device)
-        load_model(model, str(directory / WEIGHTS_FILE), strict=True, device=str(device))
+        config = read_model_config(directory, CHECKPOINT_FORMAT, CHECKPOINT_VERSION)
+        model = cls(AutoencoderConfig.from_dict(config)).to(device)
+        load_model(model, str(Path(directory) / WEIGHTS_FILE), strict=True, device=str(device))
         return model.eval()

@@ -13,14 +13,15 @@ import torch
 from meshgpt_data.formats import spec as fmt
 from meshgpt_data.formats.tokenized import TokenizedDataset
 from meshgpt_data.formats.writer import DatasetDir, write_group
-from meshgpt_data.mesh.geometry import clean_mesh, merge_close_vertices
-from meshgpt_data.mesh.structure import MERGE_FRACTION, merge_fraction
 from meshgpt_data.mesh.quantize import dequantize
-from meshgpt_data.toolkit.export import obj_text
+from meshgpt_data.mesh.structure import MERGE_FRACTION, soup_to_mesh
+from meshgpt_data.mesh.reading import obj_text
 
 from ..nn.autoencoder import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, AutoencoderConfig, MeshAutoencoder
 from .data import MeshTokenDataset, collate_meshes, mesh_item
-from .loop import Evaluator, TrainConfig, Trainer, autocast, init_distributed, resolve_device
+from .config import TrainConfig
+from .device import autocast, init_distributed, resolve_device
+from .loop import Evaluator, Trainer
 from .runs import prepare_out
 
 #: The autoencoder learns the vocabulary of every shape but the test split (paper: all 55
@@ -143,7 +144,7 @@ def evaluate_autoencoder(
 ) -> Evaluation:
     """Triangle accuracy (all 9 coordinates of a face right), mean cross-entropy per coordinate
     (plain, unsmoothed) and coordinate accuracy over a split, un-augmented, in eval mode, under
-    ``precision`` (:func:`~meshgpt_model.train.loop.autocast`; the codes are fp32 either way)."""
+    ``precision`` (:func:`~meshgpt_model.train.device.autocast`; the codes are fp32 either way)."""
     dev = resolve_device(device)
     model = MeshAutoencoder.load(checkpoint_of(run), dev)
     dataset = TokenizedDataset(data, split=split)
@@ -213,36 +214,6 @@ def evaluate_model(model: MeshAutoencoder, dataset: TokenizedDataset, batch_size
     return Evaluation(exact / faces, ce / (9 * faces), right / (9 * faces), meshes, int(faces))
 
 
-#: Default of ``merge_distance``: close vertices of a decoded mesh merge within 1 % of its
-#: bounding-box diagonal at 128 levels (the authors' code, MeshLab; about two bins on a unit
-#: shape) and the same number of bins on other grids
-#: (:func:`meshgpt_data.mesh.structure.merge_fraction`), which closes the cracks a one-bin miss
-#: on a shared vertex leaves (the paper merges close vertices).
-MERGE_DISTANCE = MERGE_FRACTION
-
-
-def soup_to_mesh(
-    coordinates: np.ndarray, levels: int, merge_distance: float = MERGE_DISTANCE
-) -> tuple[np.ndarray, np.ndarray]:
-    """Decoded faces ``(F, 9)`` int bins -> welded mesh: vertices ``(V, 3)`` float (bin centres),
-    faces ``(F', 3)``. Equal bins merge, then vertices closer than ``merge_distance`` x the
-    bounding-box diagonal at 128 levels, as many bins on this grid
-    (:func:`~meshgpt_data.mesh.structure.merge_fraction`,
-    :func:`meshgpt_data.mesh.geometry.merge_close_vertices`; 0: equal bins only), then degenerate
-    and duplicate faces are dropped."""
-    if merge_distance < 0:
-        raise ValueError(f"merge_distance is a fraction of the bounding-box diagonal, >= 0, not {merge_distance}")
-    fraction = merge_fraction(levels, merge_distance)
-    corners = dequantize(coordinates.reshape(-1, 3).astype(np.int64), levels).astype(np.float64)
-    faces = np.arange(len(corners)).reshape(-1, 3)
-    vertices, faces = clean_mesh(corners, faces, weld_tolerance=0.0, min_area=0.0)
-    if merge_distance > 0 and len(vertices):
-        diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
-        vertices, faces = merge_close_vertices(vertices, faces, fraction * diagonal)
-        vertices, faces = clean_mesh(vertices, faces, weld_tolerance=0.0, min_area=0.0)
-    return vertices, faces
-
-
 @torch.no_grad()
 def decoded_meshes(model: MeshAutoencoder, dataset: TokenizedDataset, batch_size: int = 16, device=None):
     """Yield ``(mesh, coordinates)`` for every mesh of ``dataset`` in order: the stored mesh and
@@ -259,7 +230,7 @@ def decoded_meshes(model: MeshAutoencoder, dataset: TokenizedDataset, batch_size
 @torch.no_grad()
 def reconstruct(
     run: str | Path, data: str | Path, out: str | Path, split: str | None = "test",
-    limit: int = 0, batch_size: int = 16, device: str = "auto", merge_distance: float = MERGE_DISTANCE,
+    limit: int = 0, batch_size: int = 16, device: str = "auto", merge_distance: float = MERGE_FRACTION,
 ) -> int:
     """Write ``out/<id>.orig.obj`` (the stored mesh) beside ``out/<id>.recon.obj`` (encoded and
     decoded, close vertices merged: :func:`soup_to_mesh`) for every mesh of a split, plus

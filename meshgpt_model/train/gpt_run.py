@@ -1,4 +1,4 @@
-"""Training the GPT on tokens from a frozen autoencoder, sampling and completing meshes.
+"""Training the GPT on tokens from a frozen autoencoder (sampling: :mod:`meshgpt_model.inference`).
 
 The trained unit is :class:`MeshGPTRun`: the frozen autoencoder (encoder for tokens, decoder for
 meshes) and the GPT, saved together, so one checkpoint samples meshes on its own.
@@ -8,28 +8,22 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 
+from meshgpt_data.formats.spec import MAX_FACES
 from meshgpt_data.formats.tokenized import TokenizedDataset
-from meshgpt_data.mesh.quantize import dequantize
-from meshgpt_data.mesh.structure import soup_structure
-from meshgpt_data.toolkit.cli_help import counted
-from meshgpt_data.toolkit.export import obj_text
-from meshgpt_data.toolkit.signals import noted_signals
 
 from ..nn.autoencoder import MeshAutoencoder
-from ..nn.gpt import GPT, GPTConfig, collate_examples, length_groups, training_example, training_windows
-from ..nn.vertex_decoding import DEFAULT_RULE, RULES
-from .autoencoder_run import MERGE_DISTANCE, check_levels, checkpoint_of, soup_to_mesh
-from .data import MeshTokenDataset, batch_item, collate_meshes, mesh_item
-from .loop import (Evaluator, TrainConfig, Trainer, autocast, compile_model, init_distributed,
-                   resolve_device, resolve_precision)
-from .progress import Ticker, duration
+from ..nn.gpt import GPT, GPTConfig
+from ..nn.sequences import collate_examples, length_groups, training_example, training_windows
+from .autoencoder_run import check_levels, checkpoint_of
+from .data import MeshTokenDataset, batch_item, collate_meshes
+from .config import TrainConfig
+from .device import init_distributed, resolve_device
+from .loop import Evaluator, Trainer
 from .runs import prepare_out, require_run
 
 RUN_FORMAT = "meshgpt-gpt-run"
@@ -118,10 +112,9 @@ class MeshGPTRun(nn.Module):
 
     def group_overhead(self, device: torch.device) -> int:
         """The ``overhead`` of :func:`length_groups` for a training step on ``device``: 256
-        positions on the CPU, where the batch's examples then run nearly one by one (measured
-        on 2 cores, tiny preset, batches of 8 mini-benchmark meshes: 2.1 s a step against
-        3.1-3.4 s padded to one batch; bench/gpt_step_profile.py), the context length elsewhere, so a GPU
-        keeps large groups (one call has a fixed launch cost; not yet measured on a GPU)."""
+        positions on the CPU, where the batch's examples then run nearly one by one (faster than
+        one padded batch there: `bench/gpt_step_profile.py`, docs/benchmarks.md), the context
+        length elsewhere, so a GPU keeps large groups (one call has a fixed launch cost)."""
         return 256 if device.type == "cpu" else self.gpt.config.context_length
 
     def window_stride(self) -> int:
@@ -154,9 +147,8 @@ class MeshGPTRun(nn.Module):
         return {"loss": total / max(count, 1), "tokens": count}
 
     #: ``--compile`` traces the GPT with symbolic shapes from the start: every training step
-    #: brings new (group size, length) shapes, and torch's automatic dynamic shapes recompiled
-    #: for them (measured on 1 CPU thread, tiny preset, batches of 2, cold inductor cache: 106 s
-    #: to the end of step 3 against 38 s with dynamic=True, which then ran ~0.4 s a step).
+    #: brings new (group size, length) shapes, for which torch's automatic dynamic shapes would
+    #: recompile again and again (`bench/bench_compile.py`).
     compile_dynamic = True
 
     def compile_targets(self) -> list[nn.Module]:
@@ -317,6 +309,14 @@ def train_gpt(
     gpt_config = gpt_config.with_fine_layers(base.fine_layers if fine_layers is None else fine_layers)
     if code_inputs is not None:
         gpt_config = dataclasses.replace(gpt_config, code_inputs=code_inputs)
+    data_faces = int(source_data.index["config"].get("max_faces", MAX_FACES))
+    if data_faces > gpt_config.max_faces:
+        import sys
+
+        print(f"warning: {data} keeps meshes of up to {data_faces} faces (tokenize --max-faces) and the {preset} "
+              f"preset's GPT has positions for {gpt_config.max_faces}: the faces past them share its last face "
+              f"position and it cannot generate them; tokenize with --max-faces {gpt_config.max_faces} or pick "
+              "a preset with more faces", file=sys.stderr)
     torch.manual_seed(config.seed)
     model = MeshGPTRun(ae, gpt_config)
     model.gpt.activation_checkpointing = activation_checkpointing
@@ -355,311 +355,3 @@ def check_same_autoencoder(source: MeshAutoencoder, target: MeshAutoencoder, sou
             f"{source_name} was trained on the codes of another autoencoder than {target_name} "
             f"({len(differ)} tensors differ, e.g. {differ[0]}); fine-tune with the autoencoder it was trained on"
         )
-
-
-def decode_tokens(model: MeshGPTRun, tokens: list[int], rule: str = "corner") -> np.ndarray:
-    """The decoded faces of one generated sequence (whole faces; END and anything after it
-    dropped): ``(F, 9)`` int64 coordinate bins, the autoencoder's decoding of codes (by
-    ``rule``, :mod:`meshgpt_model.nn.vertex_decoding`) or the coordinates themselves."""
-    per_face = model.per_face
-    end = model.gpt.config.end_token
-    if end in tokens:
-        tokens = tokens[: tokens.index(end)]
-    n = len(tokens) // per_face
-    if n == 0:
-        return np.zeros((0, 9), np.int64)
-    t = torch.tensor(tokens[: n * per_face]).view(1, n, per_face)
-    if model.gpt.config.tokens == "codes":
-        device = next(model.autoencoder.parameters()).device
-        mask = torch.ones(1, n, dtype=torch.bool, device=device)
-        coords = model.autoencoder.decode_codes(t.to(device), mask, rule)["coordinates"][0].cpu().numpy()
-    else:
-        coords = t[0].numpy()
-    return np.asarray(coords, dtype=np.int64).reshape(n, 9)
-
-
-def tokens_to_mesh(model: MeshGPTRun, tokens: list[int], merge_distance: float = MERGE_DISTANCE,
-                   rule: str = "corner") -> tuple[np.ndarray, np.ndarray]:
-    """Decode one generated sequence (:func:`decode_tokens`) into a welded mesh, close vertices
-    merged (:func:`~meshgpt_model.train.autoencoder_run.soup_to_mesh`)."""
-    coords = decode_tokens(model, tokens, rule)
-    if len(coords) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    return soup_to_mesh(coords, model.levels, merge_distance)
-
-
-class SamplingStopped(KeyboardInterrupt):
-    """Ctrl-C (or SIGTERM, ``signum``) during :func:`sample_meshes`: ``records`` are the meshes
-    written and listed in the manifest before it; the mesh under way was dropped."""
-
-    def __init__(self, records: list[dict], out: Path, signum: int = 2):
-        super().__init__()
-        self.records, self.out, self.signum = records, out, signum
-
-
-class _StepCounter:
-    """Counts the GPT's decoding steps from outside it: a forward hook on ``ln_f``, which every
-    forward pass of the flat and the hierarchical GPT runs exactly once (the prompt's pass, then
-    one per generated position; beam search runs all beams in one pass)."""
-
-    def __init__(self, gpt: GPT):
-        self.calls = 0
-        self.handle = gpt.ln_f.register_forward_hook(self._hook)
-
-    def _hook(self, module, inputs, output) -> None:
-        self.calls += 1
-
-    def close(self) -> None:
-        self.handle.remove()
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
-def write_soup(path: Path, coords: np.ndarray, levels: int, ended: bool | None, merge_distance: float,
-               comment: str) -> dict:
-    """One decoded mesh written as `sample` writes it: ``coords (F, 9)`` bins welded
-    (:func:`~meshgpt_model.train.autoencoder_run.soup_to_mesh`) into the OBJ at ``path``
-    (atomically). Returns its manifest fields: ``file``, ``faces``, ``vertices`` and the soup's
-    ``structure`` (:func:`meshgpt_data.mesh.structure.soup_structure`, read by `evaluate
-    generation`)."""
-    if len(coords):
-        v, f = soup_to_mesh(coords, levels, merge_distance)
-    else:
-        v, f = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    _write_atomically(path, obj_text(v, f, comment))
-    return {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)),
-            "structure": soup_structure(dequantize(coords.reshape(-1, 3), levels).reshape(-1, 3, 3), ended, levels)}
-
-
-@torch.no_grad()
-def sample_meshes(
-    run: str | Path, out: str | Path, num: int = 4, temperature: float = 1.0, top_k: int | None = None,
-    top_p: float | None = None, beam: int = 0, seed: int = 0, device: str = "auto", batch_size: int = 8,
-    prefix: list[int] | None = None, stem: str = "sample", progress: bool = True,
-    merge_distance: float = MERGE_DISTANCE, max_faces: int = 0, precision: str = "auto", compile: bool = False,
-    length_penalty: float | None = None, prompt_from: str | Path | None = None, prompt_faces: int = 4,
-    progress_every: float = 30.0, decode: str = DEFAULT_RULE, distinct_faces: bool = True,
-    near_repeats: int | None = None,
-) -> list[dict]:
-    """Generate ``num`` meshes, write ``out/<stem>-<i>.obj`` and ``out/manifest.jsonl``.
-
-    ``decode``: how the autoencoder's logits become bins (:mod:`meshgpt_model.nn.vertex_decoding`;
-    coordinate tokens are bins already). The sequences do not depend on it: one seed gives the
-    same tokens under either rule. ``distinct_faces``: no face repeats an earlier one
-    (:mod:`meshgpt_model.nn.face_rules`; False samples the model's distribution as it is);
-    ``near_repeats`` (None: :func:`default_near_repeats`): a face that differs from an earlier
-    one only in the last N tokens of its third vertex repeats it too.
-
-    ``prompt_from`` (a tokenized dataset, its training splits): the authors' inference, each
-    mesh prompted with the first ``prompt_faces`` faces of a training shape drawn at random
-    (seeded; :func:`training_prompts`), kept in the result. ``prefix`` instead continues one
-    given partial mesh (``complete``). ``length_penalty``: beam search's end rule
-    (:meth:`GPT.beam_search`; None: the authors').
-
-    ``max_faces`` > 0 stops a mesh at that many faces (prefix included; a mesh cut there has
-    ``ended`` false), 0 at the model's limit (:attr:`GPTConfig.max_generated_faces`: 767 for
-    the paper preset's context, 800 for ``paper-800``).
-
-    ``beam`` 0 samples (``temperature``, ``top_k``, ``top_p``); ``beam`` W > 0 runs beam
-    sampling of width W per mesh (:meth:`GPT.beam_search` with ``temperature`` as the scale of
-    its Gumbel noise: one seed gives the same ``num`` meshes every time, different from one
-    another; ``temperature`` 0 is deterministic beam search, every mesh the same).
-    Decoded meshes have their close vertices merged (``merge_distance``, a fraction of the
-    bounding-box diagonal; 0: equal bins only).
-
-    ``precision`` (auto: bf16 on CUDA only): bf16 loads the GPT's weights as bf16
-    (half the memory; its activations and KV cache are then bf16, the sampling softmax fp32) and
-    runs the decoder under :func:`~meshgpt_model.train.loop.autocast`. ``compile``: torch.compile the GPT
-    (:func:`~meshgpt_model.train.loop.compile_model`; each new sequence length compiles once
-    more until dynamic shapes kick in, so it pays off for long runs only).
-
-    Each mesh's OBJ and manifest line are written (and flushed) as soon as it is decoded, so an
-    interruption keeps every finished mesh: Ctrl-C raises :class:`SamplingStopped` with the
-    records written. ``progress``: a line first that says how long a mesh can run (the face
-    limit in tokens), then progress inside each mesh on stderr (faces so far, tokens/s, an
-    upper bound of the time left: a mesh may end at END sooner), a live line on a terminal,
-    else one every ``progress_every`` seconds (:class:`~meshgpt_model.train.progress.Ticker`).
-    """
-    if beam and (top_k is not None or top_p is not None):
-        raise ValueError("top-k/top-p apply to sampling; beam search (--beam > 0) does not use them (pass --beam 0)")
-    if length_penalty is not None and not beam:
-        raise ValueError("--length-penalty ranks beams; it needs --beam > 0")
-    if prompt_from is not None and prefix is not None:
-        raise ValueError("give a prefix (a partial mesh) or training prompts, not both")
-    if max_faces < 0:
-        raise ValueError("max_faces must be >= 0 (0: the model's limit)")
-    if decode not in RULES:
-        raise ValueError(f"unknown decoding rule {decode!r}; choose from {RULES}")
-    dev = resolve_device(device)
-    # bf16: the GPT's weights themselves (and with them its KV cache) are bf16, half the memory
-    # of fp32 weights under autocast (which would also cast them at every step); the decoder
-    # keeps fp32 weights and runs under autocast.
-    bf16 = resolve_precision(precision, dev, training=False) == "bf16"
-    model = MeshGPTRun.load(run, dev, gpt_dtype=torch.bfloat16 if bf16 else None)
-    if compile:
-        compile_model(model, dev, model.gpt.sampling_compile_targets())
-    if not distinct_faces:
-        if near_repeats:
-            raise ValueError("--near-repeats widens --distinct-faces; it does nothing with --allow-repeated-faces")
-        near = 0
-    else:
-        near = default_near_repeats(model.gpt.config) if near_repeats is None else near_repeats
-        if not 0 <= near < model.per_face // 3:
-            raise ValueError(f"--near-repeats must lie in 0..{model.per_face // 3 - 1} "
-                             f"(a vertex is {model.per_face // 3} tokens), not {near}")
-    amp = autocast(dev, "bf16" if bf16 else "fp32")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    generator = torch.Generator(device=dev).manual_seed(seed)
-    records: list[dict] = []
-    prompts = training_prompts(model, prompt_from, num, prompt_faces, seed) if prompt_from is not None else None
-    prefixes = [p["tokens"] for p in prompts] if prompts else [list(prefix or [])] * num
-    longest_prefix = max(len(p) for p in prefixes)
-    per_face = model.per_face
-    max_new = model.gpt.config.context_length - 1 - longest_prefix
-    if max_faces:
-        max_new = min(max_new, max_faces * per_face + 1 - longest_prefix)
-        if max_new < 1:
-            raise ValueError(f"the prefix already holds {longest_prefix // per_face} faces, max_faces is {max_faces}")
-    # what a mesh can cost: the generate/beam_search step cap (the model's face limit bounds it too)
-    longest = model.gpt.config.max_generated_faces * per_face + 1
-    steps_cap = max(1, min(max_new, longest - min(len(p) for p in prefixes)))
-    done = 0
-    levels = model.levels
-    how = f"beam search, width {beam}" if beam else f"sampling, {min(batch_size, num)} at a time"
-    state = {"current": 0, "calls0": 0, "t_mesh": time.monotonic(), "rate": None, "n": 1}
-    counter = _StepCounter(model.gpt)
-
-    def describe() -> str:
-        """Faces so far in the mesh (or batch) under way, tokens/s, and upper bounds of the time
-        left: every mesh may run to ``steps_cap`` (it ends sooner when the model emits END)."""
-        if done >= num:
-            return f"{stem}: {len(records)}/{num} written [{duration(ticker.elapsed())}]"
-        steps = max(0, counter.calls - state["calls0"] - 1)  # the first pass reads the prompt
-        elapsed = time.monotonic() - state["t_mesh"]
-        per_second = steps / elapsed if elapsed > 0 and steps else state["rate"]  # positions per second
-        n = state["n"]
-        first = len(prefixes[min(done, num - 1)]) // per_face
-        label = f"{stem} {done + 1}/{num}" if n == 1 else f"{stem}s {done + 1}-{done + n}/{num}"
-        text = f"{label}: {counted(first + steps // per_face, 'face')} so far ({steps:,} tokens"
-        if per_second:
-            left = max(0, steps_cap - steps) / per_second
-            later = -(-max(0, num - done - n) // (1 if beam else batch_size)) * steps_cap / per_second
-            text += (f", {per_second * n:,.0f} tokens/s), this {'mesh' if n == 1 else 'batch'} at most "
-                     f"{duration(left)} more, all at most {duration(left + later)}")
-        else:
-            text += ")"
-        return text + f"; {len(records)} written [{duration(ticker.elapsed())}]"
-
-    ticker = Ticker(describe, every=progress_every, enabled=progress)
-    if progress:
-        more = " more" if longest_prefix else ""
-        ticker.note(f"{stem}: {num} mesh{'es' if num != 1 else ''} from {run} on {dev.type}, {how}; each ends at END "
-                    f"or after {steps_cap:,}{more} tokens ({steps_cap // per_face}{more} faces"
-                    + (", --max-faces" if max_faces else ", the model's limit; --max-faces N stops sooner")
-                    + f"); writing to {out}")
-    manifest = open(out / "manifest.jsonl", "w")
-    try:
-        with ticker, noted_signals() as stop_if_signalled:
-            while done < num:
-                stop_if_signalled()  # a Ctrl-C whose exception a library swallowed stops here
-                n = 1 if beam else min(batch_size, num - done)
-                state.update(calls0=counter.calls, t_mesh=time.monotonic(), n=n)
-                t = time.perf_counter()
-                with amp:
-                    if beam:
-                        seqs = [model.gpt.beam_search(beam, max_new, prefix=prefixes[done], temperature=temperature,
-                                                      generator=generator, length_penalty=length_penalty,
-                                                      distinct_faces=distinct_faces, near=near)[0][0]]
-                    else:
-                        seqs = model.gpt.generate(n, max_new, temperature=temperature, top_k=top_k, top_p=top_p,
-                                                  prefix=prefixes[done : done + n], generator=generator,
-                                                  distinct_faces=distinct_faces, near=near)
-                spent = time.perf_counter() - t
-                steps = max(1, counter.calls - state["calls0"] - 1)
-                state["rate"] = steps / spent if spent > 0 else None
-                seconds = spent / len(seqs)
-                for seq in seqs:
-                    seq = list(seq)
-                    with amp:
-                        coords = decode_tokens(model, seq, decode)
-                    ended = model.gpt.config.end_token in seq
-                    path = out / f"{stem}-{done:04d}.obj"
-                    written = write_soup(path, coords, levels, ended, merge_distance, f"meshgpt sample {done} from {run}")
-                    structure = written.pop("structure")
-                    rec = {**written, "tokens": len(seq),
-                           "ended": ended, "beam": beam, "temperature": temperature, "decode": decode,
-                           "distinct_faces": distinct_faces, "near_repeats": near,
-                           "seconds": round(seconds, 4),
-                           **({"prompt": {k: prompts[done][k] for k in ("id", "faces")}} if prompts else {}),
-                           "structure": structure}
-                    manifest.write(json.dumps(rec) + "\n")
-                    manifest.flush()
-                    records.append(rec)
-                    done += 1
-                    if progress:
-                        ticker.note(f"wrote {path.name}: {counted(rec['faces'], 'face')}, {counted(rec['vertices'], 'vertex')}, "
-                                    + ("ended with END" if ended else "stopped at the face limit (no END)")
-                                    + f", {seconds:.1f} s")
-    except KeyboardInterrupt as e:
-        raise SamplingStopped(records, out, getattr(e, "signum", 2)) from None
-    finally:
-        manifest.close()
-        counter.close()
-    return records
-
-
-def default_near_repeats(config: GPTConfig) -> int:
-    """The ``near_repeats`` of :func:`sample_meshes` unless told: 1 for learned tokens of at least
-    two residual levels per vertex (a face whose third vertex differs from an earlier face's only
-    in its finest code decodes onto that face: measured on the micro benchmark, 0 of its 974
-    training meshes hold such a pair and 18 of 105 samples did), 0 for coordinates (a vertex
-    differing in its z bin alone is a different vertex)."""
-    per_vertex = config.tokens_per_face // 3
-    return 1 if config.tokens == "codes" and per_vertex >= 2 else 0
-
-
-def training_prompts(model: MeshGPTRun, data: str | Path, num: int, faces: int, seed: int = 0,
-                     splits=("train", "pretrain")) -> list[dict]:
-    """``num`` prompts for the authors' inference: each the tokens of the first ``faces`` faces of
-    a training mesh (its stored selected variant, un-augmented, encoded as in training), the
-    meshes drawn with replacement from ``seed``. Returns ``{"id", "faces", "tokens"}`` per prompt;
-    a mesh with no more than ``faces`` faces gives all but its last face."""
-    if faces < 1:
-        raise ValueError("prompt_faces must be at least 1")
-    dataset = MeshTokenDataset(data, split=list(splits))
-    if len(dataset) == 0:
-        raise ValueError(f"{data} has no meshes in splits {list(splits)} to prompt with")
-    rng = np.random.default_rng(seed)
-    picks = rng.integers(0, len(dataset), size=num)
-    device = next(model.parameters()).device
-    cache: dict[int, list[int]] = {}
-    prompts = []
-    for i in picks.tolist():
-        if i not in cache:
-            batch = collate_meshes([dataset[i]])
-            batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-            cache[i] = [int(t) for t in model.sequences(batch)[0].tolist()]
-        tokens = cache[i]
-        n = min(faces, len(tokens) // model.per_face - 1)
-        if n < 1:
-            raise ValueError(f"training mesh {dataset.data[i].id} has a single face: nothing to prompt with")
-        prompts.append({"id": dataset.data[i].id, "faces": n, "tokens": tokens[: n * model.per_face]})
-    return prompts
-
-
-def partial_prefix(run: str | Path, mesh_path: str | Path, up_axis: str = "y", device: str = "auto") -> list[int]:
-    """The token prefix of a partial mesh: normalise, order, encode (whole faces)."""
-    from meshgpt_data.mesh.quantize import face_adjacency, quantize_mesh
-    from meshgpt_data.mesh.reading import load_clean_mesh
-
-    model = MeshGPTRun.load(run, resolve_device(device))
-    v, f, _ = load_clean_mesh(mesh_path, up_axis=up_axis)
-    q, qf = quantize_mesh(v, f, model.levels)
-    batch = collate_meshes([mesh_item(q, qf, face_adjacency(qf))])
-    batch = {k: v.to(next(model.parameters()).device) if torch.is_tensor(v) else v for k, v in batch.items()}
-    return [int(x) for x in model.sequences(batch)[0].tolist()]

@@ -1,4 +1,6 @@
-"""Training machinery shared by the models: data order, AdamW, accumulation, DDP, checkpoints.
+"""The training loop shared by the models: data order, accumulation, the stop rule, evaluation,
+the log, checkpoints and exact resume (AdamW and the schedule: :mod:`.optim`; device, precision
+and DDP: :mod:`.device`; the checkpoint files: :mod:`.checkpoint`).
 
 A model is any ``nn.Module`` whose ``forward(batch)`` returns a dict with a scalar ``loss`` and
 optionally other scalar metrics (logged as they are). Everything that decides the result is
@@ -31,125 +33,28 @@ Under ``torchrun`` the trainer joins the process group (NCCL on CUDA, gloo on CP
 model in DistributedDataParallel, shards the data by rank, and only rank 0 logs and saves.
 """
 
-from __future__ import annotations
-
-import csv
-import functools
 import json
 import math
-import os
 import random
 import signal
 import threading
 import time
 from collections.abc import Callable
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 from torch.profiler import record_function
 
-from .progress import Ticker, duration
-
-
-@dataclass
-class TrainConfig:
-    """Optimisation settings; the paper: AdamW, lr 1e-4, batch 64. Per-model, per-preset
-    defaults: :func:`train_config` (:data:`TRAIN_PRESETS`).
-
-    The effective batch is ``batch_size * grad_accum * world size``: 8 x 8 = 64 (the paper's)
-    in one process, 64 x N under ``torchrun --nproc_per_node N`` (lower ``grad_accum`` to keep
-    64: 8 GPUs with ``--grad-accum 1``).
-
-    AdamW (:func:`build_optimizer`) decays only weight matrices: biases, norm layers and
-    embeddings (nn.Embedding tables, START/END vectors) get no weight decay. The learning rate
-    (:func:`lr_factor`): linear warm-up over ``warmup_steps``, then ``schedule`` "constant" or
-    "cosine" decay from ``lr`` to ``min_lr`` at ``decay_steps`` (0: ``max_steps``).
-    """
-
-    #: Optimizer steps; 0 with ``time_limit`` > 0 (and no ``epochs``): no step cap, the time
-    #: limit is the run's length (:attr:`time_budget`).
-    max_steps: int = 1000
-    #: When > 0, train this many epochs instead of ``max_steps`` (see :meth:`Trainer.total_steps`).
-    epochs: int = 0
-    #: Minutes of wall clock for this invocation (0: none); the run stops cleanly, resumable.
-    time_limit: float = 0.0
-    #: Steps between held-out evaluations (0: only at the end), when the run has an evaluator.
-    eval_every: int = 0
-    #: Micro-batch per process; effective batch = batch_size * grad_accum * world size.
-    batch_size: int = 8
-    grad_accum: int = 8
-    lr: float = 1e-4
-    weight_decay: float = 0.01
-    betas: tuple[float, float] = (0.9, 0.99)
-    #: Linear warm-up steps, then ``schedule``.
-    warmup_steps: int = 0
-    #: "constant" or "cosine" (to ``min_lr`` at ``decay_steps``).
-    schedule: str = "constant"
-    min_lr: float = 0.0
-    #: Steps the cosine spans, warm-up included (0: ``max_steps``).
-    decay_steps: int = 0
-    #: AdamW's AMSGrad variant (the authors' autoencoder).
-    amsgrad: bool = False
-    grad_clip: float = 1.0
-    seed: int = 0
-    log_every: int = 10
-    checkpoint_every: int = 500
-    device: str = "auto"
-    num_workers: int = 0
-    #: "auto" (bf16 on CUDA and on CPUs with bf16 instructions, fp32 elsewhere:
-    #: :func:`resolve_precision`), "bf16" (autocast to bfloat16) or "fp32".
-    precision: str = "auto"
-    #: torch.compile the model's dense parts (:func:`compile_model`); falls back with a warning.
-    compile: bool = False
-
-    def __post_init__(self):
-        if self.max_steps < 0 or self.epochs < 0 or self.time_limit < 0:
-            raise ValueError("max_steps, epochs and time_limit must be >= 0")
-        if self.max_steps == 0 and self.epochs <= 0 and self.time_limit <= 0:
-            raise ValueError("a run needs a length: max_steps, epochs or a time limit")
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"schedule must be one of {SCHEDULES}, not {self.schedule!r}")
-        if self.lr <= 0 or self.min_lr < 0 or self.min_lr > self.lr:
-            raise ValueError(f"need 0 <= min_lr ({self.min_lr}) <= lr ({self.lr}) and lr > 0")
-        if self.weight_decay < 0:
-            raise ValueError("weight_decay must be >= 0")
-        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
-            raise ValueError(f"betas must be two numbers in [0, 1), not {self.betas}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, not {self.precision!r}")
-
-    @property
-    def time_budget(self) -> bool:
-        """Whether ``time_limit`` alone sets the run's length (no step cap, no epochs)."""
-        return self.max_steps == 0 and self.epochs <= 0 and self.time_limit > 0
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["betas"] = list(self.betas)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        d = dict(d)
-        d["betas"] = tuple(d.get("betas", (0.9, 0.99)))
-        return cls(**d)
-
-    def trajectory(self) -> dict:
-        """The settings that decide the weights step by step; a resumed run must match them.
-        How long it runs (``max_steps``, ``epochs``, ``time_limit``) and how often it evaluates
-        may change between invocations."""
-        return {k: v for k, v in self.to_dict().items() if k not in RUN_LENGTH_KEYS}
-
-
-#: TrainConfig fields that a resumed run may change (see :meth:`TrainConfig.trajectory`): how
-#: long it runs and how it is executed (compiling does not change the arithmetic's meaning; the
-#: loader's workers give the same batches as the main process, see :class:`EpochItems`).
-RUN_LENGTH_KEYS = ("max_steps", "epochs", "time_limit", "eval_every", "compile", "num_workers")
+from .checkpoint import rng_prefix, rng_state, set_rng_state, unflatten_optimizer, load_weights, save_checkpoint
+from .config import STOP_MAX_STEPS, STOP_TIME_LIMIT, TrainConfig
+from .device import Dist, autocast, compile_model, enable_tf32, init_distributed, peak_flops, resolve_device, resolve_precision
+from .metrics_log import MetricsLog, trim_metrics
+from .optim import build_optimizer, build_scheduler
+from meshgpt_data.console.progress import Ticker, duration
 
 #: The profiler label of building a batch on the host (reading, augmenting, collating: CPU
 #: tensors, whose values the host reads without waiting for a device).
@@ -157,292 +62,7 @@ HOST_BATCH = "meshgpt.host_batch"
 #: The profiler label of the trainer's one read of the logged metrics per log interval.
 READ_METRICS = "meshgpt.read_metrics"
 
-#: ``--precision`` values: "auto" is bf16 on CUDA and on CPUs with bf16 instructions, fp32 elsewhere.
-PRECISIONS = ("auto", "bf16", "fp32")
 
-#: ``TrainResult.stopped`` values besides ``signal <NAME>``.
-STOP_MAX_STEPS, STOP_TIME_LIMIT = "max_steps", "time_limit"
-
-
-SCHEDULES = ("constant", "cosine")
-
-#: Optimiser defaults per (model, preset). ``paper``: lr 1e-4 (paper); AdamW weight decay 0.1,
-#: warm-up 2,000 steps, cosine decay to 6e-5 (the authors' code, both models); AdamW betas
-#: (0.9, 0.95) for the GPT and AMSGrad with torch's betas (0.9, 0.999) for the autoencoder (the
-#: authors' code); effective batch 64 in one process. ``tiny``: sized to learn on 2 CPU cores in
-#: minutes (the mini benchmark, pipelines/mini_meshgpt.sh): the paper's lr 1e-4 at batch 64 leaves
-#: the tiny autoencoder at 0 % triangle accuracy after 15 CPU minutes, so lr 2e-3 (autoencoder) /
-#: 1e-3 (GPT), batch 8 without accumulation (8x the optimizer steps per CPU minute), a 100-step
-#: warm-up, then constant.
-TRAIN_PRESETS: dict[tuple[str, str], dict] = {
-    ("autoencoder", "paper"): dict(lr=1e-4, weight_decay=0.1, betas=(0.9, 0.999), amsgrad=True,
-                                   warmup_steps=2000, schedule="cosine", min_lr=6e-5, batch_size=8, grad_accum=8),
-    ("autoencoder", "tiny"): dict(lr=2e-3, weight_decay=0.01, betas=(0.9, 0.99), amsgrad=False,
-                                  warmup_steps=100, schedule="constant", min_lr=0.0, batch_size=8, grad_accum=1),
-    ("gpt", "paper"): dict(lr=1e-4, weight_decay=0.1, betas=(0.9, 0.95), amsgrad=False,
-                           warmup_steps=2000, schedule="cosine", min_lr=6e-5, batch_size=8, grad_accum=8),
-    ("gpt", "paper-800"): dict(lr=1e-4, weight_decay=0.1, betas=(0.9, 0.95), amsgrad=False,
-                               warmup_steps=2000, schedule="cosine", min_lr=6e-5, batch_size=8, grad_accum=8),
-    ("gpt", "tiny"): dict(lr=1e-3, weight_decay=0.01, betas=(0.9, 0.95), amsgrad=False,
-                          warmup_steps=100, schedule="constant", min_lr=0.0, batch_size=8, grad_accum=1),
-    # The micro benchmark's: the tiny settings, the autoencoder at batch 32, the GPT's rate decayed by
-    # a cosine to a tenth (over the clock with --time-limit) (docs/micro_benchmark.md).
-    ("autoencoder", "micro"): dict(lr=2e-3, weight_decay=0.01, betas=(0.9, 0.99), amsgrad=False,
-                                   warmup_steps=100, schedule="constant", min_lr=0.0, batch_size=32, grad_accum=1),
-    ("gpt", "micro"): dict(lr=1e-3, weight_decay=0.01, betas=(0.9, 0.95), amsgrad=False,
-                           warmup_steps=100, schedule="cosine", min_lr=1e-4, batch_size=8, grad_accum=1),
-}
-
-
-def train_config(model: str, preset: str, **overrides) -> TrainConfig:
-    """A :class:`TrainConfig` from :data:`TRAIN_PRESETS` for ``model`` ("autoencoder" or "gpt")
-    and ``preset``; ``overrides`` that are not None replace preset values (a CLI option left
-    unset keeps the preset's). A ``min_lr`` above an overridden ``lr`` is lowered to it."""
-    if (model, preset) not in TRAIN_PRESETS:
-        known = sorted(p for m, p in TRAIN_PRESETS if m == model)
-        raise ValueError(f"no training preset {preset!r} for the {model}; choose from {known}")
-    values = dict(TRAIN_PRESETS[(model, preset)])
-    values.update({k: v for k, v in overrides.items() if v is not None})
-    if overrides.get("min_lr") is None and values["min_lr"] > values["lr"]:
-        values["min_lr"] = values["lr"]
-    return TrainConfig(**values)
-
-
-def lr_factor(step: int, config: TrainConfig, seconds: float | None = None, warm_end: float | None = None) -> float:
-    """The learning rate after ``step`` optimizer steps, as a fraction of ``config.lr``: linear
-    warm-up ``(step + 1) / warmup_steps``, then constant or a half cosine from 1 down to
-    ``min_lr / lr`` at ``decay_steps`` (0: ``max_steps``), flat after that.
-
-    A run whose length is its time limit (:attr:`TrainConfig.time_budget`) decays over the clock
-    instead: ``seconds`` trained so far, ``warm_end`` the seconds at which the warm-up ended;
-    progress = (seconds - warm_end) / (time_limit - warm_end), the step formula with seconds for
-    steps."""
-    warm = max(config.warmup_steps, 0)
-    if warm and step < warm:
-        return (step + 1) / warm
-    if config.schedule == "constant":
-        return 1.0
-    if config.time_budget:
-        start = warm_end or 0.0
-        budget = config.time_limit * 60.0
-        progress = min(max((seconds or 0.0) - start, 0.0) / max(budget - start, 1e-9), 1.0)
-    else:
-        end = config.decay_steps or config.max_steps
-        progress = min(max(step - warm, 0) / max(end - warm, 1), 1.0)
-    floor = config.min_lr / config.lr
-    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
-
-
-def no_weight_decay(module: nn.Module, name: str, parameter: nn.Parameter) -> bool:
-    """Biases, every parameter of a norm layer or an embedding table, and vectors (START/END
-    embeddings): weight decay would pull them to zero for no regularising benefit."""
-    norms = (nn.modules.batchnorm._BatchNorm, nn.LayerNorm, nn.GroupNorm, nn.modules.instancenorm._InstanceNorm)
-    return isinstance(module, (*norms, nn.Embedding)) or name.endswith("bias") or parameter.ndim < 2
-
-
-def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
-    """AdamW parameter groups: trainable weight matrices with ``weight_decay``, everything
-    :func:`no_weight_decay` names without. A parameter shared by two modules is listed once."""
-    decay, plain, seen = [], [], set()
-    for module in model.modules():
-        for name, p in module.named_parameters(recurse=False):
-            if not p.requires_grad or id(p) in seen:
-                continue
-            seen.add(id(p))
-            (plain if no_weight_decay(module, name, p) else decay).append(p)
-    return [{"params": decay, "weight_decay": weight_decay}, {"params": plain, "weight_decay": 0.0}]
-
-
-def build_optimizer(model: nn.Module, config: TrainConfig, device: torch.device | None = None) -> torch.optim.AdamW:
-    """AdamW over :func:`parameter_groups`; on CUDA the fused kernel (one launch for all
-    parameters instead of a loop of small ones; same update rule)."""
-    fused = {"fused": True} if device is not None and device.type == "cuda" else {}
-    return torch.optim.AdamW(
-        parameter_groups(model, config.weight_decay), lr=config.lr, betas=tuple(config.betas), amsgrad=config.amsgrad,
-        **fused,
-    )
-
-
-# -- precision and compilation ---------------------------------------------------------------------
-
-
-@functools.lru_cache(maxsize=1)
-def cpu_has_fast_bf16() -> bool:
-    """Whether this CPU multiplies bf16 in hardware (the ``avx512_bf16`` or ``amx_bf16`` flag of
-    /proc/cpuinfo; False where that file is missing). On a Sapphire Rapids Xeon, one thread, a
-    bf16 matmul ran about 7x the fp32 GFLOP/s and an autoencoder step 1.5x faster
-    (docs/micro_benchmark.md); without those instructions bf16 is emulated and slower."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    return bool(flags & {"avx512_bf16", "amx_bf16"})
-    except OSError:
-        pass
-    return False
-
-
-def resolve_precision(precision: str, device: torch.device, training: bool = True) -> str:
-    """``"bf16"`` or ``"fp32"`` for ``--precision``. ``auto``: bf16 on CUDA; for training and
-    evaluation also on a CPU with bf16 instructions (:func:`cpu_has_fast_bf16`), where autocast
-    is faster and trains as well (parameters, optimizer state, batch norms, the quantizer and
-    the losses stay fp32, see :func:`autocast`); fp32 elsewhere. ``training`` False (sampling,
-    which would load the GPT's weights themselves as bf16): bf16 on CUDA only."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, not {precision!r}")
-    if precision == "auto":
-        if device.type == "cuda":
-            return "bf16"
-        return "bf16" if training and device.type == "cpu" and cpu_has_fast_bf16() else "fp32"
-    return precision
-
-
-def autocast(device: torch.device, precision: str):
-    """The context models run in: ``torch.autocast(device, bfloat16)`` for bf16, else nothing.
-
-    Under it matmuls, convolutions and attention run in bf16 and their outputs are bf16; the
-    parts whose statistics would suffer stay fp32 by their own ``autocast(enabled=False)``: the
-    batch norms (``encoder.BatchNorm1dAnySize``, ``decoder.MaskedBatchNorm1d``: batch means and
-    variances and the running averages), the vector quantizer (distances to the codebook and its
-    EMA update: bf16 moves codes), the losses (log-softmax / cross-entropy in fp32), and
-    ``MeshAutoencoder.encode`` as a whole (GPT tokens must not depend on the precision).
-    Parameters, gradients and optimizer state stay fp32 (autocast casts copies), so no loss
-    scaling is needed (bf16 has fp32's exponent range)."""
-    if resolve_precision(precision, device) == "bf16":
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-    return nullcontext()
-
-
-def enable_tf32(device: torch.device) -> None:
-    """On CUDA let fp32 matmuls and convolutions use TF32 tensor cores (the fp32 parts of a
-    bf16 run and fp32 runs; 10-bit mantissa inputs, fp32 accumulate). No effect elsewhere."""
-    if device.type == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
-
-
-#: Dense peak FLOP/s per GPU for the MFU estimate, by a substring of the CUDA device name:
-#: (bf16 tensor cores, TF32 tensor cores), from NVIDIA's datasheets (SXM parts, no sparsity).
-PEAK_FLOPS = {
-    "H200": (989e12, 494.5e12),
-    "H100": (989e12, 494.5e12),
-    "A100": (312e12, 156e12),
-}
-
-
-def peak_flops(device: torch.device, precision: str) -> float | None:
-    """The device's dense peak FLOP/s at ``precision`` ("bf16"/"fp32": TF32), or None where
-    unknown (CPUs, other GPUs): MFU is then left empty."""
-    if device.type != "cuda":
-        return None
-    name = torch.cuda.get_device_name(device)
-    for key, (bf16, tf32) in PEAK_FLOPS.items():
-        if key in name:
-            return bf16 if precision == "bf16" else tf32
-    return None
-
-
-def compile_unavailable(device: torch.device) -> str | None:
-    """Why ``torch.compile`` cannot run here, or None when it can."""
-    import shutil
-
-    try:
-        import torch._dynamo as dynamo
-    except Exception as e:  # pragma: no cover - torch builds without dynamo
-        return f"torch.compile is not available in this torch build ({e})"
-    if not dynamo.is_dynamo_supported():
-        return "torch.compile (dynamo) does not support this Python version"
-    if device.type == "cpu" and not any(shutil.which(c) for c in (os.environ.get("CXX", "g++"), "g++", "c++", "clang++")):
-        return "torch.compile on CPU needs a C++ compiler (g++ or clang++), none found on PATH"
-    if device.type == "cuda":
-        try:
-            import triton  # noqa: F401
-        except ImportError:
-            return "torch.compile on CUDA needs triton, which is not installed"
-    return None
-
-
-def compile_model(model: nn.Module, device: torch.device, targets: list[nn.Module] | None = None) -> bool:
-    """Compile ``model``'s dense parts in place (``nn.Module.compile``: state_dict keys and
-    checkpoints stay the same). A model may name those parts with ``compile_targets()`` (the
-    autoencoder: encoder and decoder, not the quantizer's data-dependent shapes; the GPT run:
-    the GPT, not the frozen autoencoder); otherwise the whole model is compiled. A model whose
-    ``compile_dynamic`` is True gets symbolic shapes from the first compile (``dynamic=True``;
-    the GPT run, whose every step brings new sequence lengths); otherwise torch's automatic
-    dynamic shapes. Returns False, after a one-line warning on stderr, where compile is
-    unavailable. ``targets`` overrides the parts (sampling compiles
-    :meth:`GPT.sampling_compile_targets`, with automatic dynamic shapes)."""
-    reason = compile_unavailable(device)
-    if reason is not None:
-        import sys
-
-        print(f"warning: --compile ignored: {reason}; running eagerly", file=sys.stderr)
-        return False
-    dynamic = None
-    if targets is None:
-        targets = model.compile_targets() if hasattr(model, "compile_targets") else [model]
-        dynamic = True if getattr(model, "compile_dynamic", False) else None
-    for part in targets:
-        part.compile(dynamic=dynamic)
-    return True
-
-
-def build_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig,
-                    clock: Callable[[], tuple[float, float | None]] | None = None) -> torch.optim.lr_scheduler.LambdaLR:
-    """LambdaLR over :func:`lr_factor`; ``clock()`` gives ``(seconds trained, warm-up end)`` for a
-    run whose length is its time limit."""
-    if clock is None:
-        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config, *clock()))
-
-
-def resolve_device(name: str | torch.device) -> torch.device:
-    """``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:N`` (or a ``torch.device``).
-
-    ValueError for a string torch cannot parse; RuntimeError when CUDA is asked for and absent.
-    """
-    if isinstance(name, torch.device):
-        dev = name
-    elif name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    else:
-        try:
-            dev = torch.device(name)
-        except RuntimeError as e:
-            raise ValueError(f"unknown device {name!r}: use auto, cpu, cuda or cuda:N") from e
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"device {str(name)!r} asked for, but torch sees no CUDA device")
-    return dev
-
-
-# -- distributed ----------------------------------------------------------------------------------
-
-
-@dataclass
-class Dist:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device: torch.device) -> Dist:
-    """Join the process group when started by ``torchrun`` (WORLD_SIZE > 1)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return Dist()
-    import torch.distributed as td
-
-    if not td.is_initialized():
-        td.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    return Dist(td.get_rank(), td.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
-
-
-# -- data order -----------------------------------------------------------------------------------
 
 
 def epoch_indices(n: int, seed: int, epoch: int, dist: Dist, permutation=None) -> np.ndarray:
@@ -452,108 +72,6 @@ def epoch_indices(n: int, seed: int, epoch: int, dist: Dist, permutation=None) -
     usable = (n // dist.world) * dist.world
     return perm[:usable][dist.rank :: dist.world]
 
-
-# -- checkpoints ------------------------------------------------------------------------------------
-
-
-def _flatten_optimizer(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
-    tensors, meta = {}, {"param_groups": state["param_groups"], "state": {}}
-    for pid, entries in state["state"].items():
-        meta["state"][str(pid)] = {}
-        for key, value in entries.items():
-            if torch.is_tensor(value):
-                tensors[f"{pid}.{key}"] = value.detach().cpu().contiguous()
-                meta["state"][str(pid)][key] = {"tensor": f"{pid}.{key}"}
-            else:
-                meta["state"][str(pid)][key] = {"value": value}
-    return tensors, meta
-
-
-def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
-    state = {}
-    for pid, entries in meta["state"].items():
-        state[int(pid)] = {
-            key: tensors[e["tensor"]] if "tensor" in e else e["value"] for key, e in entries.items()
-        }
-    return {"state": state, "param_groups": meta["param_groups"]}
-
-
-def _rng_state() -> tuple[dict[str, torch.Tensor], dict]:
-    tensors = {"torch_cpu": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        for i, s in enumerate(torch.cuda.get_rng_state_all()):
-            tensors[f"torch_cuda_{i}"] = s
-    py = random.getstate()
-    meta = {
-        "numpy": _jsonable(np.random.get_state()),
-        "python": [py[0], list(py[1]), py[2]],
-    }
-    return tensors, meta
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, np.ndarray):
-        return {"ndarray": x.tolist(), "dtype": str(x.dtype)}
-    if isinstance(x, (tuple, list)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
-
-
-def _set_rng_state(tensors: dict[str, torch.Tensor], meta: dict) -> None:
-    torch.set_rng_state(tensors["torch_cpu"])
-    if torch.cuda.is_available():
-        states = [tensors[k] for k in sorted(t for t in tensors if t.startswith("torch_cuda_"))]
-        if states:
-            torch.cuda.set_rng_state_all(states)
-    name, keys, pos, has_gauss, cached = meta["numpy"]
-    np.random.set_state((name, np.array(keys["ndarray"], dtype=keys["dtype"]), pos, has_gauss, cached))
-    version, internal, gauss = meta["python"]
-    random.setstate((version, tuple(internal), gauss))
-
-
-def _rng_prefix(rank: int) -> str:
-    return "rng" if rank == 0 else f"rng{rank}"
-
-
-def save_checkpoint(directory: Path, model: nn.Module, model_config: dict, optimizer, scheduler, state: dict,
-                    rng_states: list[tuple[dict, dict]] | None = None) -> None:
-    """Write a checkpoint directory atomically (temp dir, then rename over the old one).
-    ``rng_states``: every training process's random-number states, by rank (default: this
-    process's alone); rank 0's are stored as ``rng.*``, rank r's as ``rng{r}.*``."""
-    from safetensors.torch import save_file, save_model
-
-    directory = Path(directory)
-    tmp = directory.with_name(directory.name + ".tmp")
-    tmp.mkdir(parents=True, exist_ok=True)
-    save_model(model, str(tmp / "model.safetensors"))  # handles shared tensors (one codebook)
-    (tmp / "config.json").write_text(json.dumps(model_config, indent=1))
-    opt_tensors, opt_meta = _flatten_optimizer(optimizer.state_dict())
-    rng_states = rng_states or [_rng_state()]
-    rng = {f"{_rng_prefix(r)}.{k}": v for r, (tensors, _) in enumerate(rng_states) for k, v in tensors.items()}
-    save_file({**{f"opt.{k}": v for k, v in opt_tensors.items()}, **rng}, str(tmp / "optimizer.safetensors"))
-    trainer = {**state, "optimizer": opt_meta, "scheduler": scheduler.state_dict(), "rng": rng_states[0][1]}
-    if len(rng_states) > 1:
-        trainer["rng_ranks"] = [meta for _, meta in rng_states]
-    (tmp / "trainer.json").write_text(json.dumps(trainer, indent=1))
-    old = directory.with_name(directory.name + ".old")
-    if directory.exists():
-        directory.rename(old)
-    tmp.rename(directory)
-    if old.exists():
-        import shutil
-
-        shutil.rmtree(old)
-
-
-def load_weights(directory: Path, model: nn.Module) -> None:
-    from safetensors.torch import load_model
-
-    load_model(model, str(Path(directory) / "model.safetensors"), strict=True)
-
-
-# -- the loop -----------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -689,13 +207,13 @@ class Trainer:
         load_weights(ckpt, self.model)
         saved = load_file(str(ckpt / "optimizer.safetensors"))
         opt = {k[4:]: v for k, v in saved.items() if k.startswith("opt.")}
-        self.optimizer.load_state_dict(_unflatten_optimizer(opt, state["optimizer"]))
+        self.optimizer.load_state_dict(unflatten_optimizer(opt, state["optimizer"]))
         self.scheduler.load_state_dict(state["scheduler"])
         # each rank its own states (a checkpoint of one process: rank 0's, as before)
         rank = self.dist.rank if "rng_ranks" in state else 0
-        prefix = _rng_prefix(rank) + "."
+        prefix = rng_prefix(rank) + "."
         meta = state["rng_ranks"][rank] if "rng_ranks" in state else state["rng"]
-        _set_rng_state({k[len(prefix):]: v for k, v in saved.items() if k.startswith(prefix)}, meta)
+        set_rng_state({k[len(prefix):]: v for k, v in saved.items() if k.startswith(prefix)}, meta)
         self.step, self.epoch, self.offset = state["step"], state["epoch"], state["offset"]
         self.trained_seconds = float(state.get("trained_seconds", 0.0))
         self.warmup_end_seconds = state.get("warmup_end_seconds")
@@ -706,7 +224,7 @@ class Trainer:
         return True
 
     def _save(self) -> None:
-        rng_states = [_rng_state()]
+        rng_states = [rng_state()]
         if self.dist.world > 1:  # every rank's states, so that each resumes its own streams
             import torch.distributed as td
 
@@ -975,52 +493,21 @@ class Trainer:
         return ", ".join(parts) + f" [{duration(elapsed)}]"
 
     def train(self) -> TrainResult:
+        """Train until the step cap, the time limit or a signal ends the run (see the module
+        docstring): one optimizer step at a time (:meth:`_step`), the stop rule agreed by every
+        rank (:meth:`_stop_reason`), then evaluation, the metrics log and checkpoints."""
         cfg = self.config
         total = self.total_steps
         self.check_schedule(total)
-        metrics_path = self.out / "metrics.csv"
-        if not self._resumed and self.dist.main and (metrics_path.exists() or (self.checkpoint_dir / "trainer.json").exists()):
-            raise RuntimeError(f"{self.out} already holds a run (metrics.csv or checkpoint/); resume it or use a new directory")
-        fresh = not self._resumed
-        self.out.mkdir(parents=True, exist_ok=True)
-        if self.dist.main:
-            (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
-        writer, fh = None, None
-        tb = None
-        if self.dist.main:
-            fh = open(metrics_path, "a", newline="")
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-
-                tb = SummaryWriter(str(self.out / "tensorboard"))
-            except Exception:  # TensorBoard is optional
-                tb = None
-        amp = autocast(self.device, self.precision)
+        fresh = self._open_run()
         eval_fields = list(self.evaluator.fields) if self.evaluator is not None and self.dist.main else []
-
-        def write_row(row: dict) -> None:
-            nonlocal writer
-            if writer is None:
-                fields = [k for k in row if k not in eval_fields] + eval_fields
-                if metrics_path.stat().st_size:  # a resumed run keeps the file's columns
-                    with open(metrics_path, newline="") as existing:
-                        fields = next(csv.reader(existing), None) or fields
-                writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
-                if metrics_path.stat().st_size == 0:
-                    writer.writeheader()
-            writer.writerow({k: metric_text(row.get(k, "")) for k in writer.fieldnames})
-            fh.flush()
-            if tb:
-                for k, v in row.items():
-                    if k != "step" and v != "":
-                        tb.add_scalar(k, v, self.step)
-
+        log = MetricsLog(self.out / "metrics.csv", eval_fields, self.out / "tensorboard") if self.dist.main else None
+        amp = autocast(self.device, self.precision)
         result = TrainResult(self.step)
-        t0 = time.perf_counter()
-        seconds_before = self.trained_seconds
-        limit = cfg.time_limit * 60.0
+        self._t0 = t0 = time.perf_counter()
+        self._seconds_before = self.trained_seconds
         state = {"total": total, "first_step": self.step, "t0": t0, "last_end": t0, "figures": {}, "rate": "",
-                 "step_started": None, "seconds_before": seconds_before}
+                 "step_started": None, "seconds_before": self._seconds_before}
         ticker = Ticker(lambda: self.describe(state), every=self.progress_every,
                         enabled=self.progress and self.dist.main)
         batches = self._batches()
@@ -1030,51 +517,16 @@ class Trainer:
         saved_at = -1
         step_times: list[float] = []
         pending: list[dict] = []  # rows whose device metrics are not read yet
-
-        def used() -> float:
-            """Seconds counted against the time limit: this invocation's, plus the earlier ones' in a
-            time-budget run (whose limit is the whole run's length)."""
-            return (seconds_before if cfg.time_budget else 0.0) + (time.perf_counter() - t0)
-
         try:
             with ticker:
                 # a time-budget run resumed with less left than a step: nothing to train
-                spent = cfg.time_budget and self.trained_seconds + self.last_step_seconds > limit
+                spent = cfg.time_budget and self.trained_seconds + self.last_step_seconds > cfg.time_limit * 60.0
                 if spent:
                     result.stopped = STOP_TIME_LIMIT
                 while (not total or self.step < total) and not spent:
-                    step_start = time.perf_counter()
-                    state["step_started"] = step_start
-                    sums: dict[str, float] = {}
-                    faces = tokens = 0
-                    for micro in range(cfg.grad_accum):
-                        with record_function(HOST_BATCH):  # host work (syncs.py does not count it)
-                            batch = next(batches)
-                            if torch.is_tensor(batch.get("face_mask")):
-                                faces += int(batch["face_mask"].sum())  # on the CPU copy: no device sync
-                        batch = self._to_device(batch)
-                        sync = micro == cfg.grad_accum - 1 or self.dist.world == 1
-                        ctx = nullcontext() if sync else self.ddp.no_sync()
-                        with ctx, amp:
-                            out = self.ddp(batch)
-                            loss = out["loss"] / cfg.grad_accum
-                        loss.backward()
-                        tokens += int(out.get("tokens", 0)) if not torch.is_tensor(out.get("tokens")) else 0
-                        for k, v in out.items():
-                            if torch.is_tensor(v) and v.dim() == 0:  # summed on the device: read at log time
-                                sums[k] = sums.get(k, 0.0) + v.detach().float() / cfg.grad_accum
-                    if cfg.grad_clip:
-                        torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
-                    self.optimizer.step()
-                    self.step += 1
-                    now = time.perf_counter()
-                    self.trained_seconds = seconds_before + (now - t0)
-                    if self.warmup_end_seconds is None and cfg.warmup_steps and self.step >= cfg.warmup_steps:
-                        self.warmup_end_seconds = self.trained_seconds
-                    self.scheduler.step()
-                    self.optimizer.zero_grad(set_to_none=True)
-                    step_times.append(now - step_start)
-                    self.last_step_seconds = now - step_start
+                    state["step_started"] = time.perf_counter()
+                    row, seconds = self._step(batches, amp)
+                    step_times.append(seconds)
                     if len(step_times) == self.PROBE_STEPS:
                         try:
                             self._check_time_schedule(float(np.median(step_times)))
@@ -1082,18 +534,11 @@ class Trainer:
                             if fresh:
                                 self._discard()
                             raise
-                    row = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], **sums,
-                           **self._throughput(now - step_start, faces, tokens)}
-                    # Stop when the next step (as long as this one) would end past the limit.
-                    out_of_time = bool(limit) and used() + (now - step_start) > limit and (not total or self.step < total)
-                    stop = self._agree(out_of_time or bool(self._signal))
-                    if stop:
-                        if self._signal:
-                            result.stopped = f"signal {signal.Signals(self._signal).name}"
-                            result.signal = self._signal
-                        else:
-                            result.stopped = STOP_TIME_LIMIT
-                    ending = stop or self.step == total
+                    stopped = self._stop_reason(seconds, total)
+                    if stopped:
+                        result.stopped = stopped
+                        result.signal = self._signal if stopped.startswith("signal") else 0
+                    ending = bool(stopped) or self.step == total
                     evaluated = {}
                     periodic = bool(cfg.eval_every) and self.step % cfg.eval_every == 0
                     if eval_fields and (periodic or (ending and not result.signal)):
@@ -1109,34 +554,100 @@ class Trainer:
                         self._read_metrics(pending)
                         pending.clear()
                         state["figures"] = {k: row[k] for k in ("loss", "triangle_accuracy") if k in row}
-                    state.update(last_end=time.perf_counter(), step_started=None,
-                                 rate=(f"{row['tokens_per_s']:,.0f} tokens/s" if tokens else f"{row['faces_per_s']:,.0f} faces/s")
-                                 + (f", MFU {100 * row['mfu']:.1f}%" if row["mfu"] != "" else ""))
-                    if self.dist.main and (self.step % cfg.log_every == 0 or ending or evaluated):
-                        write_row(row)
+                    state.update(last_end=time.perf_counter(), step_started=None, rate=self._rate_text(row))
+                    if log and (self.step % cfg.log_every == 0 or ending or evaluated):
+                        log.write(row, self.step)
                     if self.step % cfg.checkpoint_every == 0 or ending:
                         self._save()
                         saved_at = self.step
-                    if stop:
+                    if stopped:
                         break
                 if saved_at != self.step:  # resumed at the end already: nothing trained
                     self._save()
                 if eval_fields and not result.final and not result.signal:
                     result.final = self._evaluate()
-                    write_row({"step": self.step, **result.final})
+                    log.write({"step": self.step, **result.final}, self.step)
         finally:
             if pending:  # an exception left rows unread: their values, this rank's
                 self._read_metrics(pending, reduce=False)
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
-            if fh:
-                fh.close()
-            if tb:
-                tb.close()
+            if log:
+                log.close()
         result.step = self.step
         result.seconds = time.perf_counter() - t0
         self.result = result
         return result
+
+    def _open_run(self) -> bool:
+        """Refuse to start a fresh run over another one, create ``out`` and write
+        ``train_config.json``; returns whether the run is fresh (not resumed)."""
+        metrics_path = self.out / "metrics.csv"
+        if not self._resumed and self.dist.main and (metrics_path.exists() or (self.checkpoint_dir / "trainer.json").exists()):
+            raise RuntimeError(f"{self.out} already holds a run (metrics.csv or checkpoint/); resume it or use a new directory")
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.dist.main:
+            (self.out / "train_config.json").write_text(json.dumps(self.config.to_dict(), indent=1))
+        return not self._resumed
+
+    def _step(self, batches, amp) -> tuple[dict, float]:
+        """One optimizer step over ``grad_accum`` micro-batches, the clock of a time-budget
+        schedule moved on before the schedule steps. Returns the step's row (``step``, ``lr``,
+        the model's scalars still on the device, the rates) and its seconds."""
+        cfg = self.config
+        step_start = time.perf_counter()
+        sums: dict[str, torch.Tensor] = {}
+        faces = tokens = 0
+        for micro in range(cfg.grad_accum):
+            with record_function(HOST_BATCH):  # host work (syncs.py does not count it)
+                batch = next(batches)
+                if torch.is_tensor(batch.get("face_mask")):
+                    faces += int(batch["face_mask"].sum())  # on the CPU copy: no device sync
+            batch = self._to_device(batch)
+            sync = micro == cfg.grad_accum - 1 or self.dist.world == 1
+            ctx = nullcontext() if sync else self.ddp.no_sync()
+            with ctx, amp:
+                out = self.ddp(batch)
+                loss = out["loss"] / cfg.grad_accum
+            loss.backward()
+            tokens += int(out.get("tokens", 0)) if not torch.is_tensor(out.get("tokens")) else 0
+            for k, v in out.items():
+                if torch.is_tensor(v) and v.dim() == 0:  # summed on the device: read at log time
+                    sums[k] = sums.get(k, 0.0) + v.detach().float() / cfg.grad_accum
+        if cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        self.optimizer.step()
+        self.step += 1
+        now = time.perf_counter()
+        self.trained_seconds = self._seconds_before + (now - self._t0)
+        if self.warmup_end_seconds is None and cfg.warmup_steps and self.step >= cfg.warmup_steps:
+            self.warmup_end_seconds = self.trained_seconds
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.last_step_seconds = seconds = now - step_start
+        row = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], **sums,
+               **self._throughput(seconds, faces, tokens)}
+        return row, seconds
+
+    def _stop_reason(self, step_seconds: float, total: int) -> str:
+        """Why the run stops after this step, agreed by every rank: ``signal <NAME>``, or
+        ``time_limit`` when the next step (as long as this one) would end past the limit; empty
+        to go on. The step cap is the loop's own condition."""
+        cfg = self.config
+        limit = cfg.time_limit * 60.0
+        # Seconds counted against the limit: this invocation's, plus the earlier ones' in a
+        # time-budget run (whose limit is the whole run's length).
+        used = (self._seconds_before if cfg.time_budget else 0.0) + (time.perf_counter() - self._t0)
+        out_of_time = bool(limit) and used + step_seconds > limit and (not total or self.step < total)
+        if not self._agree(out_of_time or bool(self._signal)):
+            return ""
+        return f"signal {signal.Signals(self._signal).name}" if self._signal else STOP_TIME_LIMIT
+
+    @staticmethod
+    def _rate_text(row: dict) -> str:
+        """The progress line's rate: tokens/s (the GPT) or faces/s, and MFU where known."""
+        rate = f"{row['tokens_per_s']:,.0f} tokens/s" if row["tokens_per_s"] != "" else f"{row['faces_per_s']:,.0f} faces/s"
+        return rate + (f", MFU {100 * row['mfu']:.1f}%" if row["mfu"] != "" else "")
 
     def _discard(self) -> None:
         """Remove what a fresh run refused after its first steps wrote (the directory is then as
@@ -1153,40 +664,3 @@ class Trainer:
 
 class ScheduleError(ValueError):
     """A learning-rate schedule that cannot run as asked (its warm-up outlasts the run)."""
-
-
-def metric_text(value) -> str | int:
-    """A metrics.csv cell: integers as they are, floats with 7 significant digits (``0.0009``,
-    not ``0.0009000000000000001``), empty cells empty."""
-    if isinstance(value, bool) or value == "" or value is None:
-        return "" if value is None else value
-    if isinstance(value, int):
-        return value
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            return str(value)
-        return f"{value:.7g}"
-    return value
-
-
-def trim_metrics(path: Path, step: int) -> None:
-    """Drop the rows of ``metrics.csv`` logged after ``step`` (the checkpoint a run resumes from):
-    those steps are trained again, and the file keeps one row per step in order."""
-    if not path.is_file() or not path.stat().st_size:
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    header, body = rows[0], rows[1:]
-    keep = [r for r in body if not r or not r[0] or _as_number(r[0]) <= step]
-    if len(keep) != len(body):
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "w", newline="") as f:
-            csv.writer(f).writerows([header, *keep])
-        tmp.replace(path)
-
-
-def _as_number(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        return -math.inf

@@ -15,8 +15,8 @@ import os
 import shutil
 from pathlib import Path
 
-#: ``config.json`` "format" of each checkpoint kind (nn/autoencoder.py, train/gpt_run.py and
-#: nn/gpt.py write them; tests/test_cli_runs.py checks they agree).
+#: ``config.json`` "format" of each checkpoint kind (:mod:`meshgpt_model.nn.autoencoder`,
+#: :mod:`meshgpt_model.train.gpt_run` and :mod:`meshgpt_model.nn.gpt` write them).
 KINDS = {
     "meshgpt-autoencoder": "autoencoder",
     "meshgpt-gpt-run": "gpt",

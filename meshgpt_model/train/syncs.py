@@ -34,7 +34,7 @@ SYNC_REGIONS = frozenset({"meshgpt.read_metrics"})
 #: Regions whose reads are of host tensors, not counted: building the batch on the CPU
 #: (:data:`~meshgpt_model.train.loop.HOST_BATCH`), and the optimizer step, whose CPU code path
 #: reads its step counters (host tensors) while on CUDA the optimizer is the fused kernel, which
-#: reads nothing (:func:`~meshgpt_model.train.loop.build_optimizer`).
+#: reads nothing (:func:`~meshgpt_model.train.optim.build_optimizer`).
 HOST_REGIONS = ("meshgpt.host_batch", "Optimizer.step")
 #: Ops whose reads are checks that torch runs on the CPU only: ``one_hot`` with ``num_classes``
 #: checks its indices' range with two reads on the CPU and none on CUDA (aten/src/ATen/native/

@@ -9,7 +9,7 @@ from typing import Annotated, Literal, Optional
 
 import typer
 
-from meshgpt_data.toolkit.cli_help import App
+from meshgpt_data.console.app import App
 
 study_app = App(help="Run the paper's user study (Table 2). Pairs of meshes from two methods, votes, report.")
 
