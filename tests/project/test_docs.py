@@ -254,12 +254,19 @@ LOG_WORDS = [r"this session", r"that session", r"the afternoon", r"\bissue \d+",
              r"that morning", r"was lent to", r"the session that"]
 
 
+def log_words(path: Path) -> str | None:
+    """The first development-log phrase in ``path`` with some context, or None."""
+    text = path.read_text()
+    for pattern in LOG_WORDS:
+        found = re.search(pattern, text, re.I)
+        if found:
+            return f"{path.relative_to(ROOT)}: {text[max(0, found.start() - 60):found.end() + 60]!r}"
+    return None
+
+
 def test_no_development_log_words_where_a_user_reads():
-    for doc in DOC_FILES:
-        text = doc.read_text()
-        for pattern in LOG_WORDS:
-            found = re.search(pattern, text, re.I)
-            assert not found, f"{doc.name}: {text[max(0, found.start() - 60):found.end() + 60]!r}"
+    found = [hit for doc in DOC_FILES if (hit := log_words(doc))]
+    assert not found, found
 
 
 def test_every_docs_page_is_dated_with_its_commit_and_machine():
@@ -282,17 +289,15 @@ def test_the_readme_is_a_guide():
             assert (doc.parent / link).is_file(), (doc.name, link)
 
 
-#: Source a user or a newcomer reads: the packages, the benchmarks, the recipes, the CI script.
-CODE_FILES = [p for top in ("meshgpt_data", "meshgpt_model", "bench", "pipelines") for p in sorted((ROOT / top).rglob("*"))
-              if p.suffix in (".py", ".sh")] + [ROOT / ".ci" / "run", ROOT / "pyproject.toml"]
+#: Source a user or a newcomer reads: the packages, the benchmarks, the recipes, the tests (this
+#: file, which spells the phrases out, aside), the CI script.
+CODE_FILES = [p for top in ("meshgpt_data", "meshgpt_model", "bench", "pipelines", "tests") for p in sorted((ROOT / top).rglob("*"))
+              if p.suffix in (".py", ".sh") and p != Path(__file__).resolve()] + [ROOT / ".ci" / "run", ROOT / "pyproject.toml"]
 
 
 def test_no_issue_numbers_or_log_words_in_code_or_comments():
-    for path in CODE_FILES:
-        text = path.read_text()
-        for pattern in LOG_WORDS:
-            found = re.search(pattern, text, re.I)
-            assert not found, f"{path.relative_to(ROOT)}: {text[max(0, found.start() - 60):found.end() + 60]!r}"
+    found = [hit for path in CODE_FILES if (hit := log_words(path))]
+    assert not found, found
 
 
 def test_code_references_to_readme_sections_name_sections_it_has():
