@@ -15,7 +15,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .formats.spec import MAX_FACES
+from .formats.limits import MAX_FACES
 from .console.app import App, add_version_option, counted, replaceable_output
 from .console.signals import Terminated, sigterm_stops
 

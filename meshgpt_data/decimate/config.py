@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..formats.spec import MAX_FACES
+from ..formats.limits import MAX_FACES
 
 DEFAULT_ANGLES: tuple[float, ...] = tuple(float(a) for a in range(1, 61))
 #: Settings that limit a run's resources, not what a model becomes: not part of a dataset's

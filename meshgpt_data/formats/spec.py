@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from . import limits
+
 FORMAT_NAME = "meshgpt-decimated"
 #: Version 2 added per-model source fingerprints and run records (``sources``, ``run_records``)
 #: and the index's ``runs``; version 1 datasets are still read, but not resumed.
@@ -49,9 +51,8 @@ READABLE_VERSIONS: dict[str, tuple[int, ...]] = {
     TOKENIZED_FORMAT_NAME: (TOKENIZED_FORMAT_VERSION,),
     CODES_FORMAT_NAME: (CODES_FORMAT_VERSION,),
 }
-#: The paper's face limit: a model is kept when its selected variant has at most this many faces
-#: (``decimate --max-faces``, ``tokenize --max-faces``; the GPT's face positions).
-MAX_FACES = 800
+#: The paper's face limit (defined apart, for the command lines' start-up).
+MAX_FACES = limits.MAX_FACES
 
 INDEX_FILE = "index.json"
 SHARDS_DIR = "shards"

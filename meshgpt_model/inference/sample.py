@@ -17,17 +17,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from meshgpt_data.console.app import counted
+from meshgpt_data.console.progress import Ticker, duration
+from meshgpt_data.console.signals import noted_signals
 from meshgpt_data.mesh.quantize import dequantize
 from meshgpt_data.mesh.reading import obj_text
 from meshgpt_data.mesh.structure import MERGE_FRACTION, soup_structure, soup_to_mesh
-from meshgpt_data.console.app import counted
-from meshgpt_data.console.signals import noted_signals
 
 from ..nn.gpt import GPT, GPTConfig
 from ..nn.vertex_decoding import DEFAULT_RULE, RULES
 from ..train.device import autocast, compile_model, resolve_device, resolve_precision
 from ..train.gpt_run import MeshGPTRun
-from meshgpt_data.console.progress import Ticker, duration
 from .prompts import training_prompts
 
 # -------------------------------------------------------------------------------------------------
@@ -60,10 +60,7 @@ def tokens_to_mesh(model: MeshGPTRun, tokens: list[int], merge_distance: float =
                    rule: str = "corner") -> tuple[np.ndarray, np.ndarray]:
     """Decode one generated sequence (:func:`decode_tokens`) into a welded mesh, close vertices
     merged (:func:`~meshgpt_data.mesh.structure.soup_to_mesh`)."""
-    coords = decode_tokens(model, tokens, rule)
-    if len(coords) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    return soup_to_mesh(coords, model.levels, merge_distance)
+    return soup_to_mesh(decode_tokens(model, tokens, rule), model.levels, merge_distance)
 
 
 def _write_atomically(path: Path, text: str) -> None:
@@ -79,10 +76,7 @@ def write_soup(path: Path, coords: np.ndarray, levels: int, ended: bool | None, 
     (atomically). Returns its manifest fields: ``file``, ``faces``, ``vertices`` and the soup's
     ``structure`` (:func:`meshgpt_data.mesh.structure.soup_structure`, read by `evaluate
     generation`)."""
-    if len(coords):
-        v, f = soup_to_mesh(coords, levels, merge_distance)
-    else:
-        v, f = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    v, f = soup_to_mesh(coords, levels, merge_distance)
     _write_atomically(path, obj_text(v, f, comment))
     return {"file": path.name, "faces": int(len(f)), "vertices": int(len(v)),
             "structure": soup_structure(dequantize(coords.reshape(-1, 3), levels).reshape(-1, 3, 3), ended, levels)}

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from meshgpt_data.formats.spec import MAX_FACES
+from meshgpt_data.formats.limits import MAX_FACES
 
 from .. import presets
 from .caches import FaceCache, KVCache, attention_mask

@@ -18,6 +18,7 @@ from meshgpt_data.mesh.structure import MERGE_FRACTION, soup_to_mesh
 from meshgpt_data.mesh.reading import obj_text
 
 from ..nn.autoencoder import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, AutoencoderConfig, MeshAutoencoder
+from ..nn.checkpoints import CONFIG_FILE, WEIGHTS_FILE, checkpoint_meta
 from .data import MeshTokenDataset, collate_meshes, mesh_item
 from .config import TrainConfig
 from .device import autocast, init_distributed, resolve_device
@@ -41,7 +42,7 @@ def checkpoint_of(run: str | Path) -> Path:
     """A run directory's checkpoint (or the checkpoint directory itself)."""
     run = Path(run)
     for candidate in (run / "checkpoint", run):
-        if (candidate / "config.json").is_file() and (candidate / "model.safetensors").is_file():
+        if (candidate / CONFIG_FILE).is_file() and (candidate / WEIGHTS_FILE).is_file():
             return candidate
     raise FileNotFoundError(f"{run} holds no autoencoder checkpoint (checkpoint/config.json)")
 
@@ -85,8 +86,8 @@ def train_autoencoder(
     dataset = MeshTokenDataset(data, split=list(splits), augment=augment, seed=config.seed)
     if len(dataset) == 0:
         raise ValueError(f"{data} has no meshes in the splits {splits}")
-    meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": model_config.to_dict()}
-    saved = Path(out) / "checkpoint" / "config.json"
+    meta = checkpoint_meta(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, model_config.to_dict())
+    saved = Path(out) / "checkpoint" / CONFIG_FILE
     if resume and saved.is_file() and json.loads(saved.read_text()).get("config") != model_config.to_dict():
         raise ValueError(f"--resume: {out} was trained with another model configuration (preset or model options)")
     evaluator = AutoencoderEvaluator(data, splits) if evaluate else None

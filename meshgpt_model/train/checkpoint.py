@@ -12,6 +12,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..nn.checkpoints import CONFIG_FILE, WEIGHTS_FILE
+
 
 def flatten_optimizer(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
     tensors, meta = {}, {"param_groups": state["param_groups"], "state": {}}
@@ -84,8 +86,8 @@ def save_checkpoint(directory: Path, model: nn.Module, model_config: dict, optim
     directory = Path(directory)
     tmp = directory.with_name(directory.name + ".tmp")
     tmp.mkdir(parents=True, exist_ok=True)
-    save_model(model, str(tmp / "model.safetensors"))  # handles shared tensors (one codebook)
-    (tmp / "config.json").write_text(json.dumps(model_config, indent=1))
+    save_model(model, str(tmp / WEIGHTS_FILE))  # handles shared tensors (one codebook)
+    (tmp / CONFIG_FILE).write_text(json.dumps(model_config, indent=1))
     opt_tensors, opt_meta = flatten_optimizer(optimizer.state_dict())
     rng_states = rng_states or [rng_state()]
     rng = {f"{rng_prefix(r)}.{k}": v for r, (tensors, _) in enumerate(rng_states) for k, v in tensors.items()}
@@ -107,4 +109,4 @@ def save_checkpoint(directory: Path, model: nn.Module, model_config: dict, optim
 def load_weights(directory: Path, model: nn.Module) -> None:
     from safetensors.torch import load_model
 
-    load_model(model, str(Path(directory) / "model.safetensors"), strict=True)
+    load_model(model, str(Path(directory) / WEIGHTS_FILE), strict=True)

@@ -13,10 +13,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from meshgpt_data.formats.spec import MAX_FACES
+from meshgpt_data.formats.limits import MAX_FACES
 from meshgpt_data.formats.tokenized import TokenizedDataset
 
 from ..nn.autoencoder import MeshAutoencoder
+from ..nn.checkpoints import CONFIG_FILE, WEIGHTS_FILE
 from ..nn.gpt import GPT, GPTConfig
 from ..nn.sequences import collate_examples, length_groups, training_example, training_windows
 from .autoencoder_run import check_levels, checkpoint_of
@@ -203,7 +204,7 @@ class MeshGPTRun(nn.Module):
         from ..nn.weights import load_state
 
         ckpt = Path(run) / "checkpoint" if (Path(run) / "checkpoint").is_dir() else Path(run)
-        meta = json.loads((ckpt / "config.json").read_text())
+        meta = json.loads((ckpt / CONFIG_FILE).read_text())
         if meta.get("format") != RUN_FORMAT or meta.get("version") != RUN_VERSION:
             raise ValueError(f"{ckpt} is not a {RUN_FORMAT} v{RUN_VERSION} checkpoint")
         config = GPTConfig.from_dict(meta["gpt"])
@@ -211,7 +212,7 @@ class MeshGPTRun(nn.Module):
             gpt = GPT(config)
         ae = MeshAutoencoder(AutoencoderConfig.from_dict(meta["autoencoder"])) if meta.get("autoencoder") else None
         model = cls(ae, config, gpt=gpt)
-        load_state(model, ckpt / "model.safetensors", dtype=gpt_dtype, cast_prefix="gpt.")
+        load_state(model, ckpt / WEIGHTS_FILE, dtype=gpt_dtype, cast_prefix="gpt.")
         return model.to(device).eval()
 
 
